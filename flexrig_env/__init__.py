@@ -1,0 +1,32 @@
+"""flexrig_env: two camera quadrotors forming a flexible stereo rig, as PettingZoo and Gymnasium envs.
+
+``import flexrig_env`` registers the Gymnasium ids ``FlexRig/Follower-v0`` and ``FlexRig/Pair-v0``.
+"""
+
+from __future__ import annotations
+
+import os
+
+if "MUJOCO_GL" not in os.environ:  # must be set before mujoco is first imported
+    os.environ["MUJOCO_GL"] = "egl"
+
+import gymnasium
+
+from flexrig_env.envs.formation_v0 import FlexRigParallelEnv, env, parallel_env
+from flexrig_env.params import CameraParams, QuadrotorParams
+from flexrig_env.scenario import Scenario, builtin_scenario
+
+__version__ = "0.1.0"
+__all__ = ["CameraParams", "FlexRigParallelEnv", "QuadrotorParams", "Scenario", "__version__",
+           "builtin_scenario", "env", "parallel_env"]
+
+
+def _register() -> None:
+    for name, entry in (("Follower-v0", "FollowerEnv"), ("Pair-v0", "PairEnv")):
+        env_id = f"FlexRig/{name}"
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=f"flexrig_env.envs.gym_views:{entry}",
+                               max_episode_steps=4000)
+
+
+_register()

@@ -1,0 +1,145 @@
+"""The world of the paper (columns of 1 m cubes on a floor) and the two-drone scene, via ``MjSpec``.
+
+:func:`build_scene` returns the compiled model's spec: the world from the scenario's
+:class:`~flexrig_env.scenario.WorldSpec`, lights and sky, and two copies of the drone from
+:func:`~flexrig_env.assets.drone.build_drone` attached with the prefixes ``leader/`` and
+``follower/``. :func:`world_geometry` reads the ground truth back from a compiled model by name, so
+evaluation always sees exactly what was simulated.
+
+World geoms live in geom group 0 and the drones in groups 2 (visual) and 3 (collision): ray casts
+against group 0 see the world and nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from flexrig_env.assets.drone import build_drone
+from flexrig_env.assets.textures import cube_texture, noise_texture
+from flexrig_env.params import GRAVITY
+from flexrig_env.scenario import Scenario
+
+AGENTS = ("leader", "follower")
+WORLD_GROUP = 0
+FLOOR = "floor"
+CUBE_PREFIX = "cube"
+DRONE_RGBA = {"leader": (0.85, 0.2, 0.15, 1.0), "follower": (0.15, 0.35, 0.85, 1.0)}
+
+
+def build_scene(scenario: Scenario, physics_dt: float = 0.0025) -> mujoco.MjSpec:
+    """The full scene (world and both drones) for ``scenario`` as an uncompiled spec."""
+    spec = mujoco.MjSpec()
+    spec.modelname = f"flexrig_{scenario.name}"
+    spec.compiler.autolimits = True
+    spec.option.timestep = physics_dt
+    spec.option.gravity = [0.0, 0.0, -GRAVITY]
+    # Bad accelerations must end the episode with a reason, never silently reset the state.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    spec.visual.quality.offsamples = 0  # multisampling halves llvmpipe's frame rate
+    spec.visual.global_.offwidth = max(640, scenario.camera.width)
+    spec.visual.global_.offheight = max(480, scenario.camera.height)
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
+    spec.visual.map.znear = 0.01  # relative to the model extent: about 0.3 m here
+
+    _add_world(spec, scenario)
+    for agent in AGENTS:
+        drone = build_drone(scenario.quadrotor, scenario.camera, rgba=DRONE_RGBA[agent])
+        spec.attach(drone, prefix=f"{agent}/", frame=spec.worldbody.add_frame())
+    for key in list(spec.keys):
+        spec.delete(key)  # the drones' own keyframes; the env sets the start state itself
+    return spec
+
+
+def _add_world(spec: mujoco.MjSpec, scenario: Scenario) -> None:
+    world = scenario.world
+    rng = np.random.default_rng(world.seed)
+
+    sky = spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+                           builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=256, height=256,
+                           rgb1=[0.55, 0.7, 0.9], rgb2=[0.95, 0.97, 1.0])
+    del sky
+
+    floor_tex_size = 1024
+    _add_buffer_texture(spec, "floor_tex", mujoco.mjtTexture.mjTEXTURE_2D,
+                        noise_texture(rng, floor_tex_size, levels=6, octaves=6, tileable=True))
+    floor_mat = spec.add_material(name="floor_mat", texuniform=True, texrepeat=[0.125, 0.125])
+    floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_tex"
+    spec.worldbody.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE,
+                            size=[world.floor_half_size, world.floor_half_size, 0.1],
+                            material="floor_mat", group=WORLD_GROUP)
+
+    half = world.cube_size / 2.0
+    for c, (x, y, height) in enumerate(world.column_layout()):
+        for k in range(height):
+            name = f"{CUBE_PREFIX}{c}_{k}"
+            _add_buffer_texture(spec, f"{name}_tex", mujoco.mjtTexture.mjTEXTURE_CUBE,
+                                cube_texture(rng, world.texture_size))
+            mat = spec.add_material(name=f"{name}_mat")
+            mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_tex"
+            spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[half, half, half],
+                                    pos=[x, y, half + k * world.cube_size], material=f"{name}_mat",
+                                    group=WORLD_GROUP)
+
+    spec.worldbody.add_light(name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                             pos=[0.0, 0.0, 20.0], dir=[-0.3, 0.2, -1.0], castshadow=False,
+                             diffuse=[0.6, 0.6, 0.6], specular=[0.0, 0.0, 0.0])
+
+
+def _add_buffer_texture(spec: mujoco.MjSpec, name: str, kind: mujoco.mjtTexture, image: np.ndarray) -> None:
+    tex = spec.add_texture(name=name, type=kind, width=image.shape[1], height=image.shape[0], nchannel=3)
+    tex.data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+
+
+@dataclass(frozen=True)
+class BoxGeometry:
+    """One box of the world: centre (3,), half extents (3,), rotation (3, 3) body-to-world."""
+
+    name: str
+    center: np.ndarray
+    half_extents: np.ndarray
+    rotation: np.ndarray
+
+
+@dataclass(frozen=True)
+class WorldGeometry:
+    """Ground-truth geometry of the world, read from a compiled model.
+
+    Attributes:
+        boxes: every cube, exactly as simulated.
+        floor_height: z of the floor plane (m).
+        floor_half_size: half extent of the finite floor in x and y (m).
+    """
+
+    boxes: tuple[BoxGeometry, ...]
+    floor_height: float
+    floor_half_size: float
+
+    def distance_to_surface(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (N,) from each point (N, 3) to the nearest true surface (box faces or floor)."""
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        best = np.abs(points[:, 2] - self.floor_height)
+        for box in self.boxes:
+            local = (points - box.center) @ box.rotation
+            q = np.abs(local) - box.half_extents
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+            inside = np.minimum(q.max(axis=1), 0.0)
+            best = np.minimum(best, np.abs(outside + inside))
+        return best
+
+
+def world_geometry(model: mujoco.MjModel) -> WorldGeometry:
+    """The world's boxes and floor, looked up by name in ``model``."""
+    boxes = []
+    floor = model.geom(FLOOR)
+    for i in range(model.ngeom):
+        geom = model.geom(i)
+        if geom.name.startswith(CUBE_PREFIX) and int(geom.type[0]) == mujoco.mjtGeom.mjGEOM_BOX:
+            # World geoms are static: their world pose is the body-frame pose of the world body.
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, geom.quat)
+            boxes.append(BoxGeometry(geom.name, geom.pos.copy(), geom.size.copy(), rot.reshape(3, 3)))
+    return WorldGeometry(tuple(boxes), float(floor.pos[2]), float(floor.size[0]))

@@ -1,0 +1,107 @@
+"""A geometric SE(3) tracking controller: the built-in reference policy for either drone.
+
+Lee, Leok and McClamroch, "Geometric tracking control of a quadrotor UAV on SE(3)", CDC 2010:
+the desired force ``F = m (a_ref + g e3 - kp e_p - kv e_v)`` sets the thrust along the body z axis
+and the desired body z axis; the reference yaw completes the desired attitude ``R_d``; the torque is
+``-kR e_R - kw e_w + w x I w`` with ``e_R = vee(R_d^T R - R^T R_d) / 2``.
+
+It reads the drone's state and reference from ``infos[agent]`` (position, quaternion, velocity,
+angular_velocity, reference) and the parameters from the env, so it flies either agent in any
+pairing of policies, with any of the env's action types.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.params import GRAVITY
+from flexrig_env.rotations import quat_to_mat
+
+
+def _vee(m: np.ndarray) -> np.ndarray:
+    return np.array([m[2, 1], m[0, 2], m[1, 0]])
+
+
+def _parallel_env(env: Any) -> Any:
+    """The parallel env behind ``env`` (itself, or the one a Gymnasium view wraps)."""
+    inner = getattr(env, "unwrapped", env)
+    return getattr(inner, "parallel_env", inner)
+
+
+class ReferenceController:
+    """Tracks ``infos[agent]["reference"]`` (position, velocity, acceleration, yaw).
+
+    Args:
+        env: the parallel env (or a Gymnasium view of it) whose drone this controller flies.
+        agent: ``"leader"`` or ``"follower"``.
+        position_gain, velocity_gain: kp (1/s^2) and kv (1/s), per unit mass.
+        attitude_frequency: natural frequency (rad/s) of the attitude loop, critically damped.
+        max_position_error: position errors are clipped to this length (m) to bound the tilt
+            while joining from far away.
+        max_tilt_acceleration: horizontal acceleration command limit (m/s^2).
+    """
+
+    def __init__(self, env: Any, agent: str, *, position_gain: float = 4.0, velocity_gain: float = 3.2,
+                 attitude_frequency: float = 14.0, max_position_error: float = 1.5,
+                 max_tilt_acceleration: float = 5.0) -> None:
+        par = _parallel_env(env)
+        if agent not in par.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {par.possible_agents}")
+        self.agent = agent
+        self.params = par.scenario.quadrotor
+        self.actuation = par.actuation
+        self.kp, self.kv = float(position_gain), float(velocity_gain)
+        inertia = np.array([self.params.ixx, self.params.iyy, self.params.izz])
+        self._inertia = inertia
+        self.k_r = inertia * attitude_frequency**2
+        self.k_w = inertia * 2.0 * attitude_frequency
+        self.max_position_error = float(max_position_error)
+        self.max_tilt_acceleration = float(max_tilt_acceleration)
+
+    def reset(self, seed: int | None = None) -> None:
+        """The controller has no internal state; present for the common policy interface."""
+
+    def inputs(self, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(u1, u2, u3, u4) and the desired body rates for the state and reference in ``info``."""
+        ref = info["reference"]
+        p, v = np.asarray(info["position"]), np.asarray(info["velocity"])
+        rot = quat_to_mat(np.asarray(info["quaternion"]))
+        w = np.asarray(info["angular_velocity"])
+        e_p = p - ref["position"]
+        n = np.linalg.norm(e_p)
+        if n > self.max_position_error:
+            e_p *= self.max_position_error / n
+        e_v = v - ref["velocity"]
+        acc = ref["acceleration"] - self.kp * e_p - self.kv * e_v
+        horiz = np.linalg.norm(acc[:2])
+        if horiz > self.max_tilt_acceleration:
+            acc[:2] *= self.max_tilt_acceleration / horiz
+        force = self.params.mass * (acc + np.array([0.0, 0.0, GRAVITY]))
+        thrust = float(force @ rot[:, 2])
+
+        b3 = force / max(np.linalg.norm(force), 1e-9)
+        yaw = ref["yaw"]
+        b1c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        b2 = np.cross(b3, b1c)
+        b2 /= max(np.linalg.norm(b2), 1e-9)
+        rot_d = np.column_stack([np.cross(b2, b3), b2, b3])
+        e_r = 0.5 * _vee(rot_d.T @ rot - rot.T @ rot_d)
+        torque = -self.k_r * e_r - self.k_w * w + np.cross(w, self._inertia * w)
+        rates = -(self.k_r / self.k_w) * e_r  # first-order attitude loop for the rate interface
+        return np.array([thrust, *torque]), rates
+
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
+        """The normalised action for the env's action type."""
+        u, rates = self.inputs(info)
+        kind = self.actuation.action_type
+        if kind == "thrust_torque":
+            action = self.actuation.action_from_inputs(u)
+        elif kind == "rotor_speeds":
+            omega = np.sqrt(self.actuation.thrusts_from_inputs(u) / self.params.thrust_coefficient)
+            action = 2.0 * omega / self.params.max_rotor_speed - 1.0
+        else:
+            action = np.concatenate([self.actuation.action_from_inputs(u)[:1],
+                                     np.clip(rates / self.params.max_body_rate, -1.0, 1.0)])
+        return action.astype(np.float32)

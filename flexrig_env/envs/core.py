@@ -1,0 +1,209 @@
+"""The simulation core: two quadrotors in the scenario's world. No rewards, no RL API.
+
+:class:`FlexRigSim` owns the MuJoCo model and data, resolves every name once at construction,
+writes rotor thrusts, steps the physics, reads drone states and camera poses, renders the onboard
+cameras, and tells when a drone has crashed, left the flight volume or diverged.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+if "MUJOCO_GL" not in os.environ:  # offscreen rendering on the CPU with no set-up by the user
+    os.environ["MUJOCO_GL"] = "egl"
+
+import mujoco
+import numpy as np
+
+from flexrig_env.assets.drone import ROTORS, rest_height
+from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
+from flexrig_env.perception.camera import CameraModel, CameraPose
+from flexrig_env.rotations import quat_to_mat
+from flexrig_env.scenario import Scenario
+
+# Floor contact is a landing, not a crash, when gentle and upright.
+LANDING_SPEED = 0.75  # m/s
+LANDING_TILT = math.radians(30.0)
+DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADCTRL,
+)
+
+
+@dataclass
+class DroneHandle:
+    """Indices of one drone in the compiled model, looked up by name once."""
+
+    body: int
+    qpos: slice
+    qvel: slice
+    actuators: np.ndarray
+    camera: int
+    geoms: np.ndarray
+
+
+@dataclass(frozen=True)
+class DroneState:
+    """A drone's state (copies, world frame unless noted)."""
+
+    position: np.ndarray
+    quaternion: np.ndarray  # (w, x, y, z), body to world
+    velocity: np.ndarray  # world frame
+    angular_velocity: np.ndarray  # body frame
+
+
+class FlexRigSim:
+    """Two drones, their cameras and the world of one scenario."""
+
+    def __init__(self, scenario: Scenario, physics_dt: float = 0.005) -> None:
+        self.scenario = scenario
+        self.physics_dt = physics_dt
+        self.model = build_scene(scenario, physics_dt=physics_dt).compile()
+        self.data = mujoco.MjData(self.model)
+        self.camera_model = CameraModel(scenario.camera)
+        self.world = world_geometry(self.model)
+        self.handles: dict[str, DroneHandle] = {a: self._lookup(a) for a in AGENTS}
+
+        # Geom owner: -1 world, 0 leader, 1 follower; floor flagged separately.
+        self._geom_owner = np.full(self.model.ngeom, -1, dtype=np.int64)
+        for k, agent in enumerate(AGENTS):
+            self._geom_owner[self.handles[agent].geoms] = k
+        self._floor = self.model.geom(FLOOR).id
+        self._renderer: mujoco.Renderer | None = None
+        self._warnings = np.zeros(len(DIVERGENCE_WARNINGS), dtype=np.int64)
+
+    def _lookup(self, agent: str) -> DroneHandle:
+        m = self.model
+        body = m.body(f"{agent}/drone").id
+        joint = m.joint(f"{agent}/root")
+        qadr, vadr = int(joint.qposadr[0]), int(joint.dofadr[0])
+        actuators = np.array([m.actuator(f"{agent}/motor{i}").id for i in range(ROTORS)])
+        geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_contype[g]])
+        return DroneHandle(body, slice(qadr, qadr + 7), slice(vadr, vadr + 6), actuators,
+                           m.camera(f"{agent}/camera").id, geoms)
+
+    # -- state ------------------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator) -> None:
+        """Put both drones at the scenario's initial poses, perturbed by its noise, at rest."""
+        mujoco.mj_resetData(self.model, self.data)
+        init = self.scenario.initial
+        floor_z = rest_height(self.scenario.quadrotor)
+        for agent, pose in (("leader", init.leader), ("follower", init.follower)):
+            pos = np.asarray(pose.position, dtype=float) + rng.normal(0.0, init.position_noise, 3)
+            if pose.position[2] <= floor_z:
+                pos[2] = floor_z  # standing on the floor: only move it horizontally
+            yaw = pose.yaw + rng.normal(0.0, init.yaw_noise)
+            qpos = self.data.qpos[self.handles[agent].qpos]
+            qpos[:3] = pos
+            qpos[3:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        mujoco.mj_forward(self.model, self.data)
+        self._warnings[:] = self._warning_counts()
+
+    def state(self, agent: str) -> DroneState:
+        h = self.handles[agent]
+        qpos, qvel = self.data.qpos[h.qpos], self.data.qvel[h.qvel]
+        return DroneState(qpos[:3].copy(), qpos[3:].copy(), qvel[:3].copy(), qvel[3:].copy())
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def set_rotor_thrusts(self, agent: str, thrusts: np.ndarray) -> None:
+        self.data.ctrl[self.handles[agent].actuators] = thrusts
+
+    def step(self, nstep: int = 1) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+    # -- cameras ----------------------------------------------------------------------------------
+    def camera_pose(self, agent: str) -> CameraPose:
+        """The onboard camera's pose in the world, OpenCV axes (x right, y down, z forward)."""
+        cam = self.handles[agent].camera
+        return CameraPose.from_mujoco(self.data.cam_xpos[cam], self.data.cam_xmat[cam])
+
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            cam = self.scenario.camera
+            self._renderer = mujoco.Renderer(self.model, height=cam.height, width=cam.width)
+        return self._renderer
+
+    def render_camera(self, agent: str, depth: bool = False) -> np.ndarray:
+        """The onboard image (H, W, 3) uint8, distorted with ``d`` when set; or linear depth (H, W) in m."""
+        r = self.renderer
+        r.update_scene(self.data, camera=self.handles[agent].camera)
+        if depth:
+            r.enable_depth_rendering()
+            try:
+                return r.render().copy()
+            finally:
+                r.disable_depth_rendering()
+        return self.camera_model.distort_image(r.render().copy())
+
+    def render_chase(self) -> np.ndarray:
+        """A view from behind and above both drones, looking at their midpoint."""
+        p = [self.data.xpos[self.handles[a].body] for a in AGENTS]
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = 0.5 * (p[0] + p[1]) + np.array([1.5, 0.0, 0.0])
+        cam.distance = 5.0 + float(np.linalg.norm(p[0] - p[1]))
+        cam.azimuth, cam.elevation = 200.0, -25.0
+        r = self.renderer
+        r.update_scene(self.data, camera=cam)
+        return r.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- termination ------------------------------------------------------------------------------
+    def _warning_counts(self) -> np.ndarray:
+        return np.array([self.data.warning[int(w)].number for w in DIVERGENCE_WARNINGS], dtype=np.int64)
+
+    def failures(self) -> dict[str, str | None]:
+        """Why each drone must stop now (``"diverged"``, ``"collision_with_partner"``,
+        ``"collision_with_world"``, ``"crash_on_floor"``, ``"out_of_bounds"``), or None."""
+        reasons: dict[str, str | None] = {a: None for a in AGENTS}
+        counts = self._warning_counts()
+        diverged = bool((counts > self._warnings).any())
+        self._warnings[:] = counts
+        if diverged or not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
+            return {a: "diverged" for a in AGENTS}
+
+        ncon = self.data.ncon
+        if ncon:
+            geoms = self.data.contact.geom[:ncon]
+            owner = self._geom_owner[geoms]
+            if ((owner[:, 0] >= 0) & (owner[:, 1] >= 0)).any():
+                return {a: "collision_with_partner" for a in AGENTS}
+            first = owner[:, 0] >= 0
+            side = np.where(first, owner[:, 0], owner[:, 1])
+            other = np.where(first, geoms[:, 1], geoms[:, 0])
+            on_floor = other == self._floor
+            for k, agent in enumerate(AGENTS):
+                mine = side == k
+                if (mine & ~on_floor).any():
+                    reasons[agent] = "collision_with_world"
+                elif (mine & on_floor).any() and not self._gentle(agent):
+                    reasons[agent] = "crash_on_floor"
+        volume = self.scenario.flight_volume
+        for agent in AGENTS:
+            if reasons[agent] is None and not volume.contains(self.data.qpos[self.handles[agent].qpos][:3]):
+                reasons[agent] = "out_of_bounds"
+        return reasons
+
+    def _gentle(self, agent: str) -> bool:
+        h = self.handles[agent]
+        speed = float(np.linalg.norm(self.data.qvel[h.qvel][:3]))
+        up = quat_to_mat(self.data.qpos[h.qpos][3:])[2, 2]
+        return speed <= LANDING_SPEED and up >= math.cos(LANDING_TILT)
+
+    # -- pickling: the renderer holds a GL context and is rebuilt on demand -----------------------
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state

@@ -1,0 +1,487 @@
+"""PettingZoo parallel environment: two camera drones forming a flexible stereo rig."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from flexrig_env.assets.world import AGENTS
+from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
+from flexrig_env.envs.core import FlexRigSim
+from flexrig_env.envs.rewards import RewardWeights, attitude_term, formation_term, safety_term
+from flexrig_env.perception.overlap import GeometricOverlap
+from flexrig_env.rotations import quat_angle, quat_relative, quat_to_euler, yaw_quat
+from flexrig_env.scenario import Scenario, resolve_scenario
+
+ObsType = Literal["state", "rgb", "state_rgb"]
+OBS_TYPES = ("state", "rgb", "state_rgb")
+PERCEPTION_MODES = (None, "geometric")
+REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
+
+OBS_LAYOUT: dict[str, slice] = {
+    "position": slice(0, 3),
+    "velocity": slice(3, 6),
+    "quaternion": slice(6, 10),
+    "angular_velocity": slice(10, 13),
+    "partner_relative_position": slice(13, 16),
+    "partner_relative_quaternion": slice(16, 20),
+    "reference_relative_position": slice(20, 29),
+    "reference_velocity": slice(29, 32),
+    "reference_yaw": slice(32, 34),
+}
+OBS_SIZE = 34
+UNIT_ENTRIES = ("quaternion", "partner_relative_quaternion", "reference_yaw")
+
+
+class FlexRigParallelEnv(ParallelEnv):
+    """Two quadrotors whose monocular cameras form one stereo rig with a variable baseline.
+
+    ## Description
+
+    A reproduction, in MuJoCo, of the cooperative aerial perception set-up of Kanellakis,
+    Mansouri and Nikolakopoulos, "Dynamic visual sensing based on MPC controlled UAVs" (MED 2017).
+    Two AscTec Hummingbird-like quadrotors (``"leader"`` and ``"follower"``) each carry one forward
+    camera (640x480, 20 Hz, pitched 5 degrees down). The leader flies a reference path past a
+    structure of textured 1 m cubes; the follower keeps a lateral offset Dy (the stereo baseline)
+    to the leader's right and the same orientation, so that the two cameras overlap.
+
+    ## Agents
+
+    ``possible_agents = ["leader", "follower"]``. Both act every step (a parallel env). When one
+    drone fails, the episode ends for both.
+
+    ## Action Space
+
+    ``Box(-1, 1, (4,), float32)`` for each agent. Finite actions outside the box are clipped.
+
+    | action_type | index 0 | index 1..3 |
+    |---|---|---|
+    | ``"thrust_torque"`` (default) | u1, total thrust, [0, 4 b Omega_max^2] = [0, 20.5] N | u2, u3, u4: body torques within Eq. 11 (with the arm length): +-0.87, +-0.87, +-0.39 N m |
+    | ``"rotor_speeds"`` | Omega_0 of rotor ``motor0`` (+x) | Omega_1..3 of ``motor1`` (+y), ``motor2`` (-x), ``motor3`` (-y); each in [0, Omega_max] |
+    | ``"thrust_rates"`` | u1 as above | body rates p, q, r in +-``max_body_rate`` (2 pi rad/s), tracked by an inner rate loop at the physics rate |
+
+    Mapping ``a -> lo + (a + 1) / 2 (hi - lo)``. Rotor thrusts that the inverse mixer asks beyond
+    [0, b Omega_max^2] are clipped rotor by rotor (inputs in Eq. 11's box can still saturate).
+
+    ## Observation Space
+
+    ``obs_type="state"`` (default): ``Box((34,), float32)``, world frame unless noted, layout in
+    :data:`OBS_LAYOUT` (also ``env.obs_layout``):
+
+    | slice | name | meaning |
+    |---|---|---|
+    | 0:3 | position | own position (m) |
+    | 3:6 | velocity | own linear velocity (m/s) |
+    | 6:10 | quaternion | own orientation (w, x, y, z), in [-1, 1] |
+    | 10:13 | angular_velocity | own body rates (rad/s, body frame) |
+    | 13:16 | partner_relative_position | partner position minus own (m) |
+    | 16:20 | partner_relative_quaternion | ``q_own* ⊗ q_partner`` |
+    | 20:29 | reference_relative_position | own reference position minus own position at t, t+0.5 s, t+1 s (m) |
+    | 29:32 | reference_velocity | own reference velocity (m/s) |
+    | 32:34 | reference_yaw | (cos, sin) of the reference yaw |
+
+    The leader's reference is the scenario's path. The follower's is its slot in the formation:
+    ``p_leader(t) + (path(t + h) - path(t)) + offset(t + h)`` with the offset ``Dy`` to the
+    leader's right; its reference velocity is the leader's velocity and its reference yaw the
+    leader's yaw. ``obs_type="rgb"``: the agent's onboard image, ``Box(0, 255, (480, 640, 3),
+    uint8)``, refreshed at the camera rate and held in between. ``obs_type="state_rgb"``:
+    ``Dict(state=..., rgb=...)``. The onboard images are also available in every obs_type from
+    :meth:`camera_image`.
+
+    ## Rewards
+
+    ``reward = sum_k weights[k] * terms[k]`` with the unweighted terms in
+    ``infos[agent]["reward_terms"]`` (see :class:`~flexrig_env.envs.rewards.RewardWeights`):
+
+    - ``formation``: ``exp(-(e / 0.5 m)^2)``, e = distance to the agent's reference position now.
+    - ``attitude``: ``exp(-(theta / 0.2 rad)^2)``, theta = rotation angle from the reference
+      orientation (leader: the path's yaw; follower: the leader's orientation; the paper's Eq. 13).
+    - ``overlap``: geometric field-of-view overlap in [0, 1] (the fraction of what the leader camera
+      sees that the follower camera sees too, by ray casting against ground truth, updated at the
+      camera rate); 0 with ``perception=None``.
+    - ``safety``: -1 on failure, minus ``1 - d / safe_distance`` when the drones are closer than
+      ``safe_distance``.
+
+    Default weights: formation 1, attitude 0.5, overlap 0.5, safety 10.
+
+    ## Starting State
+
+    The scenario's initial conditions (the paper's by default: the leader hovering at (0, 0, 2) m,
+    the follower on the floor at (-4, 0) with yaw pi/2), at rest, with rotors stopped, perturbed by
+    Gaussian noise (``scenario.initial.position_noise`` per axis, ``yaw_noise``) drawn from the
+    reset seed.
+
+    ## Episode End
+
+    Termination (for both agents) when a drone touches a cube or the other drone, hits the floor
+    faster than 0.75 m/s or tilted more than 30 degrees, leaves ``scenario.flight_volume``, or the
+    simulation diverges (non-finite state or a MuJoCo warning; MuJoCo's auto-reset is disabled).
+    ``infos[agent]["termination_reason"]`` says which (``"partner_terminated"`` for the other
+    drone). Truncation after ``max_cycles`` steps (default: the scenario's duration).
+
+    ## Info
+
+    ``position`` (3,), ``quaternion`` (4,) (w, x, y, z), ``velocity`` (3,), ``angular_velocity``
+    (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
+    yaw), ``reward_terms``, ``termination_reason`` (None while flying), ``overlap``, ``baseline``
+    (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s).
+
+    ## Arguments
+
+    - ``scenario``: a :class:`~flexrig_env.scenario.Scenario`, a built-in name or a TOML path.
+    - ``obs_type``: ``"state"``, ``"rgb"`` or ``"state_rgb"``.
+    - ``action_type``: ``"thrust_torque"``, ``"rotor_speeds"`` or ``"thrust_rates"``.
+    - ``control_rate`` (Hz, 100): steps per simulated second; a multiple of the camera rate.
+    - ``physics_dt`` (s, 0.005): MuJoCo time step; must divide the control period.
+    - ``max_cycles``: truncation step count.
+    - ``render_mode``: None or ``"rgb_array"`` (a chase view of both drones).
+    - ``reward_weights``: a RewardWeights or a dict of its fields.
+    - ``safe_distance`` (m, 0.4): drone distance under which the safety term turns negative.
+    - ``perception``: ``"geometric"`` (default, ground-truth overlap) or None (no overlap term,
+      fastest).
+    - ``overlap_grid``: (columns, rows) of the rays used for the overlap (16, 12).
+
+    ## Version History
+
+    - v0: initial release.
+    """
+
+    metadata = {"name": "flexrig_formation_v0", "render_modes": ["rgb_array"], "render_fps": 100,
+                "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | None = None,
+        *,
+        obs_type: ObsType = "state",
+        action_type: ActionType = "thrust_torque",
+        control_rate: float = 100.0,
+        physics_dt: float = 0.005,
+        max_cycles: int | None = None,
+        render_mode: str | None = None,
+        reward_weights: RewardWeights | dict[str, float] | None = None,
+        safe_distance: float = 0.4,
+        perception: Literal["geometric"] | None = "geometric",
+        overlap_grid: tuple[int, int] = (16, 12),
+    ) -> None:
+        self.scenario = resolve_scenario(scenario)
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"obs_type {obs_type!r} is not one of {list(OBS_TYPES)}")
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type {action_type!r} is not one of {list(ACTION_TYPES)}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
+        if perception == "sfm":
+            raise ValueError("perception='sfm' is not available in this version; use 'geometric' or None")
+        if perception not in PERCEPTION_MODES:
+            raise ValueError(f"perception {perception!r} is not one of {list(PERCEPTION_MODES)}")
+        if not (isinstance(control_rate, (int, float)) and math.isfinite(control_rate) and control_rate > 0):
+            raise ValueError(f"control_rate must be a positive number of Hz, got {control_rate!r}")
+        if not (isinstance(physics_dt, (int, float)) and 0 < physics_dt <= 0.02):
+            raise ValueError(f"physics_dt must lie in (0, 0.02] s, got {physics_dt!r}")
+        substeps = (1.0 / control_rate) / physics_dt
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            raise ValueError(f"physics_dt={physics_dt} must divide the control period 1/{control_rate} s")
+        camera_period = control_rate / self.scenario.camera.rate
+        if abs(camera_period - round(camera_period)) > 1e-6 or round(camera_period) < 1:
+            raise ValueError(f"control_rate={control_rate} Hz must be a multiple of the camera rate "
+                             f"{self.scenario.camera.rate} Hz")
+        if max_cycles is None:
+            max_cycles = int(round(self.scenario.duration * control_rate))
+        if not (isinstance(max_cycles, (int, np.integer)) and max_cycles >= 1):
+            raise ValueError(f"max_cycles must be a positive integer, got {max_cycles!r}")
+        if not (isinstance(safe_distance, (int, float)) and safe_distance >= 0):
+            raise ValueError(f"safe_distance must be >= 0 m, got {safe_distance!r}")
+        if reward_weights is None:
+            reward_weights = RewardWeights()
+        elif isinstance(reward_weights, dict):
+            unknown = set(reward_weights) - set(RewardWeights.__dataclass_fields__)
+            if unknown:
+                raise ValueError(f"unknown reward weight(s) {sorted(unknown)}; expected "
+                                 f"{sorted(RewardWeights.__dataclass_fields__)}")
+            reward_weights = RewardWeights(**reward_weights)
+
+        self.obs_type = obs_type
+        self.action_type = action_type
+        self.control_rate = float(control_rate)
+        self.control_dt = 1.0 / self.control_rate
+        self.substeps = int(round(substeps))
+        self.camera_period = int(round(camera_period))
+        self.max_cycles = int(max_cycles)
+        self.render_mode = render_mode
+        self.reward_weights = reward_weights
+        self.safe_distance = float(safe_distance)
+        self.perception = perception
+        self.metadata = {**self.metadata, "render_fps": int(round(self.control_rate))}
+
+        self.sim = FlexRigSim(self.scenario, physics_dt=physics_dt)
+        self.actuation = Actuation(self.scenario.quadrotor, action_type)
+        self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, overlap_grid) \
+            if perception == "geometric" else None
+        self.obs_layout = dict(OBS_LAYOUT)
+        self.possible_agents = list(AGENTS)
+        self.agents: list[str] = []
+        self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
+        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (4,), np.float32) for a in self.possible_agents}
+        self.state_space = spaces.Box(-np.inf, np.inf, (26,), np.float32)
+        self._np_random: np.random.Generator | None = None
+        self._np_random_seed: int | None = None
+        self._steps = 0
+        self._started = False
+        self._overlap_value = 0.0
+        self._images: dict[str, np.ndarray] = {}
+        self._image_tick = -1
+        self._actions = {a: np.zeros(4) for a in self.possible_agents}
+
+    # -- spaces -----------------------------------------------------------------------------------
+    def _make_observation_space(self) -> spaces.Space:
+        low = np.full(OBS_SIZE, -np.inf, dtype=np.float32)
+        high = np.full(OBS_SIZE, np.inf, dtype=np.float32)
+        for name in UNIT_ENTRIES:
+            low[OBS_LAYOUT[name]], high[OBS_LAYOUT[name]] = -1.0, 1.0
+        state = spaces.Box(low, high, dtype=np.float32)
+        cam = self.scenario.camera
+        rgb = spaces.Box(0, 255, (cam.height, cam.width, 3), np.uint8)
+        if self.obs_type == "state":
+            return state
+        if self.obs_type == "rgb":
+            return rgb
+        return spaces.Dict({"state": state, "rgb": rgb})
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._observation_spaces[self._known(agent)]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._action_spaces[self._known(agent)]
+
+    def _known(self, agent: str) -> str:
+        if agent not in AGENTS:
+            raise ValueError(f"unknown agent {agent!r}; agents are {list(AGENTS)}")
+        return agent
+
+    @property
+    def model(self):
+        """The ``mujoco.MjModel`` being simulated."""
+        return self.sim.model
+
+    @property
+    def data(self):
+        """The ``mujoco.MjData`` being simulated."""
+        return self.sim.data
+
+    @property
+    def world(self):
+        """Ground-truth geometry of the world (:class:`~flexrig_env.assets.world.WorldGeometry`)."""
+        return self.sim.world
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """Intrinsic matrix K (3, 3) of both onboard cameras (OpenCV convention)."""
+        return self.sim.camera_model.K.copy()
+
+    @property
+    def distortion(self) -> np.ndarray:
+        """Distortion coefficients d (k1, k2, p1, p2, k3) of both onboard cameras."""
+        return self.sim.camera_model.dist.copy()
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        if self._np_random is None:
+            self._np_random, self._np_random_seed = seeding.np_random()
+        return self._np_random
+
+    # -- episode ----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode. ``options`` is accepted for API compatibility and not used."""
+        if seed is not None or self._np_random is None:
+            self._np_random, self._np_random_seed = seeding.np_random(seed)
+        self.sim.reset(self._np_random)
+        self.agents = list(self.possible_agents)
+        self._steps = 0
+        self._started = True
+        for a in self.possible_agents:
+            self._actions[a] = np.zeros(4)
+        self._camera_tick()
+        reasons = {a: None for a in self.possible_agents}
+        obs, _, infos = self._observe(reasons)
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]):
+        if not self._started:
+            raise RuntimeError("step() called before reset(); call env.reset() first")
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended (every agent is done); call env.reset()")
+        thrusts = self._validate(actions)  # raises before anything changes
+
+        sim = self.sim
+        if self.actuation.needs_rate_loop:
+            qvel = {a: sim.data.qvel[sim.handles[a].qvel] for a in self.agents}
+            for _ in range(self.substeps):
+                for a in self.agents:
+                    sim.set_rotor_thrusts(a, self.actuation.rotor_thrusts(self._actions[a], qvel[a][3:]))
+                sim.step(1)
+        else:
+            for a, f in thrusts.items():
+                sim.set_rotor_thrusts(a, f)
+            sim.step(self.substeps)
+        self._steps += 1
+        if self._steps % self.camera_period == 0:
+            self._camera_tick()
+
+        failures = sim.failures()
+        failed = any(r is not None for r in failures.values())
+        reasons = {a: (failures[a] or "partner_terminated") if failed else None for a in self.possible_agents}
+        obs, rewards, infos = self._observe(reasons)
+        terminations = {a: failed for a in self.possible_agents}
+        truncated = (not failed) and self._steps >= self.max_cycles
+        truncations = {a: truncated for a in self.possible_agents}
+        if failed or truncated:
+            self.agents = []
+        return obs, rewards, terminations, truncations, infos
+
+    def _validate(self, actions: dict[str, Any]) -> dict[str, np.ndarray]:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict from agent to action, got {type(actions).__name__}")
+        unknown = [a for a in actions if a not in self.agents]
+        if unknown:
+            raise ValueError(f"actions for unknown or finished agent(s) {unknown}; active agents are {self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"no action for agent(s) {missing}; every active agent must act each step")
+        checked = {}
+        for agent in self.agents:
+            raw = actions[agent]
+            try:
+                a = np.asarray(raw)
+            except Exception as exc:  # ragged sequences and the like
+                raise ValueError(f"action for {agent!r} is not an array: {exc}") from None
+            if a.dtype.kind not in "fiu":
+                raise ValueError(f"action for {agent!r} has dtype {a.dtype}; expected a real number array")
+            if a.shape != (4,):
+                raise ValueError(f"action for {agent!r} has shape {a.shape}; expected (4,)")
+            a = a.astype(np.float64)
+            if not np.isfinite(a).all():
+                raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
+            checked[agent] = np.clip(a, -1.0, 1.0)
+        thrusts = {}
+        for agent, a in checked.items():
+            self._actions[agent] = a
+            if not self.actuation.needs_rate_loop:
+                thrusts[agent] = self.actuation.rotor_thrusts(a, None)
+        return thrusts
+
+    # -- cameras ----------------------------------------------------------------------------------
+    def _camera_tick(self) -> None:
+        tick = self._steps // self.camera_period
+        if self.overlap is not None:
+            self._overlap_value = self.overlap.fraction(self.sim.data, self.sim.camera_pose("leader"),
+                                                        self.sim.camera_pose("follower"))
+        if self.obs_type != "state":
+            self._render_images(tick)
+
+    def _render_images(self, tick: int) -> None:
+        self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
+        self._image_tick = tick
+
+    def camera_image(self, agent: str) -> np.ndarray:
+        """The agent's onboard image (H, W, 3) uint8 at the latest camera tick."""
+        self._known(agent)
+        if not self._started:
+            raise RuntimeError("camera_image() called before reset()")
+        tick = self._steps // self.camera_period
+        if self._image_tick != tick:
+            self._render_images(tick)
+        return self._images[agent]
+
+    def camera_images(self) -> dict[str, np.ndarray]:
+        return {a: self.camera_image(a) for a in self.possible_agents}
+
+    def camera_pose(self, agent: str):
+        """The agent's camera pose now (:class:`~flexrig_env.perception.camera.CameraPose`, OpenCV axes)."""
+        return self.sim.camera_pose(self._known(agent))
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
+            return None
+        return self.sim.render_chase()
+
+    def close(self) -> None:
+        self.sim.close()
+
+    def state(self) -> np.ndarray:
+        """Global state: for each drone position, velocity, quaternion, body rates (26,)."""
+        parts = []
+        for a in self.possible_agents:
+            s = self.sim.state(a)
+            parts += [s.position, s.velocity, s.quaternion, s.angular_velocity]
+        return np.concatenate(parts).astype(np.float32)
+
+    # -- observations, rewards, infos -------------------------------------------------------------
+    def _observe(self, reasons: dict[str, str | None]):
+        t = self.sim.time
+        sc = self.scenario
+        st = {a: self.sim.state(a) for a in self.possible_agents}
+        lead, fol = st["leader"], st["follower"]
+        horizons = t + np.asarray(REFERENCE_HORIZONS)
+        path_pos, path_vel, path_acc, heading = sc.reference(horizons)
+        offsets = np.stack([sc.formation_offset(h) for h in horizons])
+        leader_yaw = float(quat_to_euler(lead.quaternion)[2])
+        refs = {
+            "leader": (path_pos, path_vel[0], path_acc[0], heading, yaw_quat(heading)),
+            "follower": (lead.position + (path_pos - path_pos[0]) + offsets, lead.velocity, path_acc[0],
+                         leader_yaw, lead.quaternion),
+        }
+        distance = float(np.linalg.norm(lead.position - fol.position))
+        obs, rewards, infos = {}, {}, {}
+        for agent, partner in (("leader", "follower"), ("follower", "leader")):
+            s, p = st[agent], st[partner]
+            ref_pos, ref_vel, ref_acc, ref_yaw, ref_quat = refs[agent]
+            vec = np.concatenate([
+                s.position, s.velocity, s.quaternion, s.angular_velocity,
+                p.position - s.position, quat_relative(s.quaternion, p.quaternion),
+                (ref_pos - s.position).ravel(), ref_vel, (math.cos(ref_yaw), math.sin(ref_yaw)),
+            ]).astype(np.float32)
+            for name in UNIT_ENTRIES:
+                np.clip(vec[OBS_LAYOUT[name]], -1.0, 1.0, out=vec[OBS_LAYOUT[name]])
+            if self.obs_type == "state":
+                obs[agent] = vec
+            elif self.obs_type == "rgb":
+                obs[agent] = self._images[agent]
+            else:
+                obs[agent] = {"state": vec, "rgb": self._images[agent]}
+
+            terms = {
+                "formation": formation_term(float(np.linalg.norm(ref_pos[0] - s.position))),
+                "attitude": attitude_term(quat_angle(quat_relative(ref_quat, s.quaternion))),
+                "overlap": self._overlap_value,
+                "safety": safety_term(reasons[agent] is not None and reasons[agent] != "partner_terminated",
+                                      distance, self.safe_distance),
+            }
+            rewards[agent] = self.reward_weights.total(terms)
+            infos[agent] = {
+                "position": s.position, "quaternion": s.quaternion, "velocity": s.velocity,
+                "angular_velocity": s.angular_velocity, "euler": quat_to_euler(s.quaternion),
+                "reference": {"position": ref_pos[0].copy(), "velocity": np.array(ref_vel, dtype=float),
+                              "acceleration": np.array(ref_acc, dtype=float), "yaw": float(ref_yaw)},
+                "reward_terms": terms, "termination_reason": reasons[agent], "overlap": self._overlap_value,
+                "baseline": distance, "baseline_reference": sc.baseline_at(t), "time": t,
+            }
+        return obs, rewards, infos
+
+
+def parallel_env(**kwargs: Any) -> FlexRigParallelEnv:
+    """The parallel env; keyword arguments as :class:`FlexRigParallelEnv`."""
+    return FlexRigParallelEnv(**kwargs)
+
+
+def env(**kwargs: Any):
+    """The AEC version (PettingZoo's ``parallel_to_aec`` of :func:`parallel_env`)."""
+    return parallel_to_aec(parallel_env(**kwargs))

@@ -1,0 +1,51 @@
+"""Reward terms as pure functions. The env reports each term unweighted in
+``infos[agent]["reward_terms"]`` and its reward is ``sum(weights[k] * terms[k])``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+FORMATION_SCALE = 0.5  # m: formation term is exp(-(error / scale)^2)
+ATTITUDE_SCALE = 0.2  # rad: attitude term is exp(-(angle / scale)^2)
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weight of each reward term; every term is also reported unweighted.
+
+    Attributes:
+        formation: tracking of the agent's own reference position (the leader's path, the
+            follower's slot at the baseline beside the leader); term in (0, 1].
+        attitude: the paper's vision constraint: the leader's orientation against its reference
+            orientation, the follower's against the leader's; term in (0, 1].
+        overlap: geometric field-of-view overlap of the two cameras, shared by both agents; [0, 1].
+        safety: -1 on a crash, leaving the flight volume or divergence, and -(1 - d / d_safe) when
+            the drones are closer than ``d_safe``; term in [-2, 0].
+    """
+
+    formation: float = 1.0
+    attitude: float = 0.5
+    overlap: float = 0.5
+    safety: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"reward weight {name!r} must be a finite number, got {value!r}")
+
+    def total(self, terms: dict[str, float]) -> float:
+        return float(sum(getattr(self, k) * v for k, v in terms.items()))
+
+
+def formation_term(position_error: float) -> float:
+    return math.exp(-((position_error / FORMATION_SCALE) ** 2))
+
+
+def attitude_term(angle: float) -> float:
+    return math.exp(-((angle / ATTITUDE_SCALE) ** 2))
+
+
+def safety_term(failed: bool, partner_distance: float, safe_distance: float) -> float:
+    proximity = max(0.0, 1.0 - partner_distance / safe_distance) if safe_distance > 0 else 0.0
+    return -(1.0 if failed else 0.0) - proximity

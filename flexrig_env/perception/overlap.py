@@ -1,0 +1,70 @@
+"""Geometric field-of-view overlap from the simulator's ground truth, by ray casting.
+
+The overlap of camera A with camera B is the fraction of the world surface that A sees which B
+sees too. It is estimated on a sparse pixel grid of A: one ray per grid pixel (``mj_multiRay``,
+world geoms only, so the drones neither count as surface nor occlude); a hit point counts as shared
+when it projects inside B's image, in front of B, and a ray from B's centre reaches it unoccluded.
+This costs two ``mj_multiRay`` calls, not two renders.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from flexrig_env.perception.camera import CameraModel, CameraPose
+
+RAY_TOLERANCE = 0.02  # m: a ray from B that stops this short of the point is still a hit
+
+
+class GeometricOverlap:
+    """Overlap fraction between two onboard cameras, from a ``grid`` = (columns, rows) of rays."""
+
+    def __init__(self, model: mujoco.MjModel, camera: CameraModel, grid: tuple[int, int] = (16, 12),
+                 geomgroup: int = 0) -> None:
+        cols, rows = grid
+        if cols < 1 or rows < 1:
+            raise ValueError(f"overlap grid must be at least 1x1, got {grid!r}")
+        self.model = model
+        self.camera = camera
+        u = (np.arange(cols) + 0.5) * camera.width / cols
+        v = (np.arange(rows) + 0.5) * camera.height / rows
+        uu, vv = np.meshgrid(u, v)
+        pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
+        # Ray directions in the OpenCV camera frame (the ideal pinhole: overlap is geometric).
+        self._dirs_cam = pix @ np.linalg.inv(camera.K).T
+        self._dirs_cam /= np.linalg.norm(self._dirs_cam, axis=1, keepdims=True)
+        self.nray = len(self._dirs_cam)
+        self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+        self._group[geomgroup] = 1
+        self._geomid = np.zeros(self.nray, dtype=np.int32)
+        self._dist = np.zeros(self.nray, dtype=np.float64)
+
+    def _cast(self, data: mujoco.MjData, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        n = len(dirs)
+        mujoco.mj_multiRay(self.model, data, origin, np.ascontiguousarray(dirs).ravel(), self._group, 1, -1,
+                           self._geomid[:n], self._dist[:n], None, n, mujoco.mjMAXVAL)
+        return np.where(self._geomid[:n] >= 0, self._dist[:n], np.inf)
+
+    def visible_points(self, data: mujoco.MjData, pose: CameraPose) -> np.ndarray:
+        """World points (M, 3) of surface seen through the grid of camera ``pose``."""
+        dirs = self._dirs_cam @ pose.rotation.T
+        dist = self._cast(data, pose.position, dirs)
+        hit = np.isfinite(dist)
+        return pose.position + dirs[hit] * dist[hit, None]
+
+    def fraction(self, data: mujoco.MjData, pose_a: CameraPose, pose_b: CameraPose) -> float:
+        """Fraction in [0, 1] of what camera A sees that camera B also sees (0 when A sees nothing)."""
+        points = self.visible_points(data, pose_a)
+        if len(points) == 0:
+            return 0.0
+        uv, front = self.camera.project(pose_b.world_to_camera(points), distort=False)
+        candidate = front & self.camera.in_image(uv)
+        if not candidate.any():
+            return 0.0
+        pts = points[candidate]
+        delta = pts - pose_b.position
+        rng = np.linalg.norm(delta, axis=1)
+        dist = self._cast(data, pose_b.position, delta / rng[:, None])
+        seen = dist >= rng - RAY_TOLERANCE
+        return float(seen.sum()) / len(points)

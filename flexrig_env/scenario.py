@@ -1,0 +1,407 @@
+"""Scenarios: plain data that say what world is flown, along which path, at which baseline.
+
+A :class:`Scenario` is a tree of frozen dataclasses. It loads from and dumps to TOML
+(:meth:`Scenario.from_toml`, :meth:`Scenario.to_toml`); a bad file fails with the key, the value
+and what was expected. The built-in scenarios (:func:`builtin_scenario`) start with the paper's:
+``"paper_sinusoid"``.
+
+Frame convention (a decision; the paper does not state its frame): world z up, the floor at
+z = 0, the drones flying along +x towards the structure, cameras looking along +x. The leader is
+the stereo rig's *left* camera (the paper anchors the sensor at the left camera), so the follower
+flies at a lateral offset of ``-Dy`` along world y. The paper's initial conditions,
+leader ``[0_{1x6}, 1, 0_{1x3}]`` and follower ``[-4, 0, -2, 0_{1x3}, 0.7, 0, 0, 0.7]``, are read as
+position, velocity, quaternion (w, x, y, z) relative to the leader's start: the follower starts 4 m
+behind and 2 m *below* the leader with yaw pi/2. With the leader hovering 2 m above the floor the
+follower sits on the floor, which matches the paper's "initially takes off".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from flexrig_env.params import CameraParams, QuadrotorParams
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+
+def _check(ok: bool, key: str, value: Any, expected: str) -> None:
+    if not ok:
+        raise ValueError(f"{key} = {value!r}: expected {expected}")
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """The paper's world: columns of 1 m cubes of different heights on a textured floor.
+
+    Columns come either from ``columns`` (explicit ``(x, y, height)`` triples, height in cubes) or,
+    when that is empty, from a ``rows`` x ``cols`` grid starting at ``origin`` with ``spacing``,
+    each column's height drawn from ``seed`` in ``[min_height, max_height]`` and kept with
+    probability ``fill``. Textures are generated from ``seed`` too, so one spec is one world.
+    """
+
+    seed: int = 7
+    columns: tuple[tuple[float, float, int], ...] = ()
+    origin: tuple[float, float] = (8.5, -3.0)
+    rows: int = 2
+    cols: int = 5
+    spacing: float = 1.5
+    min_height: int = 1
+    max_height: int = 4
+    fill: float = 1.0
+    cube_size: float = 1.0
+    floor_half_size: float = 30.0
+    texture_size: int = 256
+
+    def __post_init__(self) -> None:
+        _check(self.rows >= 0 and self.cols >= 0, "world.rows/cols", (self.rows, self.cols), ">= 0")
+        _check(self.spacing > 0, "world.spacing", self.spacing, "> 0")
+        _check(1 <= self.min_height <= self.max_height, "world.min_height/max_height",
+               (self.min_height, self.max_height), "1 <= min_height <= max_height")
+        _check(0.0 <= self.fill <= 1.0, "world.fill", self.fill, "a probability in [0, 1]")
+        _check(self.cube_size > 0, "world.cube_size", self.cube_size, "> 0")
+        _check(self.floor_half_size > 0, "world.floor_half_size", self.floor_half_size, "> 0")
+        _check(16 <= self.texture_size <= 2048, "world.texture_size", self.texture_size, "in [16, 2048]")
+        for c in self.columns:
+            _check(len(c) == 3 and int(c[2]) >= 1, "world.columns", c, "(x, y, height >= 1)")
+
+    def column_layout(self) -> list[tuple[float, float, int]]:
+        """The columns as ``(x, y, height_in_cubes)``, explicit or generated from the seed."""
+        if self.columns:
+            return [(float(x), float(y), int(h)) for x, y, h in self.columns]
+        rng = np.random.default_rng(self.seed)
+        out = []
+        for i in range(self.rows):
+            for j in range(self.cols):
+                h = int(rng.integers(self.min_height, self.max_height + 1))
+                keep = rng.random() < self.fill
+                if keep:
+                    out.append((self.origin[0] + i * self.spacing, self.origin[1] + j * self.spacing, h))
+        return out
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """The leader's reference path.
+
+    ``"sinusoid"`` (the paper's): from ``start`` (the leader's initial position), advance along the
+    heading at ``speed`` while oscillating with ``amplitude`` and ``period`` along ``axis``
+    (``"lateral"``: world y, perpendicular to the heading; ``"vertical"``: world z). The reference
+    yaw is ``heading`` throughout, so the cameras keep looking at the structure.
+    """
+
+    kind: Literal["sinusoid"] = "sinusoid"
+    speed: float = 0.15
+    amplitude: float = 1.0
+    period: float = 20.0
+    axis: Literal["lateral", "vertical"] = "lateral"
+    heading: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self.kind in ("sinusoid",), "path.kind", self.kind, "'sinusoid'")
+        _check(self.axis in ("lateral", "vertical"), "path.axis", self.axis, "'lateral' or 'vertical'")
+        _check(math.isfinite(self.speed) and self.speed >= 0, "path.speed", self.speed, ">= 0")
+        _check(math.isfinite(self.amplitude) and self.amplitude >= 0, "path.amplitude", self.amplitude, ">= 0")
+        _check(math.isfinite(self.period) and self.period > 0, "path.period", self.period, "> 0")
+
+
+@dataclass(frozen=True)
+class DronePose:
+    """An initial pose: position (m) and yaw (rad)."""
+
+    position: tuple[float, float, float]
+    yaw: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(len(self.position) == 3 and all(math.isfinite(p) for p in self.position),
+               "initial position", self.position, "3 finite numbers")
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    """Where the drones start. Defaults are the paper's (see the module docstring for the frame).
+
+    ``position_noise`` (m, standard deviation per axis) and ``yaw_noise`` (rad) perturb both drones
+    at every reset, drawn from the reset seed; a drone on the floor is only moved horizontally.
+    """
+
+    leader: DronePose = DronePose((0.0, 0.0, 2.0), 0.0)
+    follower: DronePose = DronePose((-4.0, 0.0, 0.0), math.pi / 2)
+    position_noise: float = 0.02
+    yaw_noise: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check(self.position_noise >= 0, "initial.position_noise", self.position_noise, ">= 0")
+        _check(self.yaw_noise >= 0, "initial.yaw_noise", self.yaw_noise, ">= 0")
+
+
+@dataclass(frozen=True)
+class FlightVolume:
+    """Axis-aligned box the drones must stay inside (m); leaving it terminates the episode."""
+
+    lower: tuple[float, float, float] = (-8.0, -6.0, -0.05)
+    upper: tuple[float, float, float] = (14.0, 6.0, 8.0)
+
+    def __post_init__(self) -> None:
+        _check(all(lo < hi for lo, hi in zip(self.lower, self.upper)), "flight_volume",
+               (self.lower, self.upper), "lower < upper on every axis")
+
+    def contains(self, p: np.ndarray) -> bool:
+        return bool(np.all(p >= self.lower) and np.all(p <= self.upper))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete mission: world, drones, cameras, path, baseline, start, duration.
+
+    ``baseline`` is the paper's Dy (m): the follower's desired lateral offset from the leader.
+    ``baseline_schedule`` optionally changes it during flight: ``((t0, dy0), (t1, dy1), ...)`` holds
+    ``dy_k`` from ``t_k`` on (piecewise constant), ``baseline`` before the first entry.
+    """
+
+    name: str = "paper_sinusoid"
+    duration: float = 40.0
+    baseline: float = 1.0
+    baseline_schedule: tuple[tuple[float, float], ...] = ()
+    world: WorldSpec = field(default_factory=WorldSpec)
+    path: PathSpec = field(default_factory=PathSpec)
+    initial: InitialConditions = field(default_factory=InitialConditions)
+    flight_volume: FlightVolume = field(default_factory=FlightVolume)
+    quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
+    camera: CameraParams = field(default_factory=CameraParams)
+
+    def __post_init__(self) -> None:
+        _check(math.isfinite(self.duration) and self.duration > 0, "duration", self.duration, "> 0 seconds")
+        _check(math.isfinite(self.baseline) and self.baseline >= 0, "baseline", self.baseline, ">= 0 metres")
+        last = -math.inf
+        for entry in self.baseline_schedule:
+            _check(len(entry) == 2, "baseline_schedule", entry, "(time, baseline) pairs")
+            t, dy = entry
+            _check(t > last, "baseline_schedule", self.baseline_schedule, "strictly increasing times")
+            _check(math.isfinite(dy) and dy >= 0, "baseline_schedule", entry, "baselines >= 0")
+            last = t
+
+    # -- mission geometry -------------------------------------------------------------------------
+    def baseline_at(self, t: float) -> float:
+        """Desired baseline Dy (m) at time ``t``."""
+        dy = self.baseline
+        for t_k, dy_k in self.baseline_schedule:
+            if t >= t_k:
+                dy = dy_k
+        return float(dy)
+
+    def formation_offset(self, t: float) -> np.ndarray:
+        """Desired follower position minus leader position (world frame, m) at time ``t``."""
+        h = self.path.heading
+        # Lateral = heading rotated by -90 degrees: the follower is on the leader's right.
+        return self.baseline_at(t) * np.array([math.sin(h), -math.cos(h), 0.0])
+
+    def reference(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The leader's reference at time(s) ``t``: position, velocity, acceleration (world, SI), yaw.
+
+        With an array of N times the three vectors have shape (N, 3); with a scalar, (3,).
+        """
+        p = self.path
+        t_arr = np.asarray(t, dtype=float)
+        tt = t_arr[..., None]
+        start = np.asarray(self.initial.leader.position, dtype=float)
+        fwd = np.array([math.cos(p.heading), math.sin(p.heading), 0.0])
+        side = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0]) if p.axis == "lateral" \
+            else np.array([0.0, 0.0, 1.0])
+        w = 2.0 * math.pi / p.period
+        s, c = np.sin(w * tt), np.cos(w * tt)
+        pos = start + fwd * (p.speed * tt) + side * (p.amplitude * s)
+        vel = fwd * p.speed + side * (p.amplitude * w * c)
+        acc = side * (-p.amplitude * w * w * s)
+        return pos, vel, acc, p.heading
+
+    # -- serialisation ----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Scenario:
+        """Build a scenario from nested dicts; keys missing take their defaults.
+
+        Raises:
+            ValueError: naming the key, the value and what was expected, for an unknown key, a value
+                of the wrong type, or a value out of range.
+        """
+        return _from_plain(cls, data, "")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Scenario:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"scenario file {str(path)!r} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"scenario file {str(path)!r} is not valid TOML: {exc}") from None
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f"scenario file {str(path)!r}: {exc}") from None
+
+    def to_toml(self) -> str:
+        return dump_toml(self.to_dict())
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+
+# -- built-in scenarios ---------------------------------------------------------------------------
+def _paper_sinusoid() -> Scenario:
+    return Scenario()
+
+
+def _hover() -> Scenario:
+    return Scenario(
+        name="hover",
+        duration=20.0,
+        path=PathSpec(speed=0.0, amplitude=0.0),
+        initial=InitialConditions(follower=DronePose((0.0, -1.0, 2.0), 0.0)),
+    )
+
+
+BUILTIN_SCENARIOS = {
+    "paper_sinusoid": (_paper_sinusoid, "The paper's experiment: sinusoidal leader path, Dy = 1 m, "
+                                        "follower taking off 4 m behind with yaw pi/2."),
+    "hover": (_hover, "Both drones hovering in formation at the start; no path motion."),
+}
+
+
+def builtin_scenario(name: str) -> Scenario:
+    """A built-in scenario by name (see :data:`BUILTIN_SCENARIOS`)."""
+    try:
+        return BUILTIN_SCENARIOS[name][0]()
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; built-in scenarios: {sorted(BUILTIN_SCENARIOS)}") from None
+
+
+def resolve_scenario(scenario: Scenario | str | Path | None) -> Scenario:
+    """Accept a Scenario, a built-in name, a TOML path, or None (the paper's scenario)."""
+    if scenario is None:
+        return _paper_sinusoid()
+    if isinstance(scenario, Scenario):
+        return scenario
+    if isinstance(scenario, (str, Path)):
+        text = str(scenario)
+        if text in BUILTIN_SCENARIOS:
+            return builtin_scenario(text)
+        if text.endswith(".toml"):
+            return Scenario.from_toml(text)
+        raise ValueError(f"scenario {text!r} is neither a built-in name {sorted(BUILTIN_SCENARIOS)} nor a .toml file")
+    raise ValueError(f"scenario must be a Scenario, a name or a .toml path, got {type(scenario).__name__}")
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_to_plain(v) for v in obj]
+    return obj
+
+
+def _from_plain(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where or 'scenario'} = {data!r}: expected a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        full = f"{where}.{key}" if where else key
+        if key not in names:
+            raise ValueError(f"unknown key {full!r}; expected one of {sorted(names)}")
+        kwargs[key] = _coerce(hints[key], value, full)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        prefix = f"{where}: " if where and not str(exc).startswith(where) else ""
+        raise ValueError(f"{prefix}{exc}") from None
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _from_plain(tp, value, where)
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise ValueError(f"{where} = {value!r}: expected one of {list(allowed)}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for arg in typing.get_args(tp):
+            try:
+                return _coerce(arg, value, where)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(errors[0])
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where} = {value!r}: expected an array")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{where} = {value!r}: expected {len(args)} entries")
+        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where} = {value!r}: expected a number")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} = {value!r}: expected an integer")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} = {value!r}: expected a string")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} = {value!r}: expected true or false")
+        return value
+    raise TypeError(f"no TOML conversion for {tp!r} at {where}")  # a programming error, not user input
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        if math.isnan(f):
+            return "nan"
+        if math.isinf(f):
+            return "inf" if f > 0 else "-inf"
+        return repr(f)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    """Write nested dicts of scalars and arrays as TOML (what :func:`tomllib.loads` reads back)."""
+    scalars = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    chunks = ["\n".join(([f"[{prefix}]"] if prefix else []) + scalars)] if (prefix or scalars) else []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            chunks.append(dump_toml(v, f"{prefix}.{k}" if prefix else k).rstrip("\n"))
+    return "\n\n".join(chunks) + "\n"

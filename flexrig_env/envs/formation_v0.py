@@ -37,7 +37,9 @@ OBS_LAYOUT: dict[str, slice] = {
     "reference_yaw": slice(32, 34),
 }
 OBS_SIZE = 34
-UNIT_ENTRIES = ("quaternion", "partner_relative_quaternion", "reference_yaw")
+OBS_MARGIN = 1.0  # m beyond the flight volume that position bounds allow
+MAX_OBS_SPEED = 30.0  # m/s
+MAX_OBS_RATE = 50.0  # rad/s
 
 
 class FlexRigParallelEnv(ParallelEnv):
@@ -86,6 +88,10 @@ class FlexRigParallelEnv(ParallelEnv):
     | 20:29 | reference_relative_position | own reference position minus own position at t, t+0.5 s, t+1 s (m) |
     | 29:32 | reference_velocity | own reference velocity (m/s) |
     | 32:34 | reference_yaw | (cos, sin) of the reference yaw |
+
+    The bounds are finite: positions within the flight volume plus 1 m, speeds within 30 m/s,
+    body rates within 50 rad/s, relative positions within the volume's extent; values beyond are
+    clipped (a drone that far out has already ended the episode).
 
     The leader's reference is the scenario's path. The follower's is its slot in the formation:
     ``p_leader(t) + (path(t + h) - path(t)) + offset(t + h)`` with the offset ``Dy`` to the
@@ -228,6 +234,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self.obs_layout = dict(OBS_LAYOUT)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
+        self._obs_low, self._obs_high = self._state_bounds()
         self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
         self._action_spaces = {a: spaces.Box(-1.0, 1.0, (4,), np.float32) for a in self.possible_agents}
         self.state_space = spaces.Box(-np.inf, np.inf, (26,), np.float32)
@@ -241,12 +248,25 @@ class FlexRigParallelEnv(ParallelEnv):
         self._actions = {a: np.zeros(4) for a in self.possible_agents}
 
     # -- spaces -----------------------------------------------------------------------------------
+    def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Finite bounds of the state observation; observations are clipped into them."""
+        vol = self.scenario.flight_volume
+        lo, hi = np.asarray(vol.lower) - OBS_MARGIN, np.asarray(vol.upper) + OBS_MARGIN
+        span = hi - lo
+        parts = {
+            "position": (lo, hi), "velocity": (-MAX_OBS_SPEED, MAX_OBS_SPEED),
+            "quaternion": (-1.0, 1.0), "angular_velocity": (-MAX_OBS_RATE, MAX_OBS_RATE),
+            "partner_relative_position": (-span, span), "partner_relative_quaternion": (-1.0, 1.0),
+            "reference_relative_position": (-np.tile(span, 3), np.tile(span, 3)),
+            "reference_velocity": (-MAX_OBS_SPEED, MAX_OBS_SPEED), "reference_yaw": (-1.0, 1.0),
+        }
+        low, high = np.zeros(OBS_SIZE, np.float32), np.zeros(OBS_SIZE, np.float32)
+        for name, (a, b) in parts.items():
+            low[OBS_LAYOUT[name]], high[OBS_LAYOUT[name]] = a, b
+        return low, high
+
     def _make_observation_space(self) -> spaces.Space:
-        low = np.full(OBS_SIZE, -np.inf, dtype=np.float32)
-        high = np.full(OBS_SIZE, np.inf, dtype=np.float32)
-        for name in UNIT_ENTRIES:
-            low[OBS_LAYOUT[name]], high[OBS_LAYOUT[name]] = -1.0, 1.0
-        state = spaces.Box(low, high, dtype=np.float32)
+        state = spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
         cam = self.scenario.camera
         rgb = spaces.Box(0, 255, (cam.height, cam.width, 3), np.uint8)
         if self.obs_type == "state":
@@ -391,7 +411,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self._image_tick = tick
 
     def camera_image(self, agent: str) -> np.ndarray:
-        """The agent's onboard image (H, W, 3) uint8 at the latest camera tick."""
+        """The agent's onboard image (H, W, 3) uint8 at the latest camera tick (do not modify it)."""
         self._known(agent)
         if not self._started:
             raise RuntimeError("camera_image() called before reset()")
@@ -449,14 +469,13 @@ class FlexRigParallelEnv(ParallelEnv):
                 p.position - s.position, quat_relative(s.quaternion, p.quaternion),
                 (ref_pos - s.position).ravel(), ref_vel, (math.cos(ref_yaw), math.sin(ref_yaw)),
             ]).astype(np.float32)
-            for name in UNIT_ENTRIES:
-                np.clip(vec[OBS_LAYOUT[name]], -1.0, 1.0, out=vec[OBS_LAYOUT[name]])
+            np.clip(vec, self._obs_low, self._obs_high, out=vec)
             if self.obs_type == "state":
                 obs[agent] = vec
-            elif self.obs_type == "rgb":
-                obs[agent] = self._images[agent]
+            elif self.obs_type == "rgb":  # a copy: callers keep what they are given
+                obs[agent] = self._images[agent].copy()
             else:
-                obs[agent] = {"state": vec, "rgb": self._images[agent]}
+                obs[agent] = {"state": vec, "rgb": self._images[agent].copy()}
 
             terms = {
                 "formation": formation_term(float(np.linalg.norm(ref_pos[0] - s.position))),

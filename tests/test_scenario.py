@@ -1,0 +1,102 @@
+"""Scenarios are plain data: TOML round trip, clear errors, world layout and ground truth."""
+
+import math
+
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.assets.world import world_geometry
+from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, WorldSpec, builtin_scenario, resolve_scenario
+
+
+def test_toml_round_trip(tmp_path):
+    sc = Scenario().replace(baseline=2.5, baseline_schedule=((10.0, 1.0), (20.0, 4.0)),
+                            world=WorldSpec(columns=((5.0, 1.0, 2), (6.0, -1.0, 3))))
+    path = tmp_path / "s.toml"
+    path.write_text(sc.to_toml())
+    assert Scenario.from_toml(path) == sc
+    assert resolve_scenario(str(path)) == sc
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("duration = 10.0\n[path]\nsped = 1.0\n", r"unknown key 'path.sped'; expected one of \['amplitude'"),
+        ("[path]\nspeed = 'fast'\n", r"path.speed = 'fast': expected a number"),
+        ("[path]\naxis = 'diagonal'\n", r"path.axis = 'diagonal': expected one of \['lateral', 'vertical'\]"),
+        ("[camera]\nwidth = 640.5\n", r"camera.width = 640.5: expected an integer"),
+        ("[initial.leader]\nposition = [0.0, 1.0]\n", r"initial.leader.position = \[0.0, 1.0\]: expected 3 entries"),
+        ("[quadrotor]\nizz = 0.089\n", r"quadrotor: .*triangle inequality"),
+        ("duration = -3.0\n", r"duration = -3.0: expected > 0 seconds"),
+        ("baseline_schedule = [[5.0, 1.0], [2.0, 2.0]]\n", r"strictly increasing times"),
+        ("duration = \n", r"not valid TOML"),
+    ],
+)
+def test_bad_file_names_key_value_and_expectation(tmp_path, text, match):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match) as err:
+        Scenario.from_toml(path)
+    assert "bad.toml" in str(err.value)
+
+
+def test_missing_file():
+    with pytest.raises(ValueError, match="does not exist"):
+        Scenario.from_toml("/nonexistent/x.toml")
+
+
+def test_builtins():
+    assert "paper_sinusoid" in BUILTIN_SCENARIOS
+    sc = builtin_scenario("paper_sinusoid")
+    assert sc.baseline == 1.0
+    assert sc.initial.follower.yaw == pytest.approx(math.pi / 2)
+    assert sc.initial.leader.position[2] - sc.initial.follower.position[2] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        builtin_scenario("nope")
+
+
+def test_path_and_formation_offset():
+    sc = Scenario()
+    pos, vel, acc, yaw = sc.reference(0.0)
+    np.testing.assert_allclose(pos, sc.initial.leader.position)
+    # Velocity and acceleration are the derivatives of position.
+    h = 1e-5
+    for t in (1.0, 7.3):
+        p1, p0 = sc.reference(t + h)[0], sc.reference(t - h)[0]
+        np.testing.assert_allclose((p1 - p0) / (2 * h), sc.reference(t)[1], atol=1e-6)
+        v1, v0 = sc.reference(t + h)[1], sc.reference(t - h)[1]
+        np.testing.assert_allclose((v1 - v0) / (2 * h), sc.reference(t)[2], atol=1e-6)
+    np.testing.assert_allclose(sc.formation_offset(0.0), [0.0, -1.0, 0.0], atol=1e-12)  # to the leader's right
+
+
+def test_baseline_schedule_reaches_the_env():
+    sc = builtin_scenario("hover").replace(baseline_schedule=((0.05, 2.0),))
+    env = flexrig_env.parallel_env(scenario=sc)
+    _, infos = env.reset(seed=0)
+    assert infos["follower"]["baseline_reference"] == 1.0
+    hover = env.actuation.action_from_inputs([sc.quadrotor.hover_thrust, 0, 0, 0])
+    for _ in range(10):
+        _, _, _, _, infos = env.step({a: hover for a in env.agents})
+    assert infos["follower"]["baseline_reference"] == 2.0
+    ref = infos["follower"]["reference"]["position"]
+    lead = infos["leader"]["position"]
+    np.testing.assert_allclose(ref - lead, [0, -2.0, 0], atol=1e-9)
+
+
+def test_world_layout_from_seed_and_geometry():
+    spec = WorldSpec(seed=3)
+    assert spec.column_layout() == WorldSpec(seed=3).column_layout()
+    assert spec.column_layout() != WorldSpec(seed=4).column_layout()
+    env = flexrig_env.parallel_env(scenario=Scenario().replace(world=spec))
+    geo = world_geometry(env.model)
+    assert len(geo.boxes) == sum(h for _, _, h in spec.column_layout())
+    # Stacked cubes: a column of height h has cubes centred at 0.5, 1.5, ...
+    x, y, h = spec.column_layout()[0]
+    zs = sorted(b.center[2] for b in geo.boxes if np.allclose(b.center[:2], (x, y)))
+    np.testing.assert_allclose(zs, np.arange(h) + 0.5)
+    b = geo.boxes[0]
+    probes = np.array([b.center + [0, 0, 0.5 + 0.3], b.center + [0.5 + 0.2, 0, 0], b.center + [0.1, 0, 0]])
+    d = geo.distance_to_surface(probes)
+    np.testing.assert_allclose(d[:2], [0.3, 0.2], atol=1e-12)
+    assert d[2] == pytest.approx(0.4)  # inside: distance to the nearest face

@@ -7,18 +7,19 @@ import math
 import numpy as np
 
 
+def _mul(aw, ax, ay, az, bw, bx, by, bz) -> tuple[float, float, float, float]:
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a ⊗ b``."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
+    return np.array(_mul(*a, *b))
+
+
+def quat_conj_mul(a, b) -> tuple[float, float, float, float]:
+    """``a* ⊗ b`` on plain sequences, as a tuple (pure Python: the env's hot path)."""
+    return _mul(a[0], -a[1], -a[2], -a[3], *b)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -50,13 +51,17 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
 
 
+def euler_from_quat(q) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad), ZYX convention, of a quaternion given as any sequence (pure Python)."""
+    w, x, y, z = q
+    return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (rad), ZYX convention."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return np.array(euler_from_quat(q))
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:

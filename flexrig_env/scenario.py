@@ -201,30 +201,23 @@ class Scenario:
                 dy = dy_k
         return float(dy)
 
+    @property
+    def lateral_direction(self) -> np.ndarray:
+        """Unit vector from the leader to the follower's slot: the heading turned by -90 degrees
+        (the follower flies on the leader's right)."""
+        h = self.path.heading
+        return np.array([math.sin(h), -math.cos(h), 0.0])
+
     def formation_offset(self, t: float) -> np.ndarray:
         """Desired follower position minus leader position (world frame, m) at time ``t``."""
-        h = self.path.heading
-        # Lateral = heading rotated by -90 degrees: the follower is on the leader's right.
-        return self.baseline_at(t) * np.array([math.sin(h), -math.cos(h), 0.0])
+        return self.baseline_at(t) * self.lateral_direction
 
     def reference(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The leader's reference at time(s) ``t``: position, velocity, acceleration (world, SI), yaw.
 
         With an array of N times the three vectors have shape (N, 3); with a scalar, (3,).
         """
-        p = self.path
-        t_arr = np.asarray(t, dtype=float)
-        tt = t_arr[..., None]
-        start = np.asarray(self.initial.leader.position, dtype=float)
-        fwd = np.array([math.cos(p.heading), math.sin(p.heading), 0.0])
-        side = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0]) if p.axis == "lateral" \
-            else np.array([0.0, 0.0, 1.0])
-        w = 2.0 * math.pi / p.period
-        s, c = np.sin(w * tt), np.cos(w * tt)
-        pos = start + fwd * (p.speed * tt) + side * (p.amplitude * s)
-        vel = fwd * p.speed + side * (p.amplitude * w * c)
-        acc = side * (-p.amplitude * w * w * s)
-        return pos, vel, acc, p.heading
+        return PathEvaluator(self)(t)
 
     # -- serialisation ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -259,6 +252,43 @@ class Scenario:
 
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
+
+
+class PathEvaluator:
+    """The leader's reference path of one scenario, with its constants computed once (hot path)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        p = scenario.path
+        self.heading = p.heading
+        self.start = np.asarray(scenario.initial.leader.position, dtype=float)
+        self.forward = np.array([math.cos(p.heading), math.sin(p.heading), 0.0])
+        self.side = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0]) if p.axis == "lateral" \
+            else np.array([0.0, 0.0, 1.0])
+        self.speed, self.amplitude = p.speed, p.amplitude
+        self.omega = 2.0 * math.pi / p.period
+        self._constants = (tuple(self.start.tolist()), tuple(self.forward.tolist()), tuple(self.side.tolist()))
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        tt = np.asarray(t, dtype=float)[..., None]
+        s, c = np.sin(self.omega * tt), np.cos(self.omega * tt)
+        a, w = self.amplitude, self.omega
+        pos = self.start + self.forward * (self.speed * tt) + self.side * (a * s)
+        vel = self.forward * self.speed + self.side * (a * w * c)
+        acc = self.side * (-a * w * w * s)
+        return pos, vel, acc, self.heading
+
+    def sample(self, t: float, horizons: tuple[float, ...]) -> tuple[list[list[float]], list[float], list[float]]:
+        """Pure-Python evaluation for the env's hot path: positions at ``t + h`` for each horizon,
+        and the velocity and acceleration at ``t``, as lists."""
+        (sx, sy, sz), (fx, fy, fz), (ux, uy, uz) = self._constants
+        v, a, w = self.speed, self.amplitude, self.omega
+        positions = []
+        for h in horizons:
+            th = t + h
+            d, o = v * th, a * math.sin(w * th)
+            positions.append([sx + fx * d + ux * o, sy + fy * d + uy * o, sz + fz * d + uz * o])
+        c, sn = a * w * math.cos(w * t), -a * w * w * math.sin(w * t)
+        return positions, [fx * v + ux * c, fy * v + uy * c, fz * v + uz * c], [ux * sn, uy * sn, uz * sn]
 
 
 # -- built-in scenarios ---------------------------------------------------------------------------

@@ -46,17 +46,21 @@ class Actuation:
         return np.clip(2.0 * (np.asarray(u, dtype=float) - self._lo) / (self._hi - self._lo) - 1.0, -1.0, 1.0)
 
     def thrusts_from_inputs(self, u: np.ndarray) -> np.ndarray:
-        return np.clip(self._mixer_inv @ u, 0.0, self._fmax)
+        """Rotor thrusts for inputs u (..., 4), clipped rotor by rotor to what the rotors can do."""
+        return np.clip(np.asarray(u) @ self._mixer_inv.T, 0.0, self._fmax)
 
-    def rotor_thrusts(self, action: np.ndarray, body_rates: np.ndarray) -> np.ndarray:
-        """Rotor thrusts (4,) in newtons for ``action`` given the current body rates (rad/s)."""
+    def rotor_thrusts(self, action: np.ndarray, body_rates: np.ndarray | None) -> np.ndarray:
+        """Rotor thrusts (..., 4) in newtons for actions (..., 4) given the body rates (..., 3) (rad/s;
+        only ``thrust_rates`` reads them). Works on one drone or on a stack of drones."""
         if self.action_type == "thrust_torque":
             return self.thrusts_from_inputs(self.inputs_from_action(action))
         if self.action_type == "rotor_speeds":
             omega = 0.5 * (action + 1.0) * self.params.max_rotor_speed
             return self.params.thrust_coefficient * omega * omega
-        thrust = self._lo[0] + 0.5 * (action[0] + 1.0) * (self._hi[0] - self._lo[0])
-        rate_ref = action[1:] * self.params.max_body_rate
+        action = np.asarray(action)
+        u = np.empty(action.shape)
+        u[..., 0] = self._lo[0] + 0.5 * (action[..., 0] + 1.0) * (self._hi[0] - self._lo[0])
+        rate_ref = action[..., 1:] * self.params.max_body_rate
         iw = self._inertia * body_rates
-        torque = self._inertia * self.params.rate_gain * (rate_ref - body_rates) + np.cross(body_rates, iw)
-        return self.thrusts_from_inputs(np.array([thrust, *torque]))
+        u[..., 1:] = self._inertia * self.params.rate_gain * (rate_ref - body_rates) + np.cross(body_rates, iw)
+        return self.thrusts_from_inputs(u)

@@ -74,7 +74,13 @@ class FlexRigSim:
             self._geom_owner[self.handles[agent].geoms] = k
         self._floor = self.model.geom(FLOOR).id
         self._renderer: mujoco.Renderer | None = None
-        self._warnings = np.zeros(len(DIVERGENCE_WARNINGS), dtype=np.int64)
+        # Index arrays for reading and writing both drones at once (agent order as AGENTS).
+        self.qpos_index = np.array([np.r_[self.handles[a].qpos] for a in AGENTS])
+        self.qvel_index = np.array([np.r_[self.handles[a].qvel] for a in AGENTS])
+        self.ctrl_index = np.concatenate([self.handles[a].actuators for a in AGENTS])
+        self._warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
+        self._warnings = [0] * len(DIVERGENCE_WARNINGS)
+        self._volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
 
     def _lookup(self, agent: str) -> DroneHandle:
         m = self.model
@@ -101,12 +107,17 @@ class FlexRigSim:
             qpos[:3] = pos
             qpos[3:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         mujoco.mj_forward(self.model, self.data)
-        self._warnings[:] = self._warning_counts()
+        self._warnings = self._warning_counts()
 
     def state(self, agent: str) -> DroneState:
         h = self.handles[agent]
         qpos, qvel = self.data.qpos[h.qpos], self.data.qvel[h.qvel]
         return DroneState(qpos[:3].copy(), qpos[3:].copy(), qvel[:3].copy(), qvel[3:].copy())
+
+    def states(self) -> tuple[np.ndarray, np.ndarray]:
+        """Both drones at once: qpos rows (2, 7) = position, quaternion and qvel rows (2, 6) =
+        world velocity, body rates, in AGENTS order (fresh arrays)."""
+        return self.data.qpos[self.qpos_index], self.data.qvel[self.qvel_index]
 
     @property
     def time(self) -> float:
@@ -114,6 +125,10 @@ class FlexRigSim:
 
     def set_rotor_thrusts(self, agent: str, thrusts: np.ndarray) -> None:
         self.data.ctrl[self.handles[agent].actuators] = thrusts
+
+    def set_all_rotor_thrusts(self, thrusts: np.ndarray) -> None:
+        """Rotor thrusts (2, 4) of both drones in AGENTS order."""
+        self.data.ctrl[self.ctrl_index] = thrusts.ravel()
 
     def step(self, nstep: int = 1) -> None:
         mujoco.mj_step(self.model, self.data, nstep=nstep)
@@ -161,19 +176,25 @@ class FlexRigSim:
             self._renderer = None
 
     # -- termination ------------------------------------------------------------------------------
-    def _warning_counts(self) -> np.ndarray:
-        return np.array([self.data.warning[int(w)].number for w in DIVERGENCE_WARNINGS], dtype=np.int64)
+    def _warning_counts(self) -> list[int]:
+        return self.data.warning.number[self._warning_index].tolist()
 
-    def failures(self) -> dict[str, str | None]:
+    def failures(self, qpos: np.ndarray | None = None, qvel: np.ndarray | None = None) -> dict[str, str | None]:
         """Why each drone must stop now (``"diverged"``, ``"collision_with_partner"``,
-        ``"collision_with_world"``, ``"crash_on_floor"``, ``"out_of_bounds"``), or None."""
-        reasons: dict[str, str | None] = {a: None for a in AGENTS}
+        ``"collision_with_world"``, ``"crash_on_floor"``, ``"out_of_bounds"``), or None.
+
+        ``qpos``/``qvel``: the rows of :meth:`states` when the caller already has them.
+        """
+        if qpos is None or qvel is None:
+            qpos, qvel = self.states()
         counts = self._warning_counts()
-        diverged = bool((counts > self._warnings).any())
-        self._warnings[:] = counts
-        if diverged or not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
+        diverged = counts != self._warnings  # counters only grow: any change is a new warning
+        self._warnings = counts
+        # A sum is non-finite when any entry is (or when entries are so large that it overflows).
+        if diverged or not math.isfinite(float(qpos.sum() + qvel.sum())):
             return {a: "diverged" for a in AGENTS}
 
+        reasons: dict[str, str | None] = {a: None for a in AGENTS}
         ncon = self.data.ncon
         if ncon:
             geoms = self.data.contact.geom[:ncon]
@@ -188,22 +209,24 @@ class FlexRigSim:
                 mine = side == k
                 if (mine & ~on_floor).any():
                     reasons[agent] = "collision_with_world"
-                elif (mine & on_floor).any() and not self._gentle(agent):
+                elif (mine & on_floor).any() and not _gentle(qpos[k, 3:], qvel[k, :3]):
                     reasons[agent] = "crash_on_floor"
-        volume = self.scenario.flight_volume
-        for agent in AGENTS:
-            if reasons[agent] is None and not volume.contains(self.data.qpos[self.handles[agent].qpos][:3]):
+        lo, hi = self._volume
+        for k, agent in enumerate(AGENTS):
+            x, y, z = qpos[k, :3].tolist()
+            inside = lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
+            if reasons[agent] is None and not inside:
                 reasons[agent] = "out_of_bounds"
         return reasons
-
-    def _gentle(self, agent: str) -> bool:
-        h = self.handles[agent]
-        speed = float(np.linalg.norm(self.data.qvel[h.qvel][:3]))
-        up = quat_to_mat(self.data.qpos[h.qpos][3:])[2, 2]
-        return speed <= LANDING_SPEED and up >= math.cos(LANDING_TILT)
 
     # -- pickling: the renderer holds a GL context and is rebuilt on demand -----------------------
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_renderer"] = None
         return state
+
+
+def _gentle(quat: np.ndarray, velocity: np.ndarray) -> bool:
+    """A floor contact slow and upright enough to be a landing."""
+    up = quat_to_mat(quat)[2, 2]  # world z of the body z axis
+    return float(np.linalg.norm(velocity)) <= LANDING_SPEED and up >= math.cos(LANDING_TILT)

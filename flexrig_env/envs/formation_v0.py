@@ -17,8 +17,8 @@ from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
 from flexrig_env.envs.core import FlexRigSim
 from flexrig_env.envs.rewards import RewardWeights, attitude_term, formation_term, safety_term
 from flexrig_env.perception.overlap import GeometricOverlap
-from flexrig_env.rotations import quat_angle, quat_relative, quat_to_euler, yaw_quat
-from flexrig_env.scenario import Scenario, resolve_scenario
+from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
+from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
 OBS_TYPES = ("state", "rgb", "state_rgb")
@@ -152,7 +152,7 @@ class FlexRigParallelEnv(ParallelEnv):
     - ``safe_distance`` (m, 0.4): drone distance under which the safety term turns negative.
     - ``perception``: ``"geometric"`` (default, ground-truth overlap) or None (no overlap term,
       fastest).
-    - ``overlap_grid``: (columns, rows) of the rays used for the overlap (16, 12).
+    - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
 
     ## Version History
 
@@ -175,7 +175,7 @@ class FlexRigParallelEnv(ParallelEnv):
         reward_weights: RewardWeights | dict[str, float] | None = None,
         safe_distance: float = 0.4,
         perception: Literal["geometric"] | None = "geometric",
-        overlap_grid: tuple[int, int] = (16, 12),
+        overlap_grid: tuple[int, int] = (12, 9),
     ) -> None:
         self.scenario = resolve_scenario(scenario)
         if obs_type not in OBS_TYPES:
@@ -245,7 +245,12 @@ class FlexRigParallelEnv(ParallelEnv):
         self._overlap_value = 0.0
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
-        self._actions = {a: np.zeros(4) for a in self.possible_agents}
+        self._actions = np.zeros((len(AGENTS), 4))
+        self._path = PathEvaluator(self.scenario)
+        self._lateral = self.scenario.lateral_direction
+        self._heading_quat = yaw_quat(self._path.heading)
+        self._obs_low2 = np.tile(self._obs_low, (len(AGENTS), 1))
+        self._obs_high2 = np.tile(self._obs_high, (len(AGENTS), 1))
 
     # -- spaces -----------------------------------------------------------------------------------
     def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -326,8 +331,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._steps = 0
         self._started = True
-        for a in self.possible_agents:
-            self._actions[a] = np.zeros(4)
+        self._actions[:] = 0.0
         self._camera_tick()
         reasons = {a: None for a in self.possible_agents}
         obs, _, infos = self._observe(reasons)
@@ -338,27 +342,27 @@ class FlexRigParallelEnv(ParallelEnv):
             raise RuntimeError("step() called before reset(); call env.reset() first")
         if not self.agents:
             raise RuntimeError("step() called after the episode ended (every agent is done); call env.reset()")
-        thrusts = self._validate(actions)  # raises before anything changes
+        actions_array = self._validate(actions)  # raises before anything changes
+        self._actions = actions_array
 
         sim = self.sim
         if self.actuation.needs_rate_loop:
-            qvel = {a: sim.data.qvel[sim.handles[a].qvel] for a in self.agents}
             for _ in range(self.substeps):
-                for a in self.agents:
-                    sim.set_rotor_thrusts(a, self.actuation.rotor_thrusts(self._actions[a], qvel[a][3:]))
+                rates = sim.data.qvel[sim.qvel_index[:, 3:]]
+                sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, rates))
                 sim.step(1)
         else:
-            for a, f in thrusts.items():
-                sim.set_rotor_thrusts(a, f)
+            sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, None))
             sim.step(self.substeps)
         self._steps += 1
         if self._steps % self.camera_period == 0:
             self._camera_tick()
 
-        failures = sim.failures()
+        qpos, qvel = sim.states()
+        failures = sim.failures(qpos, qvel)
         failed = any(r is not None for r in failures.values())
         reasons = {a: (failures[a] or "partner_terminated") if failed else None for a in self.possible_agents}
-        obs, rewards, infos = self._observe(reasons)
+        obs, rewards, infos = self._observe(reasons, qpos, qvel)
         terminations = {a: failed for a in self.possible_agents}
         truncated = (not failed) and self._steps >= self.max_cycles
         truncations = {a: truncated for a in self.possible_agents}
@@ -366,36 +370,40 @@ class FlexRigParallelEnv(ParallelEnv):
             self.agents = []
         return obs, rewards, terminations, truncations, infos
 
-    def _validate(self, actions: dict[str, Any]) -> dict[str, np.ndarray]:
+    def _validate(self, actions: dict[str, Any]) -> np.ndarray:
+        """The actions as a (2, 4) float64 array in agent order, clipped to [-1, 1]; raises on bad input."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict from agent to action, got {type(actions).__name__}")
-        unknown = [a for a in actions if a not in self.agents]
-        if unknown:
-            raise ValueError(f"actions for unknown or finished agent(s) {unknown}; active agents are {self.agents}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
+        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
+            unknown = [a for a in actions if a not in self.agents]
+            if unknown:
+                raise ValueError(f"actions for unknown or finished agent(s) {unknown}; active agents are {self.agents}")
+            missing = [a for a in self.agents if a not in actions]
             raise ValueError(f"no action for agent(s) {missing}; every active agent must act each step")
-        checked = {}
-        for agent in self.agents:
-            raw = actions[agent]
-            try:
-                a = np.asarray(raw)
-            except Exception as exc:  # ragged sequences and the like
-                raise ValueError(f"action for {agent!r} is not an array: {exc}") from None
-            if a.dtype.kind not in "fiu":
-                raise ValueError(f"action for {agent!r} has dtype {a.dtype}; expected a real number array")
-            if a.shape != (4,):
-                raise ValueError(f"action for {agent!r} has shape {a.shape}; expected (4,)")
-            a = a.astype(np.float64)
-            if not np.isfinite(a).all():
-                raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
-            checked[agent] = np.clip(a, -1.0, 1.0)
-        thrusts = {}
-        for agent, a in checked.items():
-            self._actions[agent] = a
-            if not self.actuation.needs_rate_loop:
-                thrusts[agent] = self.actuation.rotor_thrusts(a, None)
-        return thrusts
+        try:  # fast path: well-formed real-valued actions
+            raw = [np.asarray(actions[a]) for a in self.agents]
+            stacked = np.array(raw, dtype=np.float64)
+            ok = (stacked.shape == (len(self.agents), 4) and math.isfinite(float(stacked.sum()))
+                  and all(r.dtype.kind in "fiu" for r in raw))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            for agent in self.agents:
+                self._check_one(agent, actions[agent])
+        return stacked.clip(-1.0, 1.0)
+
+    @staticmethod
+    def _check_one(agent: str, raw: Any) -> None:
+        try:
+            a = np.asarray(raw)
+        except Exception as exc:  # ragged sequences and the like
+            raise ValueError(f"action for {agent!r} is not an array: {exc}") from None
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"action for {agent!r} has dtype {a.dtype}; expected a real number array")
+        if a.shape != (4,):
+            raise ValueError(f"action for {agent!r} has shape {a.shape}; expected (4,)")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
 
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:
@@ -445,53 +453,77 @@ class FlexRigParallelEnv(ParallelEnv):
         return np.concatenate(parts).astype(np.float32)
 
     # -- observations, rewards, infos -------------------------------------------------------------
-    def _observe(self, reasons: dict[str, str | None]):
+    def _observe(self, reasons: dict[str, str | None], qpos: np.ndarray | None = None,
+                 qvel: np.ndarray | None = None):
+        """Observations, rewards and infos of both agents.
+
+        The hot path of ``step``: both drones at once, small vectors as Python floats (cheaper than
+        NumPy calls on 3-vectors), one array for both observations.
+        """
+        if qpos is None or qvel is None:
+            qpos, qvel = self.sim.states()
         t = self.sim.time
         sc = self.scenario
-        st = {a: self.sim.state(a) for a in self.possible_agents}
-        lead, fol = st["leader"], st["follower"]
-        horizons = t + np.asarray(REFERENCE_HORIZONS)
-        path_pos, path_vel, path_acc, heading = sc.reference(horizons)
-        offsets = np.stack([sc.formation_offset(h) for h in horizons])
-        leader_yaw = float(quat_to_euler(lead.quaternion)[2])
-        refs = {
-            "leader": (path_pos, path_vel[0], path_acc[0], heading, yaw_quat(heading)),
-            "follower": (lead.position + (path_pos - path_pos[0]) + offsets, lead.velocity, path_acc[0],
-                         leader_yaw, lead.quaternion),
-        }
-        distance = float(np.linalg.norm(lead.position - fol.position))
+        (lx, ly, lz, *ql), (fx, fy, fz, *qf) = qpos.tolist()
+        (lvx, lvy, lvz, *lw), (fvx, fvy, fvz, *fw) = qvel.tolist()
+        euler = (euler_from_quat(ql), euler_from_quat(qf))
+        leader_yaw = euler[0][2]
+        heading = self._path.heading
+
+        path, path_vel, path_acc = self._path.sample(t, REFERENCE_HORIZONS)
+        px0, py0, pz0 = path[0]
+        lat = self._lateral
+        dys = [sc.baseline_at(t + h) for h in REFERENCE_HORIZONS] if sc.baseline_schedule \
+            else [sc.baseline] * len(REFERENCE_HORIZONS)
+        ref_l = path
+        ref_f = [[lx + x - px0 + dy * lat[0], ly + y - py0 + dy * lat[1], lz + z - pz0 + dy * lat[2]]
+                 for (x, y, z), dy in zip(path, dys)]
+        rows = []
+        for (x, y, z), q, vel, w, (ox, oy, oz), qo, ref, rvel, ryaw in (
+            ((lx, ly, lz), ql, (lvx, lvy, lvz), lw, (fx, fy, fz), qf, ref_l, path_vel, heading),
+            ((fx, fy, fz), qf, (fvx, fvy, fvz), fw, (lx, ly, lz), ql, ref_f, (lvx, lvy, lvz), leader_yaw),
+        ):
+            rel_ref = [c for (rx, ry, rz) in ref for c in (rx - x, ry - y, rz - z)]
+            rows.append([x, y, z, *vel, *q, *w, ox - x, oy - y, oz - z, *quat_conj_mul(q, qo), *rel_ref, *rvel,
+                         math.cos(ryaw), math.sin(ryaw)])
+        state_obs = np.array(rows, dtype=np.float32)
+        np.clip(state_obs, self._obs_low2, self._obs_high2, out=state_obs)
+
+        hq = self._heading_quat
+        cos_half = (abs(ql[0] * hq[0] + ql[1] * hq[1] + ql[2] * hq[2] + ql[3] * hq[3]),
+                    abs(qf[0] * ql[0] + qf[1] * ql[1] + qf[2] * ql[2] + qf[3] * ql[3]))
+        errors = (math.dist((lx, ly, lz), ref_l[0]), math.dist((fx, fy, fz), ref_f[0]))
+        distance = math.dist((lx, ly, lz), (fx, fy, fz))
+        refs = ((ref_l[0], path_vel, heading), (ref_f[0], [lvx, lvy, lvz], leader_yaw))
+        dy = dys[0]
+        weights = self.reward_weights
+        overlap = self._overlap_value
+
         obs, rewards, infos = {}, {}, {}
-        for agent, partner in (("leader", "follower"), ("follower", "leader")):
-            s, p = st[agent], st[partner]
-            ref_pos, ref_vel, ref_acc, ref_yaw, ref_quat = refs[agent]
-            vec = np.concatenate([
-                s.position, s.velocity, s.quaternion, s.angular_velocity,
-                p.position - s.position, quat_relative(s.quaternion, p.quaternion),
-                (ref_pos - s.position).ravel(), ref_vel, (math.cos(ref_yaw), math.sin(ref_yaw)),
-            ]).astype(np.float32)
-            np.clip(vec, self._obs_low, self._obs_high, out=vec)
+        for k, agent in enumerate(AGENTS):
             if self.obs_type == "state":
-                obs[agent] = vec
+                obs[agent] = state_obs[k]
             elif self.obs_type == "rgb":  # a copy: callers keep what they are given
                 obs[agent] = self._images[agent].copy()
             else:
-                obs[agent] = {"state": vec, "rgb": self._images[agent].copy()}
-
+                obs[agent] = {"state": state_obs[k], "rgb": self._images[agent].copy()}
+            reason = reasons[agent]
             terms = {
-                "formation": formation_term(float(np.linalg.norm(ref_pos[0] - s.position))),
-                "attitude": attitude_term(quat_angle(quat_relative(ref_quat, s.quaternion))),
-                "overlap": self._overlap_value,
-                "safety": safety_term(reasons[agent] is not None and reasons[agent] != "partner_terminated",
-                                      distance, self.safe_distance),
+                "formation": formation_term(errors[k]),
+                "attitude": attitude_term(2.0 * math.acos(min(1.0, cos_half[k]))),
+                "overlap": overlap,
+                "safety": safety_term(reason is not None and reason != "partner_terminated", distance,
+                                      self.safe_distance),
             }
-            rewards[agent] = self.reward_weights.total(terms)
+            rewards[agent] = weights.total(terms)
+            ref_pos, ref_vel, ref_yaw = refs[k]
             infos[agent] = {
-                "position": s.position, "quaternion": s.quaternion, "velocity": s.velocity,
-                "angular_velocity": s.angular_velocity, "euler": quat_to_euler(s.quaternion),
-                "reference": {"position": ref_pos[0].copy(), "velocity": np.array(ref_vel, dtype=float),
-                              "acceleration": np.array(ref_acc, dtype=float), "yaw": float(ref_yaw)},
-                "reward_terms": terms, "termination_reason": reasons[agent], "overlap": self._overlap_value,
-                "baseline": distance, "baseline_reference": sc.baseline_at(t), "time": t,
+                "position": qpos[k, :3], "quaternion": qpos[k, 3:], "velocity": qvel[k, :3],
+                "angular_velocity": qvel[k, 3:], "euler": np.array(euler[k]),
+                "reference": {"position": np.array(ref_pos), "velocity": np.array(ref_vel),
+                              "acceleration": np.array(path_acc), "yaw": ref_yaw},
+                "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
+                "baseline": distance, "baseline_reference": dy, "time": t,
             }
         return obs, rewards, infos
 

@@ -35,7 +35,9 @@ class RewardWeights:
                 raise ValueError(f"reward weight {name!r} must be a finite number, got {value!r}")
 
     def total(self, terms: dict[str, float]) -> float:
-        return float(sum(getattr(self, k) * v for k, v in terms.items()))
+        """The weighted sum of the four terms."""
+        return float(self.formation * terms["formation"] + self.attitude * terms["attitude"]
+                     + self.overlap * terms["overlap"] + self.safety * terms["safety"])
 
 
 def formation_term(position_error: float) -> float:

@@ -20,7 +20,7 @@ RAY_TOLERANCE = 0.02  # m: a ray from B that stops this short of the point is st
 class GeometricOverlap:
     """Overlap fraction between two onboard cameras, from a ``grid`` = (columns, rows) of rays."""
 
-    def __init__(self, model: mujoco.MjModel, camera: CameraModel, grid: tuple[int, int] = (16, 12),
+    def __init__(self, model: mujoco.MjModel, camera: CameraModel, grid: tuple[int, int] = (12, 9),
                  geomgroup: int = 0) -> None:
         cols, rows = grid
         if cols < 1 or rows < 1:
@@ -58,13 +58,18 @@ class GeometricOverlap:
         points = self.visible_points(data, pose_a)
         if len(points) == 0:
             return 0.0
-        uv, front = self.camera.project(pose_b.world_to_camera(points), distort=False)
-        candidate = front & self.camera.in_image(uv)
+        # Project into B (ideal pinhole, inlined: this runs at the camera rate inside env.step).
+        delta = points - pose_b.position
+        pc = delta @ pose_b.rotation
+        z = pc[:, 2]
+        k = self.camera.K
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.abs(pc[:, 0] / z * k[0, 0])
+            v = np.abs(pc[:, 1] / z * k[1, 1])
+        candidate = (z > 1e-9) & (u < k[0, 2]) & (v < k[1, 2])
         if not candidate.any():
             return 0.0
-        pts = points[candidate]
-        delta = pts - pose_b.position
-        rng = np.linalg.norm(delta, axis=1)
+        delta = delta[candidate]
+        rng = np.sqrt((delta * delta).sum(axis=1))
         dist = self._cast(data, pose_b.position, delta / rng[:, None])
-        seen = dist >= rng - RAY_TOLERANCE
-        return float(seen.sum()) / len(points)
+        return float(np.count_nonzero(dist >= rng - RAY_TOLERANCE)) / len(points)

@@ -1,0 +1,114 @@
+"""Parallel-env throughput: steps/s with random actions, state only and with both onboard cameras.
+
+Targets (issue "environment core"): state only >= 20,000 parallel steps/s at a 100 Hz control
+rate on one core; with both 640x480 cameras at 20 Hz, >= 90% of the frame rate of a bare
+``mujoco.Renderer`` on the same scene, measured in the same run.
+
+    python benchmarks/env_throughput.py [--repeats 5] [--out benchmarks/results/env_throughput.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+from _common import machine, pin_to_one_core, write_json
+
+import flexrig_env
+
+
+def env_steps_per_second(steps: int, seed: int, **kwargs) -> float:
+    env = flexrig_env.parallel_env(**kwargs)
+    env.reset(seed=seed)
+    for a in env.possible_agents:
+        env.action_space(a).seed(seed)
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    # Random actions around hover so that episodes last (resets are not what is measured).
+    hover = env.actuation.action_from_inputs([env.scenario.quadrotor.hover_thrust, 0, 0, 0]).astype(np.float32)
+    actions = [{a: hover + 0.1 * spaces[a].sample() for a in env.possible_agents} for _ in range(steps)]
+    elapsed, done = 0.0, 0
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if not env.agents:
+            elapsed += time.perf_counter() - t0
+            env.reset()
+            t0 = time.perf_counter()
+        env.step(actions[k])
+        done += 1
+    elapsed += time.perf_counter() - t0
+    env.close()
+    return done / elapsed
+
+
+def bare_renderer_fps(frames: int) -> float:
+    """Frames/s of a plain mujoco.Renderer rendering the two onboard cameras of the same scene."""
+    env = flexrig_env.parallel_env()
+    env.reset(seed=0)
+    cam = env.scenario.camera
+    renderer = mujoco.Renderer(env.model, height=cam.height, width=cam.width)
+    names = ["leader/camera", "follower/camera"]
+    renderer.update_scene(env.data, camera=names[0])
+    renderer.render()
+    t0 = time.perf_counter()
+    for k in range(frames):
+        renderer.update_scene(env.data, camera=names[k % 2])
+        renderer.render()
+    fps = frames / (time.perf_counter() - t0)
+    renderer.close()
+    env.close()
+    return fps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=20000, help="steps per state-only repeat")
+    parser.add_argument("--camera-steps", type=int, default=500, help="steps per camera repeat")
+    parser.add_argument("--out", default="benchmarks/results/env_throughput.json")
+    args = parser.parse_args()
+    core = pin_to_one_core()
+
+    results = {}
+    for name, kwargs, steps in [
+        ("state_geometric_overlap", dict(), args.steps),
+        ("state_no_perception", dict(perception=None), args.steps),
+        ("state_thrust_rates", dict(action_type="thrust_rates"), args.steps),
+        ("rgb_both_cameras", dict(obs_type="rgb"), args.camera_steps),
+    ]:
+        runs = [env_steps_per_second(steps, seed=r, **kwargs) for r in range(args.repeats)]
+        results[name] = {"steps_per_s_median": statistics.median(runs), "runs": runs, "steps": steps}
+        print(f"{name:28s} {statistics.median(runs):10.0f} steps/s")
+
+    period = round(100.0 / flexrig_env.parallel_env().scenario.camera.rate)
+    env_fps = results["rgb_both_cameras"]["steps_per_s_median"] * 2 / period
+    bare = [bare_renderer_fps(2 * args.camera_steps // period) for _ in range(args.repeats)]
+    bare_fps = statistics.median(bare)
+    ratio = env_fps / bare_fps
+    print(f"camera frames/s in env {env_fps:.1f}, bare renderer {bare_fps:.1f}, ratio {ratio:.3f}")
+    state = results["state_geometric_overlap"]["steps_per_s_median"]
+    payload = {
+        "benchmark": "env_throughput",
+        "machine": machine(),
+        "pinned_core": core,
+        "control_rate_hz": 100.0,
+        "results": results,
+        "camera": {"env_frames_per_s": env_fps, "bare_renderer_frames_per_s": bare_fps,
+                   "bare_runs": bare, "ratio": ratio},
+        "targets": {
+            "state_steps_per_s": {"target": 20000, "measured": state, "met": state >= 20000},
+            "camera_ratio": {"target": 0.9, "measured": ratio, "met": ratio >= 0.9},
+        },
+    }
+    print("wrote", write_json(args.out, payload))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,12 +1,13 @@
-"""Shared plumbing for the benchmark scripts: machine description, atomic JSON output."""
+"""Shared plumbing for the benchmark scripts: core pinning, machine description, atomic JSON output."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import tempfile
-from pathlib import Path
+
+from flexrig_env.runs import write_json
+
+__all__ = ["machine", "pin_to_one_core", "write_json"]
 
 
 def pin_to_one_core() -> int | None:
@@ -31,15 +32,3 @@ def machine() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
             "mujoco": mujoco.__version__, "numpy": numpy.__version__, "platform": platform.platform(),
             "mujoco_gl": os.environ.get("MUJOCO_GL")}
-
-
-def write_json(path: str | Path, payload: dict) -> Path:
-    """Write JSON atomically (temporary file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-    return path

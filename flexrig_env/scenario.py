@@ -53,7 +53,7 @@ class WorldSpec:
 
     seed: int = 7
     columns: tuple[tuple[float, float, int], ...] = ()
-    origin: tuple[float, float] = (8.5, -3.0)
+    origin: tuple[float, float] = (10.0, -3.0)
     rows: int = 2
     cols: int = 5
     spacing: float = 1.5

@@ -39,4 +39,4 @@ def noise_texture(rng: np.random.Generator, size: int, levels: int = 5, octaves:
 
 def cube_texture(rng: np.random.Generator, size: int) -> np.ndarray:
     """Six distinct faces stacked vertically, (6 size, size, 3): MuJoCo's cube texture layout."""
-    return np.concatenate([noise_texture(rng, size) for _ in range(6)], axis=0)
+    return np.concatenate([noise_texture(rng, size, octaves=5) for _ in range(6)], axis=0)

@@ -163,9 +163,9 @@ class FlexRigSim:
         p = [self.data.xpos[self.handles[a].body] for a in AGENTS]
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.lookat[:] = 0.5 * (p[0] + p[1]) + np.array([1.5, 0.0, 0.0])
-        cam.distance = 5.0 + float(np.linalg.norm(p[0] - p[1]))
-        cam.azimuth, cam.elevation = 200.0, -25.0
+        cam.lookat[:] = 0.5 * (p[0] + p[1])
+        cam.distance = 3.0 + float(np.linalg.norm(p[0] - p[1]))
+        cam.azimuth, cam.elevation = 20.0, -20.0  # behind and to the left, looking along +x
         r = self.renderer
         r.update_scene(self.data, camera=cam)
         return r.render().copy()

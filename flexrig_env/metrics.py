@@ -1,0 +1,97 @@
+"""Flight metrics from the simulator's true states: what the paper reports, and more.
+
+:class:`FlightRecorder` collects the per-step ``infos`` of a parallel-env episode into arrays;
+:func:`formation_metrics` turns them into the figures of the paper's Section IV (mean absolute
+roll, pitch and yaw differences between the drones after the formation is reached) plus baseline
+error, time to formation, path tracking and field-of-view overlap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.rotations import wrap_angle
+
+FORMATION_TOLERANCE = 0.05  # m: follower position error under which the formation counts as reached
+FORMATION_YAW_TOLERANCE = 0.05  # rad
+FORMATION_HOLD = 1.0  # s: the tolerances must hold this long
+
+
+@dataclass
+class FlightRecorder:
+    """Accumulates ``infos`` of both agents step by step (call :meth:`record` after reset and each step)."""
+
+    columns: dict[str, list] = field(default_factory=dict)
+
+    def record(self, infos: dict[str, dict[str, Any]], rewards: dict[str, float] | None = None) -> None:
+        row = {"time": infos["leader"]["time"], "overlap": infos["leader"]["overlap"],
+               "baseline": infos["leader"]["baseline"], "baseline_reference": infos["follower"]["baseline_reference"]}
+        for agent, info in infos.items():
+            row[f"{agent}_position"] = np.asarray(info["position"], dtype=float).copy()
+            row[f"{agent}_quaternion"] = np.asarray(info["quaternion"], dtype=float).copy()
+            row[f"{agent}_velocity"] = np.asarray(info["velocity"], dtype=float).copy()
+            row[f"{agent}_euler"] = np.asarray(info["euler"], dtype=float).copy()
+            row[f"{agent}_reference"] = np.asarray(info["reference"]["position"], dtype=float).copy()
+            row[f"{agent}_reward"] = float(rewards[agent]) if rewards else 0.0
+        for key, value in row.items():
+            self.columns.setdefault(key, []).append(value)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.columns.items()}
+
+    def __len__(self) -> int:
+        return len(self.columns.get("time", []))
+
+
+def time_to_formation(t: np.ndarray, follower_error: np.ndarray, yaw_difference: np.ndarray,
+                      hold: float = FORMATION_HOLD) -> float | None:
+    """First time from which the follower stays within the formation tolerances for ``hold`` s."""
+    ok = (follower_error < FORMATION_TOLERANCE) & (np.abs(yaw_difference) < FORMATION_YAW_TOLERANCE)
+    if len(t) < 2:
+        return None
+    dt = float(np.median(np.diff(t)))
+    need = max(1, int(round(hold / dt)))
+    run = 0
+    for i, flag in enumerate(ok):
+        run = run + 1 if flag else 0
+        if run >= need:
+            return float(t[i - need + 1])
+    return None
+
+
+def formation_metrics(data: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Metrics of one episode from :meth:`FlightRecorder.arrays`.
+
+    Attitude differences are wrapped to (-pi, pi]. Everything marked ``after_formation`` is over
+    the samples from the time the formation is reached on; when it never is, those are None.
+    """
+    t = data["time"]
+    diff = wrap_angle(data["leader_euler"] - data["follower_euler"])
+    follower_err = np.linalg.norm(data["follower_position"] - data["follower_reference"], axis=1)
+    leader_err = np.linalg.norm(data["leader_position"] - data["leader_reference"], axis=1)
+    t_form = time_to_formation(t, follower_err, diff[:, 2])
+    out: dict[str, Any] = {
+        "duration": float(t[-1] - t[0]) if len(t) else 0.0,
+        "samples": int(len(t)),
+        "time_to_formation": t_form,
+        "leader_path_rmse": float(np.sqrt(np.mean(leader_err**2))),
+    }
+    if t_form is None:
+        out.update({k: None for k in ("roll_mad", "pitch_mad", "yaw_mad", "baseline_rmse",
+                                      "follower_position_rmse", "overlap_min", "overlap_mean")})
+        return out
+    after = t >= t_form
+    mad = np.mean(np.abs(diff[after]), axis=0)
+    baseline_err = data["baseline"][after] - data["baseline_reference"][after]
+    out.update({
+        "roll_mad": float(mad[0]), "pitch_mad": float(mad[1]), "yaw_mad": float(mad[2]),
+        "baseline_rmse": float(np.sqrt(np.mean(baseline_err**2))),
+        "follower_position_rmse": float(np.sqrt(np.mean(follower_err[after] ** 2))),
+        "leader_path_rmse_after_formation": float(np.sqrt(np.mean(leader_err[after] ** 2))),
+        "overlap_min": float(np.min(data["overlap"][after])),
+        "overlap_mean": float(np.mean(data["overlap"][after])),
+    })
+    return out

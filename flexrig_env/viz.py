@@ -7,12 +7,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from flexrig_env.assets.world import WorldGeometry  # noqa: E402
-from flexrig_env.rotations import wrap_angle  # noqa: E402
-from flexrig_env.runs import save_figure  # noqa: E402
+from flexrig_env.assets.world import WorldGeometry
+from flexrig_env.rotations import wrap_angle
+from flexrig_env.runs import save_figure
 
 COLOURS = {"leader": "tab:red", "follower": "tab:blue"}
 

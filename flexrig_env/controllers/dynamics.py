@@ -1,0 +1,67 @@
+"""The quadrotor's quaternion rigid-body model (the paper's Eq. 7-8) in CasADi symbols.
+
+State ``x = [p (3), v (3), q (4, w x y z), w (3)]`` (position and velocity in the world, the
+body-to-world quaternion, body rates); input ``u = [u1, u2, u3, u4]`` = total thrust (N) and body
+torques (N m), the env's ``thrust_torque`` interface. Built from the same
+:class:`~flexrig_env.params.QuadrotorParams` as the MuJoCo model:
+
+    p' = v
+    v' = R(q) e3 u1 / m - g e3
+    q' = q ⊗ (0, w) / 2
+    w' = I^-1 (tau - w x I w)
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from flexrig_env.params import GRAVITY, QuadrotorParams
+
+NX, NU = 13, 4
+POS, VEL, QUAT, RATE = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
+
+
+def quat_mul(a, b):
+    """Hamilton product of two CasADi 4-vectors (w, x, y, z)."""
+    aw, ax, ay, az = a[0], a[1], a[2], a[3]
+    bw, bx, by, bz = b[0], b[1], b[2], b[3]
+    return ca.vertcat(aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def quat_conj(q):
+    return ca.vertcat(q[0], -q[1], -q[2], -q[3])
+
+
+def body_z(q):
+    """Third column of R(q): the thrust direction in the world."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ca.vertcat(2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def dynamics(params: QuadrotorParams) -> ca.Function:
+    """``f(x, u) -> x_dot`` as a CasADi Function."""
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    q, w = x[QUAT], x[RATE]
+    inertia = np.array([params.ixx, params.iyy, params.izz])
+    iw = inertia * w
+    acc = body_z(q) * u[0] / params.mass - ca.vertcat(0, 0, GRAVITY)
+    qdot = 0.5 * quat_mul(q, ca.vertcat(0, w))
+    wdot = (u[1:] - ca.cross(w, iw)) / inertia
+    return ca.Function("quadrotor_dynamics", [x, u], [ca.vertcat(x[VEL], acc, qdot, wdot)], ["x", "u"], ["x_dot"])
+
+
+def rk4_step(params: QuadrotorParams, dt: float, substeps: int = 1) -> ca.Function:
+    """``F(x, u) -> x(t + dt)`` by ``substeps`` classical Runge-Kutta steps, input held constant."""
+    f = dynamics(params)
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    h = dt / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = f(xk, u)
+        k2 = f(xk + h / 2 * k1, u)
+        k3 = f(xk + h / 2 * k2, u)
+        k4 = f(xk + h * k3, u)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("quadrotor_rk4", [x, u], [xk], ["x", "u"], ["x_next"])

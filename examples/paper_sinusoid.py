@@ -6,9 +6,11 @@ Writes into ``--out``: ``metrics.json`` (the paper's attitude figures and more, 
 baseline and overlap over time, a chase view and both onboard images at the end).
 
     python examples/paper_sinusoid.py [--out runs/paper_sinusoid] [--duration 40] [--seed 0]
+                                      [--controller mpc|reference] [--solver sqp|ipopt] [--horizon 20]
 
-Both drones are flown by the built-in reference controller (a geometric tracking controller);
-the formation MPC of the paper replaces it as it lands (issue: formation NMPC).
+Both drones are flown by the formation NMPC (``--controller mpc``, the default): the leader
+tracks the path, the follower the leader's shared plan at the baseline. ``--controller reference``
+flies both with the geometric tracking controller instead, for comparison.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import flexrig_env
-from flexrig_env.controllers.reference import ReferenceController
+from flexrig_env.controllers import MPCConfig, MPCPolicy, ReferenceController
 from flexrig_env.metrics import FlightRecorder, formation_metrics
 from flexrig_env.runs import save_png, write_csv, write_json
 from flexrig_env.viz import save_flight_figures
@@ -39,6 +41,10 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's 40 s)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--baseline", type=float, default=None, help="Dy in metres (default: the paper's 1 m)")
+    parser.add_argument("--controller", choices=["mpc", "reference"], default="mpc")
+    parser.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp", help="MPC solver")
+    parser.add_argument("--horizon", type=int, default=MPCConfig.horizon, help="MPC horizon Np (stages)")
+    parser.add_argument("--dt", type=float, default=MPCConfig.dt, help="MPC stage length (s)")
     parser.add_argument("--snapshot-time", type=float, default=12.0,
                         help="time (s) of the chase view and onboard images saved in figures/")
     args = parser.parse_args()
@@ -49,7 +55,14 @@ def main() -> None:
     if args.baseline is not None:
         scenario = scenario.replace(baseline=args.baseline)
     env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array")
-    policies = {a: ReferenceController(env, a) for a in env.possible_agents}
+    if args.controller == "mpc":
+        config = MPCConfig(horizon=args.horizon, dt=args.dt, solver=args.solver)
+        policies = {a: MPCPolicy(env, a, config) for a in env.possible_agents}
+        controller = f"MPC ({args.solver}, Np = {args.horizon}, dt = {args.dt} s)"
+    else:
+        policies = {a: ReferenceController(env, a) for a in env.possible_agents}
+        controller = "reference (geometric SE(3) tracking)"
+    solve_times, fallbacks, seen = [], 0, {a: 0 for a in policies}
 
     out = Path(args.out)
     recorder = FlightRecorder()
@@ -61,6 +74,12 @@ def main() -> None:
         actions = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
         obs, rewards, terminations, truncations, infos = env.step(actions)
         recorder.record(infos, rewards)
+        for agent, pol in policies.items():
+            diag = getattr(pol, "last_info", None)
+            if diag is not None and diag["solve"] != seen[agent]:  # a new solve happened this step
+                seen[agent] = diag["solve"]
+                solve_times.append(diag["solve_time"])
+                fallbacks += diag["fallback"] is not None
         if not snapshot and infos["leader"]["time"] >= args.snapshot_time - 1e-9:
             save_snapshot(env, out / "figures")
             snapshot = True
@@ -70,11 +89,15 @@ def main() -> None:
     metrics = formation_metrics(data)
     metrics.update({
         "scenario": scenario.name, "baseline_dy": scenario.baseline, "seed": args.seed,
-        "controller": "reference (geometric SE(3) tracking)",
+        "controller": controller,
         "termination_reason": infos["leader"]["termination_reason"],
         "wall_time_s": wall, "real_time_factor": metrics["duration"] / wall,
         "paper": {"roll_mad": 0.02, "pitch_mad": 0.02, "yaw_mad": 0.07},
     })
+    if solve_times:
+        metrics["mpc"] = {"solves": len(solve_times), "failed_solves": fallbacks,
+                          "solve_time_median_ms": 1e3 * float(np.median(solve_times)),
+                          "solve_time_p99_ms": 1e3 * float(np.percentile(solve_times, 99))}
     write_json(out / "metrics.json", metrics)
     write_csv(out / "trajectory.csv", {k: v for k, v in data.items()})
     save_flight_figures(out / "figures", data, metrics["time_to_formation"], env.world)

@@ -1,0 +1,270 @@
+"""The formation NMPC of the paper's Section III (Eq. 9-13), in CasADi.
+
+One optimal control problem per drone, multiple shooting with an RK4 step per stage:
+
+    min  sum_i |Qp^½ (p_i - r_i)|² + |Qv^½ (v_i - rv_i)|² + w_att |m ∘ vec(q_ref,i* ⊗ q_i)|²
+              + |Qw^½ w_i|² + |R^½ Δu_i / span|²
+    s.t. x_0 = x(t),  x_{i+1} = F(x_i, M f_i),  0 <= f_i <= b Ω_max²,  |v_i| <= v_max,  |w_i| <= w_max
+
+Departures from the paper, each a decision recorded in ``docs/decisions.md``:
+
+- The decision variables are the four rotor thrusts ``f`` instead of ``u = M f`` (the same
+  problem through the invertible mixer ``M``): the rotor limits become simple bounds, which are
+  exact (Eq. 11's box is larger than what four rotors can produce) and keep the QPs cheap.
+- The vision constraints (Eq. 13) are **soft**: ``w_att |vec(q_ref* ⊗ q)|²``, with ``q_ref`` the
+  path's yaw for the leader (mask ``m = (0, 0, 1)``: only yaw, since the leader must tilt to move)
+  and the leader's *predicted* orientation for the follower (mask ``(1, 1, 1)``). Hard equality
+  would leave the follower unable to correct its position (its thrust direction would be fixed to
+  the leader's). As in the paper they are switched on once the formation is reached.
+- A small velocity-tracking and body-rate term is added to the paper's position and Δu cost; it
+  damps the solution at short horizons.
+
+Solvers: ``"sqp"`` (CasADi ``sqpmethod`` + ``qrqp`` with a Gauss-Newton Hessian built from the
+residuals, warm-started from the shifted previous solution, a few iterations per call: real-time
+iterations) and ``"ipopt"`` (exact Hessian). ``codegen=True`` generates C for the whole SQP solver,
+compiles it with the system's C compiler and caches the library on disk, keyed by a hash of the
+problem; without a compiler it falls back to the interpreted solver and says so.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from flexrig_env.controllers.dynamics import NU, NX, QUAT, RATE, VEL, rk4_step
+from flexrig_env.params import QuadrotorParams
+
+
+MAX_DYNAMICS_GAP = 1e-3  # largest multiple-shooting defect of a plan that may be flown
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Configuration of one drone's NMPC.
+
+    Attributes:
+        horizon: prediction horizon Np (stages). The paper: 4.
+        dt: stage length (s). The paper: 0.1.
+        solver: ``"sqp"`` (Gauss-Newton SQP with qrqp) or ``"ipopt"``.
+        max_iter: iteration cap per solve. Warm-started SQP needs one or two iterations in steady
+            flight; hitting the cap is not a failure when the plan is dynamically consistent.
+        codegen: compile the SQP solver to C (cached on disk).
+        position_weight: Qx, Qy, Qz (1/m²).
+        velocity_weight: on the velocity error (s²/m²).
+        attitude_weight: w_att, the vision-constraint penalty once active.
+        join_attitude_weight: w_att before the formation is reached (yaw only).
+        rate_weight: on the body rates (s²/rad²).
+        input_rate_weight: R, on Δu normalised by the span of Eq. 11's bounds.
+        max_speed: v_max of Eq. 12 (m/s), every axis.
+        max_rate: w_max of Eq. 12 (rad/s), every axis.
+    """
+
+    horizon: int = 20
+    dt: float = 0.05
+    solver: Literal["sqp", "ipopt"] = "sqp"
+    max_iter: int = 15
+    codegen: bool = False
+    position_weight: tuple[float, float, float] = (20.0, 20.0, 30.0)
+    velocity_weight: float = 1.0
+    attitude_weight: float = 40.0
+    join_attitude_weight: float = 2.0
+    rate_weight: float = 0.02
+    input_rate_weight: float = 1.0
+    max_speed: float = 3.0
+    max_rate: float = 4.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ValueError(f"MPCConfig.horizon must be an integer >= 1, got {self.horizon!r}")
+        if not (self.dt > 0):
+            raise ValueError(f"MPCConfig.dt must be > 0, got {self.dt!r}")
+        if self.solver not in ("sqp", "ipopt"):
+            raise ValueError(f"MPCConfig.solver must be 'sqp' or 'ipopt', got {self.solver!r}")
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 0):
+            raise ValueError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
+
+
+@dataclass
+class MPCResult:
+    """The outcome of one solve. Failure is a value: ``success`` is False with a ``status``."""
+
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    states: np.ndarray  # (N + 1, 13)
+    thrusts: np.ndarray  # (N, 4) rotor thrusts, N
+    cost: float = float("nan")
+    extra: dict = field(default_factory=dict)
+
+
+class MPCProblem:
+    """The NLP of one drone, built once; :meth:`solve` is called every MPC period."""
+
+    def __init__(self, params: QuadrotorParams, config: MPCConfig | None = None) -> None:
+        self.params = params
+        self.config = config = config or MPCConfig()
+        n = config.horizon
+        self.n = n
+        step = rk4_step(params, config.dt)
+        mixer = params.mixer
+        lo, hi = params.input_bounds
+        span = hi - lo
+
+        X = ca.SX.sym("X", NX, n + 1)
+        F = ca.SX.sym("F", NU, n)
+        x0 = ca.SX.sym("x0", NX)
+        ref_p = ca.SX.sym("ref_p", 3, n)
+        ref_v = ca.SX.sym("ref_v", 3, n)
+        ref_q = ca.SX.sym("ref_q", 4, n)
+        f_prev = ca.SX.sym("f_prev", NU)
+        w_att = ca.SX.sym("w_att")
+        mask = ca.SX.sym("mask", 3)
+
+        sq_p = np.sqrt(np.asarray(config.position_weight, dtype=float))
+        residuals, gaps = [], [X[:, 0] - x0]
+        for i in range(n):
+            gaps.append(X[:, i + 1] - step(X[:, i], ca.mtimes(mixer, F[:, i])))
+            prev = f_prev if i == 0 else F[:, i - 1]
+            residuals.append(np.sqrt(config.input_rate_weight) * ca.mtimes(mixer, F[:, i] - prev) / span)
+            xi = X[:, i + 1]
+            residuals.append(sq_p * (xi[0:3] - ref_p[:, i]))
+            residuals.append(np.sqrt(config.velocity_weight) * (xi[VEL] - ref_v[:, i]))
+            q, qr = xi[QUAT], ref_q[:, i]
+            vec = qr[0] * q[1:4] - q[0] * qr[1:4] - ca.cross(qr[1:4], q[1:4])  # vector part of qr* ⊗ q
+            residuals.append(ca.sqrt(w_att) * mask * vec)
+            residuals.append(np.sqrt(config.rate_weight) * xi[RATE])
+        r = ca.vertcat(*residuals)
+        w = ca.vertcat(ca.vec(X), ca.vec(F))
+        p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask)
+        g = ca.vertcat(*gaps)
+        self._cost = ca.Function("cost", [w, p], [0.5 * ca.dot(r, r)])
+        nlp = {"x": w, "p": p, "f": 0.5 * ca.dot(r, r), "g": g}
+        self.nw, self.np_, self.ng = w.shape[0], p.shape[0], g.shape[0]
+
+        lbx = np.full((NX, n + 1), -np.inf)
+        ubx = np.full((NX, n + 1), np.inf)
+        lbx[VEL, 1:], ubx[VEL, 1:] = -config.max_speed, config.max_speed
+        lbx[RATE, 1:], ubx[RATE, 1:] = -config.max_rate, config.max_rate
+        self.lbw = np.concatenate([lbx.ravel(order="F"), np.zeros(NU * n)])
+        self.ubw = np.concatenate([ubx.ravel(order="F"), np.full(NU * n, params.max_rotor_thrust)])
+        self.lbg = np.zeros(self.ng)
+        self.ubg = np.zeros(self.ng)
+
+        self.codegen_status = "off"
+        if config.solver == "ipopt":
+            opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+                    "ipopt.max_iter": max(config.max_iter, 1), "error_on_fail": False,
+                    "ipopt.warm_start_init_point": "yes", "show_eval_warnings": False}
+            self.solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
+        else:
+            jac = ca.jacobian(r, w)
+            sigma, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", self.ng)
+            hess = ca.Function("nlp_hess_l", [w, p, sigma, lam], [sigma * ca.mtimes(jac.T, jac)],
+                               ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+            opts = {"hess_lag": hess, "qpsol": "qrqp", "max_iter": config.max_iter, "error_on_fail": False,
+                    "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+                    "print_header": False, "print_iteration": False, "print_time": False, "print_status": False,
+                    "show_eval_warnings": False}
+            self.solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)
+            if config.codegen:
+                self.solver, self.codegen_status = _compiled(self.solver, self._signature())
+
+    def _signature(self) -> str:
+        payload = json.dumps({"params": asdict(self.params), "config": asdict(self.config),
+                              "casadi": ca.__version__, "layout": 2}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+    def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask) -> np.ndarray:
+        """The parameter vector; references are (N, 3), (N, 3), (N, 4)."""
+        return np.concatenate([x0, np.asarray(ref_p).ravel(), np.asarray(ref_v).ravel(), np.asarray(ref_q).ravel(),
+                               f_prev, [w_att], mask])
+
+    def initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Hover in place: the cold start."""
+        hover = np.full(NU, self.params.hover_thrust / NU)
+        return np.concatenate([np.tile(x0, self.n + 1), np.tile(hover, self.n)])
+
+    def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        states = w[: NX * (self.n + 1)].reshape(self.n + 1, NX)
+        thrusts = w[NX * (self.n + 1):].reshape(self.n, NU)
+        return states, thrusts
+
+    def shift(self, w: np.ndarray) -> np.ndarray:
+        """The previous solution moved one stage forward (last stage repeated): the warm start."""
+        states, thrusts = self.split(w)
+        states = np.vstack([states[1:], states[-1:]])
+        thrusts = np.vstack([thrusts[1:], thrusts[-1:]])
+        return np.concatenate([states.ravel(), thrusts.ravel()])
+
+    def solve(self, params: np.ndarray, guess: np.ndarray) -> MPCResult:
+        """Solve from ``guess``; never raises on a numerical failure."""
+        start = time.perf_counter()
+        try:
+            sol = self.solver(x0=guess, p=params, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        except RuntimeError as exc:  # CasADi raises only on programming errors with error_on_fail off
+            return MPCResult(False, f"exception: {exc}", 0, time.perf_counter() - start,
+                             *self.split(guess))
+        elapsed = time.perf_counter() - start
+        w = np.asarray(sol["x"]).ravel()
+        stats = self.solver.stats() if hasattr(self.solver, "stats") else {}
+        status = str(stats.get("return_status", "unknown"))
+        iterations = int(stats.get("iter_count", -1))
+        finite = bool(np.isfinite(w).all())
+        gap = float(np.abs(np.asarray(sol["g"])).max()) if finite else float("inf")
+        # Stopping at the iteration cap is fine when the iterate is dynamically consistent.
+        converged = bool(stats.get("success", True)) or status == "Maximum_Iterations_Exceeded"
+        success = finite and gap < MAX_DYNAMICS_GAP and converged
+        if not finite:
+            status = f"{status} (non-finite iterate)"
+        elif gap >= MAX_DYNAMICS_GAP:
+            status = f"{status} (dynamics gap {gap:.2g})"
+        return MPCResult(success, status, iterations, elapsed, *self.split(w), float(sol["f"]),
+                         {"dynamics_gap": gap})
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("FLEXRIG_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "flexrig_env")
+    return Path(root) / "mpc"
+
+
+def _compiled(solver: ca.Function, signature: str) -> tuple[ca.Function, str]:
+    """Generate C for ``solver``, compile it (cached by ``signature``), load it back.
+
+    Returns the interpreted solver and a reason when that is not possible."""
+    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if compiler is None:
+        return solver, "unavailable: no C compiler found (set CC); using the interpreted solver"
+    folder = _cache_dir()
+    lib = folder / f"mpc_{signature}.so"
+    if not lib.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            src = Path(tmp) / "mpc.c"
+            cwd = os.getcwd()
+            try:
+                os.chdir(tmp)
+                solver.generate("mpc.c", {})
+            finally:
+                os.chdir(cwd)
+            out = Path(tmp) / "mpc.so"
+            proc = subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(src), "-o", str(out), "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                return solver, f"unavailable: compiling failed ({proc.stderr.strip()[:200]})"
+            os.replace(out, lib)  # atomic: a half-written library is never loaded
+    try:
+        return ca.external("mpc", str(lib)), f"compiled ({lib})"
+    except RuntimeError as exc:
+        return solver, f"unavailable: loading {lib} failed ({exc})"

@@ -1,0 +1,207 @@
+"""The MPC as a policy for either drone: the leader tracks the path, the follower the leader.
+
+Leader-follower coordination (the paper's Section III): the leader's MPC tracks the scenario's
+path with the path's yaw; the follower's tracks the leader's *predicted* trajectory plus the
+lateral offset ``Dy`` (which may follow a schedule), and the leader's predicted orientation. When
+the leader is flown by an :class:`MPCPolicy` on the same env, its plan is shared through a
+:class:`PlanBoard`; otherwise (an SB3 policy, the reference controller) the follower predicts the
+leader from the leader's observed state and the known path, so any pairing works.
+
+The MPC re-plans every ``config.dt`` (a stage) and applies the planned inputs in between; if a
+solve fails it flies the rest of its previous plan, and hovers when none is left. It never raises
+out of :meth:`MPCPolicy.act`; :attr:`MPCPolicy.last_info` says what happened.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.controllers.dynamics import NU, QUAT, VEL
+from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
+from flexrig_env.controllers.reference import _parallel_env
+from flexrig_env.rotations import yaw_quat
+from flexrig_env.scenario import PathEvaluator
+
+FORMATION_TOLERANCE = 0.1  # m: the vision constraints switch on once the follower is this close
+MAX_REFERENCE_DISTANCE = 1.5  # m: a reference governor while joining from far away
+
+
+def _governed(position: np.ndarray, targets: np.ndarray, radius: float) -> np.ndarray:
+    """Targets pulled to within ``radius`` of ``position`` (keeps the join manoeuvre's NLP mild)."""
+    delta = targets - position
+    dist = np.linalg.norm(delta, axis=1, keepdims=True)
+    return position + delta * np.minimum(1.0, radius / np.maximum(dist, 1e-12))
+
+
+@dataclass
+class Plan:
+    """A solved trajectory: states at ``t0 + i dt`` (i = 0..N) and rotor thrusts per stage."""
+
+    t0: float
+    dt: float
+    states: np.ndarray
+    thrusts: np.ndarray
+
+    def state_at(self, t: float) -> np.ndarray:
+        """Linear interpolation; beyond the end, the last state moved at its velocity."""
+        s = (t - self.t0) / self.dt
+        n = len(self.states) - 1
+        if s >= n:
+            last = self.states[-1].copy()
+            last[0:3] += last[VEL] * (t - (self.t0 + n * self.dt))
+            return last
+        s = max(s, 0.0)
+        i = int(s)
+        a = s - i
+        x = (1 - a) * self.states[i] + a * self.states[i + 1]
+        x[QUAT] /= np.linalg.norm(x[QUAT])
+        return x
+
+    def thrust_at(self, t: float) -> np.ndarray | None:
+        i = int(math.floor((t - self.t0) / self.dt + 1e-9))
+        return self.thrusts[i] if 0 <= i < len(self.thrusts) else None
+
+
+class PlanBoard:
+    """Where MPC policies flying drones of the same env publish their plans."""
+
+    _boards: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def __init__(self) -> None:
+        self.plans: dict[str, Plan] = {}
+
+    @classmethod
+    def for_env(cls, env: Any) -> PlanBoard:
+        board = cls._boards.get(env)
+        if board is None:
+            board = cls._boards[env] = cls()
+        return board
+
+
+class MPCPolicy:
+    """NMPC policy for ``agent`` of ``env`` (the parallel env or a Gymnasium view of it).
+
+    Args:
+        env: the env whose drone this policy flies (parameters and path are read from it once).
+        agent: ``"leader"`` or ``"follower"``.
+        config: the :class:`~flexrig_env.controllers.mpc.MPCConfig`.
+        board: where plans are shared; default: one board per env.
+    """
+
+    def __init__(self, env: Any, agent: str, config: MPCConfig | None = None, board: PlanBoard | None = None) -> None:
+        par = _parallel_env(env)
+        if agent not in par.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {par.possible_agents}")
+        self.agent = agent
+        self.config = config or MPCConfig()
+        self.params = par.scenario.quadrotor
+        self.scenario = par.scenario
+        self.actuation = par.actuation
+        self.control_dt = par.control_dt
+        self.path = PathEvaluator(par.scenario)
+        self.problem = MPCProblem(self.params, self.config)
+        self.board = board or PlanBoard.for_env(par)
+        self._hover = np.full(NU, self.params.hover_thrust / NU)
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        self._plan: Plan | None = None
+        self._guess: np.ndarray | None = None
+        self._next_solve = -math.inf
+        self._f_prev = self._hover.copy()
+        self._vision = False
+        self.board.plans.pop(self.agent, None)
+        self.solves = 0
+        self.last_info: dict[str, Any] = {"status": "not started", "success": False, "solve_time": 0.0,
+                                          "iterations": 0, "fallback": None, "vision_active": False, "solve": 0}
+
+    # -- references ---------------------------------------------------------------------------
+    def _stage_times(self, t: float) -> np.ndarray:
+        return t + self.config.dt * np.arange(1, self.config.horizon + 1)
+
+    def _references(self, t: float, info: dict[str, Any]) -> tuple[np.ndarray, ...]:
+        times = self._stage_times(t)
+        pos_ref, vel_ref, _, heading = self.path(times)
+        if self.agent == "leader":
+            quat = np.tile(yaw_quat(heading), (len(times), 1))
+            mask = np.array([0.0, 0.0, 1.0])
+            return pos_ref, vel_ref, quat, self.config.attitude_weight, mask
+        partner = info["partner"]
+        plan = self.board.plans.get("leader")
+        if plan is not None and plan.t0 <= t + 1e-9 and plan.t0 + plan.dt * len(plan.thrusts) >= t:
+            lead = np.array([plan.state_at(s) for s in times])
+            lp, lv, lq = lead[:, 0:3], lead[:, VEL], lead[:, QUAT]
+        else:  # predict the leader: where it is now, moving as the path does from now on
+            p0, v0, _, _ = self.path(t)
+            lp = np.asarray(partner["position"]) + (pos_ref - p0)
+            lv = np.asarray(partner["velocity"]) + (vel_ref - v0)
+            lq = np.tile(np.asarray(partner["quaternion"]), (len(times), 1))
+        offsets = np.array([self.scenario.formation_offset(s) for s in times])
+        target = _governed(np.asarray(info["position"]), lp + offsets, MAX_REFERENCE_DISTANCE)
+        if not self._vision:
+            error = np.linalg.norm(np.asarray(info["position"]) - (np.asarray(partner["position"])
+                                                                    + self.scenario.formation_offset(t)))
+            self._vision = error < FORMATION_TOLERANCE
+        if self._vision:
+            return target, lv, lq, self.config.attitude_weight, np.ones(3)
+        return target, lv, lq, self.config.join_attitude_weight, np.array([0.0, 0.0, 1.0])
+
+    # -- acting -------------------------------------------------------------------------------
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
+        t = float(info["time"])
+        if t + 1e-9 >= self._next_solve or self._plan is None:
+            self._replan(t, info)
+        thrusts = self._plan.thrust_at(t) if self._plan is not None else None
+        if thrusts is None:
+            thrusts = self._hover
+            self.last_info["fallback"] = "hover"
+        return self._action(thrusts, t)
+
+    def _replan(self, t: float, info: dict[str, Any]) -> None:
+        x0 = np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])
+        ref_p, ref_v, ref_q, w_att, mask = self._references(t, info)
+        params = self.problem.pack(x0, ref_p, ref_v, ref_q, self._f_prev, w_att, mask)
+        guess = self.problem.initial_guess(x0) if self._guess is None else self._guess
+        guess[: len(x0)] = x0
+        result = self.problem.solve(params, guess)
+        self._next_solve = t + self.config.dt - 1e-9
+        self.solves += 1
+        fallback = None
+        if np.isfinite(result.states).all() and np.isfinite(result.thrusts).all():
+            # Real-time iterations: even an unconverged iterate is the best start for the next solve.
+            self._guess = self.problem.shift(np.concatenate([result.states.ravel(), result.thrusts.ravel()]))
+        else:
+            self._guess = None
+        if result.success:
+            self._use(result, t)
+        elif self._plan is not None and self._plan.thrust_at(t) is not None:
+            fallback = "previous_plan"  # keep flying the rest of the last good plan
+        else:
+            fallback = "hover"
+            self._plan = None
+        self.last_info = {"status": result.status, "success": result.success, "solve_time": result.solve_time,
+                          "iterations": result.iterations, "fallback": fallback, "vision_active": self._vision,
+                          "cost": result.cost, "solve": self.solves}
+
+    def _use(self, result: MPCResult, t: float) -> None:
+        self._plan = Plan(t, self.config.dt, result.states, result.thrusts)
+        self._f_prev = result.thrusts[0].copy()
+        if self.agent == "leader":
+            self.board.plans["leader"] = self._plan
+
+    def _action(self, thrusts: np.ndarray, t: float) -> np.ndarray:
+        kind = self.actuation.action_type
+        if kind == "rotor_speeds":
+            omega = np.sqrt(np.clip(thrusts, 0.0, None) / self.params.thrust_coefficient)
+            return (2.0 * omega / self.params.max_rotor_speed - 1.0).astype(np.float32)
+        u = self.params.mixer @ thrusts
+        action = self.actuation.action_from_inputs(u)
+        if kind == "thrust_rates":
+            rates = self._plan.state_at(t + self.control_dt)[10:13] if self._plan is not None else np.zeros(3)
+            action = np.concatenate([action[:1], np.clip(rates / self.params.max_body_rate, -1.0, 1.0)])
+        return action.astype(np.float32)

@@ -1,0 +1,180 @@
+"""The formation NMPC: its model against MuJoCo, its bounds, hover, the paper's experiment, failures."""
+
+import mujoco
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.controllers import MPCConfig, MPCPolicy, MPCProblem, ReferenceController
+from flexrig_env.controllers.dynamics import dynamics, rk4_step
+from flexrig_env.metrics import FlightRecorder, formation_metrics
+from flexrig_env.params import QuadrotorParams
+
+
+def _state(env, agent):
+    s = env.sim.state(agent)
+    return np.concatenate([s.position, s.velocity, s.quaternion, s.angular_velocity])
+
+
+def test_casadi_model_matches_mujoco_accelerations():
+    """Same state, same rotor thrusts: CasADi's x_dot equals MuJoCo's accelerations (incl. gyroscopic terms)."""
+    env = flexrig_env.parallel_env(scenario="hover")
+    env.reset(seed=0)
+    p = env.scenario.quadrotor
+    f = dynamics(p)
+    rng = np.random.default_rng(1)
+    h = env.sim.handles["leader"]
+    for _ in range(10):
+        q = rng.normal(size=4)
+        env.data.qpos[h.qpos] = [0, 0, 3, *(q / np.linalg.norm(q))]
+        env.data.qvel[h.qvel] = rng.normal(0, 1, 6)
+        thrusts = rng.uniform(0, p.max_rotor_thrust, 4)
+        env.data.ctrl[h.actuators] = thrusts
+        mujoco.mj_forward(env.model, env.data)
+        xdot = np.asarray(f(_state(env, "leader"), p.mixer @ thrusts)).ravel()
+        qacc = env.data.qacc[h.qvel]
+        np.testing.assert_allclose(xdot[3:6], qacc[:3], atol=1e-9)
+        np.testing.assert_allclose(xdot[10:13], qacc[3:], atol=1e-8)
+
+
+def test_rk4_one_step_prediction_matches_mujoco():
+    """Over one 10 ms control period MuJoCo (two 5 ms Euler steps) and the RK4 model agree to 0.1 mm."""
+    env = flexrig_env.parallel_env(scenario="hover")
+    env.reset(seed=0)
+    p = env.scenario.quadrotor
+    step = rk4_step(p, env.control_dt)
+    h = env.sim.handles["leader"]
+    env.data.qvel[h.qvel] = [0.5, -0.2, 0.1, 0.3, -0.2, 0.1]
+    mujoco.mj_forward(env.model, env.data)
+    thrusts = np.array([1.4, 1.2, 1.3, 1.1])
+    x0 = _state(env, "leader")
+    env.data.ctrl[h.actuators] = thrusts
+    mujoco.mj_step(env.model, env.data, nstep=env.substeps)
+    pred = np.asarray(step(x0, p.mixer @ thrusts)).ravel()
+    actual = _state(env, "leader")
+    np.testing.assert_allclose(pred[0:3], actual[0:3], atol=1e-4)
+    np.testing.assert_allclose(pred[3:6], actual[3:6], atol=2e-3)
+    np.testing.assert_allclose(pred[6:10], actual[6:10], atol=1e-3)
+
+
+def test_solution_respects_input_and_velocity_bounds():
+    p = QuadrotorParams()
+    cfg = MPCConfig(horizon=10, max_speed=1.0, max_rate=2.0)
+    prob = MPCProblem(p, cfg)
+    x0 = np.array([0, 0, 2.0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0])
+    far = np.tile([3.0, 2.0, 4.0], (cfg.horizon, 1))  # far away: the bounds must bind
+    params = prob.pack(x0, far, np.zeros((cfg.horizon, 3)), np.tile([1.0, 0, 0, 0], (cfg.horizon, 1)),
+                       np.full(4, p.hover_thrust / 4), cfg.attitude_weight, np.ones(3))
+    res = prob.solve(params, prob.initial_guess(x0))
+    assert res.success, res.status
+    assert res.thrusts.min() >= -1e-6 and res.thrusts.max() <= p.max_rotor_thrust + 1e-6
+    assert np.abs(res.states[1:, 3:6]).max() <= cfg.max_speed + 1e-6
+    assert np.abs(res.states[1:, 10:13]).max() <= cfg.max_rate + 1e-6
+    assert np.abs(res.states[1:, 3:6]).max() > 0.9 * cfg.max_speed  # it did push against the bound
+    lo, hi = p.input_bounds  # Eq. 11 holds for u = M f
+    u = res.thrusts @ p.mixer.T
+    assert (u >= lo - 1e-6).all() and (u <= hi + 1e-6).all()
+
+
+def _fly(env, policies, steps, seed=0):
+    obs, infos = env.reset(seed=seed)
+    for pol in policies.values():
+        pol.reset(seed)
+    rec = FlightRecorder()
+    rec.record(infos)
+    diag = []
+    for _ in range(steps):
+        if not env.agents:
+            break
+        act = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
+        obs, rewards, _, _, infos = env.step(act)
+        rec.record(infos, rewards)
+        diag.append({a: dict(getattr(policies[a], "last_info", {})) for a in policies})
+    return rec.arrays(), infos, diag
+
+
+def test_hover_is_stable():
+    env = flexrig_env.parallel_env(scenario="hover", perception=None)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    data, infos, _ = _fly(env, pol, 500)
+    assert infos["leader"]["termination_reason"] is None
+    for agent in env.possible_agents:
+        drift = np.linalg.norm(data[f"{agent}_position"] - data[f"{agent}_position"][0], axis=1)
+        assert drift.max() < 0.03, (agent, drift.max())
+
+
+def test_paper_experiment_short_beats_the_paper():
+    env = flexrig_env.parallel_env(max_cycles=800)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    data, infos, diag = _fly(env, pol, 800)
+    assert infos["leader"]["termination_reason"] is None and len(data["time"]) == 801
+    m = formation_metrics(data)
+    assert m["time_to_formation"] is not None and m["time_to_formation"] < 4.0
+    for axis in ("roll_mad", "pitch_mad", "yaw_mad"):
+        assert m[axis] <= 0.01, (axis, m[axis])  # the target; the paper: 0.02, 0.02, 0.07
+    assert m["baseline_rmse"] <= 0.02
+    assert m["overlap_min"] >= 0.5
+    # The leader's plan was shared with the follower's MPC.
+    assert "leader" in pol["follower"].board.plans
+    assert diag[-1]["follower"]["vision_active"] and diag[-1]["follower"]["success"]
+
+
+def test_follower_mpc_beside_a_non_mpc_leader():
+    env = flexrig_env.parallel_env(max_cycles=500, perception=None)
+    pol = {"leader": ReferenceController(env, "leader"), "follower": MPCPolicy(env, "follower")}
+    data, infos, _ = _fly(env, pol, 500)
+    m = formation_metrics(data)
+    assert infos["follower"]["termination_reason"] is None
+    assert m["time_to_formation"] is not None and m["follower_position_rmse"] < 0.05
+    assert "leader" not in pol["follower"].board.plans  # it predicted the leader itself
+
+
+def test_forced_non_convergence_falls_back_without_raising():
+    env = flexrig_env.parallel_env(scenario="hover", perception=None)
+    pol = MPCPolicy(env, "leader", MPCConfig(max_iter=0))  # zero iterations: nothing is solved
+    obs, infos = env.reset(seed=0)
+    # A moving drone: the cold start (hover in place) is then not a trajectory of the model.
+    moving = dict(infos["leader"], velocity=np.array([1.0, 0.0, 0.0]))
+    action = pol.act(obs["leader"], moving)
+    assert np.isfinite(action).all() and action.shape == (4,)
+    assert pol.last_info["success"] is False and pol.last_info["fallback"] == "hover"
+    hover = env.actuation.action_from_inputs([env.scenario.quadrotor.hover_thrust, 0, 0, 0])
+    np.testing.assert_allclose(action, hover, atol=1e-6)
+
+
+def test_failure_after_success_flies_the_previous_plan():
+    env = flexrig_env.parallel_env(scenario="hover", perception=None)
+    pol = MPCPolicy(env, "leader")
+    obs, infos = env.reset(seed=0)
+    pol.act(obs["leader"], infos["leader"])
+    assert pol.last_info["success"]
+    bad = dict(infos["leader"], position=np.array([np.nan, 0.0, 2.0]), time=infos["leader"]["time"] + 0.05)
+    action = pol.act(obs["leader"], bad)  # a NaN state: the solve fails
+    assert np.isfinite(action).all()
+    assert pol.last_info["success"] is False and pol.last_info["fallback"] == "previous_plan"
+
+
+def test_invalid_config():
+    with pytest.raises(ValueError, match="horizon"):
+        MPCConfig(horizon=0)
+    with pytest.raises(ValueError, match="solver"):
+        MPCConfig(solver="snopt")
+    with pytest.raises(ValueError, match="unknown agent"):
+        MPCPolicy(flexrig_env.parallel_env(), "wingman")
+
+
+def test_ipopt_and_sqp_agree():
+    p = QuadrotorParams()
+    x0 = np.array([0, 0, 2.0, 0.2, 0, 0, 1, 0, 0, 0, 0, 0, 0])
+    sols = []
+    for solver in ("ipopt", "sqp"):
+        cfg = MPCConfig(horizon=10, solver=solver, max_iter=100)
+        prob = MPCProblem(p, cfg)
+        ref = np.tile([0.5, -0.3, 2.2], (cfg.horizon, 1))
+        params = prob.pack(x0, ref, np.zeros((cfg.horizon, 3)), np.tile([1.0, 0, 0, 0], (cfg.horizon, 1)),
+                           np.full(4, p.hover_thrust / 4), 40.0, np.ones(3))
+        res = prob.solve(params, prob.initial_guess(x0))
+        assert res.success, (solver, res.status)
+        sols.append(res)
+    assert sols[0].cost == pytest.approx(sols[1].cost, rel=1e-4)
+    np.testing.assert_allclose(sols[0].thrusts, sols[1].thrusts, atol=2e-3)

@@ -9,6 +9,7 @@ from flexrig_env.controllers import MPCConfig, MPCPolicy, MPCProblem, ReferenceC
 from flexrig_env.controllers.dynamics import dynamics, rk4_step
 from flexrig_env.metrics import FlightRecorder, formation_metrics
 from flexrig_env.params import QuadrotorParams
+from helpers import fly
 
 
 def _state(env, agent):
@@ -77,20 +78,10 @@ def test_solution_respects_input_and_velocity_bounds():
 
 
 def _fly(env, policies, steps, seed=0):
-    obs, infos = env.reset(seed=seed)
-    for pol in policies.values():
-        pol.reset(seed)
+    """Fly and return the recorded arrays, the last infos and the policies' diagnostics per step."""
     rec = FlightRecorder()
-    rec.record(infos)
-    diag = []
-    for _ in range(steps):
-        if not env.agents:
-            break
-        act = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
-        obs, rewards, _, _, infos = env.step(act)
-        rec.record(infos, rewards)
-        diag.append({a: dict(getattr(policies[a], "last_info", {})) for a in policies})
-    return rec.arrays(), infos, diag
+    log = fly(env, policies, steps, seed, recorder=rec)
+    return rec.arrays(), log[-1], [entry["policies"] for entry in log]
 
 
 def test_hover_is_stable():
@@ -148,7 +139,7 @@ def test_failure_after_success_flies_the_previous_plan():
     obs, infos = env.reset(seed=0)
     pol.act(obs["leader"], infos["leader"])
     assert pol.last_info["success"]
-    bad = dict(infos["leader"], position=np.array([np.nan, 0.0, 2.0]), time=infos["leader"]["time"] + 0.05)
+    bad = dict(infos["leader"], position=np.array([np.nan, 0.0, 2.0]), time=infos["leader"]["time"] + pol.config.dt)
     action = pol.act(obs["leader"], bad)  # a NaN state: the solve fails
     assert np.isfinite(action).all()
     assert pol.last_info["success"] is False and pol.last_info["fallback"] == "previous_plan"

@@ -70,8 +70,8 @@ class MPCConfig:
         max_rate: w_max of Eq. 12 (rad/s), every axis.
     """
 
-    horizon: int = 20
-    dt: float = 0.05
+    horizon: int = 15
+    dt: float = 0.07
     solver: Literal["sqp", "ipopt"] = "sqp"
     max_iter: int = 15
     codegen: bool = False

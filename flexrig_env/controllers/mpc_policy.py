@@ -165,7 +165,8 @@ class MPCPolicy:
     def _replan(self, t: float, info: dict[str, Any]) -> None:
         x0 = np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])
         ref_p, ref_v, ref_q, w_att, mask = self._references(t, info)
-        params = self.problem.pack(x0, ref_p, ref_v, ref_q, self._f_prev, w_att, mask)
+        self.last_problem = (x0, ref_p, ref_v, ref_q, self._f_prev.copy(), w_att, mask)  # for replay
+        params = self.problem.pack(*self.last_problem)
         guess = self.problem.initial_guess(x0) if self._guess is None else self._guess
         guess[: len(x0)] = x0
         result = self.problem.solve(params, guess)

@@ -1,0 +1,113 @@
+"""MPC solve times per solver and horizon, and the paper's experiment's real-time factor on MPC.
+
+Protocol: the paper's experiment is flown once in closed loop by the default MPC (both drones);
+the follower's states and references along that flight are recorded. Every configuration then
+solves that same sequence of problems (warm-started from its own previous solution, as in closed
+loop), so that short horizons are timed on realistic problems even where they could not fly the
+join manoeuvre themselves. Targets (issue "formation NMPC"): median <= 2 ms and p99 <= 10 ms at
+the default horizon, code-generated; the experiment without cameras >= 5x real time.
+
+    python benchmarks/mpc_solve.py [--duration 20] [--out benchmarks/results/mpc_solve.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import numpy as np
+from _common import machine, pin_to_one_core, write_json
+
+import flexrig_env
+from flexrig_env.controllers import MPCConfig, MPCPolicy, MPCProblem
+
+DEFAULT = MPCConfig()
+
+
+def fly(duration: float, perception, record: bool):
+    scenario = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=duration)
+    env = flexrig_env.parallel_env(scenario=scenario, perception=perception)
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    problems, solved = [], 0
+    start = time.perf_counter()
+    while env.agents:
+        actions = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
+        follower = policies["follower"]
+        if record and follower.solves != solved:  # a new follower solve: keep its inputs
+            solved = follower.solves
+            problems.append(follower.last_problem)
+        obs, _, _, _, infos = env.step(actions)
+    wall = time.perf_counter() - start
+    return duration / wall, problems, infos["leader"]["termination_reason"]
+
+
+def time_config(problems, config: MPCConfig):
+    params = flexrig_env.builtin_scenario("paper_sinusoid").quadrotor
+    build = time.perf_counter()
+    prob = MPCProblem(params, config)
+    build = time.perf_counter() - build
+    times, failures, guess = [], 0, None
+    for x0, ref_p, ref_v, ref_q, f_prev, w_att, mask in problems:
+        n = config.horizon
+        # Resample the recorded references (default horizon and stage) for this configuration.
+        t_rec = DEFAULT.dt * np.arange(1, len(ref_p) + 1)
+        t_new = config.dt * np.arange(1, n + 1)
+        rp = np.column_stack([np.interp(t_new, t_rec, ref_p[:, k]) for k in range(3)])
+        rv = np.column_stack([np.interp(t_new, t_rec, ref_v[:, k]) for k in range(3)])
+        rq = np.repeat(ref_q[:1], n, axis=0) if len(ref_q) else ref_q
+        p = prob.pack(x0, rp, rv, rq, f_prev, w_att, mask)
+        g = prob.initial_guess(x0) if guess is None else guess
+        g[: len(x0)] = x0
+        res = prob.solve(p, g)
+        times.append(res.solve_time)
+        failures += not res.success
+        if np.isfinite(res.states).all():
+            guess = prob.shift(np.concatenate([res.states.ravel(), res.thrusts.ravel()]))
+    t = np.array(times) * 1e3
+    return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)), "mean_ms": float(t.mean()),
+            "solves": len(t), "failed": failures, "build_s": build, "codegen": prob.codegen_status}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--out", default="benchmarks/results/mpc_solve.json")
+    args = parser.parse_args()
+    core = pin_to_one_core()
+
+    rtf_geometric, problems, reason = fly(args.duration, "geometric", record=True)
+    rtf_none, _, _ = fly(args.duration, None, record=False)
+    print(f"paper experiment on MPC: {rtf_geometric:.2f}x real time (geometric overlap), "
+          f"{rtf_none:.2f}x (perception=None); end: {reason}")
+
+    results = {}
+    for solver, codegen in (("sqp", False), ("sqp", True), ("ipopt", False)):
+        for horizon, dt in ((4, 0.05), (10, 0.05), (DEFAULT.horizon, DEFAULT.dt), (20, 0.05)):
+            name = f"{solver}{'_codegen' if codegen else ''}_N{horizon}"
+            results[name] = time_config(problems, MPCConfig(horizon=horizon, dt=dt, solver=solver, codegen=codegen,
+                                                            max_iter=15 if solver == "sqp" else 100))
+            r = results[name]
+            print(f"{name:20s} median {r['median_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  failed {r['failed']}")
+    default = results[f"sqp_codegen_N{DEFAULT.horizon}"]
+    payload = {
+        "benchmark": "mpc_solve", "machine": machine(), "pinned_core": core, "duration_s": args.duration,
+        "protocol": "replay of the follower's problems from a closed-loop flight of the default MPC",
+        "real_time_factor": {"geometric_overlap": rtf_geometric, "perception_none": rtf_none},
+        "results": results,
+        "targets": {
+            "median_ms_default_codegen": {"target": 2.0, "measured": default["median_ms"],
+                                          "met": default["median_ms"] <= 2.0},
+            "p99_ms_default_codegen": {"target": 10.0, "measured": default["p99_ms"], "met": default["p99_ms"] <= 10.0},
+            "real_time_factor": {"target": 5.0, "measured": rtf_none, "met": rtf_none >= 5.0},
+        },
+    }
+    print("wrote", write_json(args.out, payload))
+
+
+if __name__ == "__main__":
+    main()

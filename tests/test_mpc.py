@@ -169,3 +169,27 @@ def test_ipopt_and_sqp_agree():
         sols.append(res)
     assert sols[0].cost == pytest.approx(sols[1].cost, rel=1e-4)
     np.testing.assert_allclose(sols[0].thrusts, sols[1].thrusts, atol=2e-3)
+
+
+def test_varying_baseline_schedule_is_followed():
+    sc = flexrig_env.builtin_scenario("paper_sinusoid").replace(baseline_schedule=((5.0, 2.0),))
+    env = flexrig_env.parallel_env(scenario=sc, max_cycles=900, perception=None)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    data, infos, _ = _fly(env, pol, 900)
+    assert infos["leader"]["termination_reason"] is None
+    t, baseline = data["time"], data["baseline"]
+    # In formation at Dy = 1 m until the horizon (1.05 s) sees the switch coming, then at 2 m.
+    assert np.abs(baseline[(t > 3.0) & (t < 5.0 - pol["follower"].config.horizon * pol["follower"].config.dt)]
+                  - 1.0).max() < 0.02
+    assert np.abs(baseline[t > 7.5] - 2.0).max() < 0.02
+
+
+@pytest.mark.parametrize("action_type", ["rotor_speeds", "thrust_rates"])
+def test_mpc_flies_the_other_action_types(action_type):
+    env = flexrig_env.parallel_env(scenario="hover", action_type=action_type, perception=None, max_cycles=300)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    data, infos, _ = _fly(env, pol, 300)
+    assert infos["leader"]["termination_reason"] is None
+    for agent in env.possible_agents:
+        drift = np.linalg.norm(data[f"{agent}_position"] - data[f"{agent}_position"][0], axis=1)
+        assert drift.max() < 0.05, (agent, action_type, drift.max())

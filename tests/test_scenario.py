@@ -100,3 +100,20 @@ def test_world_layout_from_seed_and_geometry():
     d = geo.distance_to_surface(probes)
     np.testing.assert_allclose(d[:2], [0.3, 0.2], atol=1e-12)
     assert d[2] == pytest.approx(0.4)  # inside: distance to the nearest face
+
+
+def test_exported_scene_reloads_as_the_simulated_model(tmp_path):
+    import mujoco
+
+    from flexrig_env.assets.export import export_scene
+
+    sc = Scenario()
+    path = export_scene(sc, tmp_path)
+    reloaded = mujoco.MjModel.from_xml_path(str(path))
+    flown = flexrig_env.parallel_env(scenario=sc).model
+    assert reloaded.ngeom == flown.ngeom and reloaded.nu == flown.nu and reloaded.ntex == flown.ntex
+    np.testing.assert_array_equal(reloaded.tex_data, flown.tex_data)  # the textures: bit for bit
+    # MuJoCo's XML writer prints 6 significant digits: numbers agree to that precision.
+    for name in ("geom_pos", "geom_size", "body_mass", "body_inertia", "actuator_gear", "cam_quat", "cam_pos"):
+        np.testing.assert_allclose(getattr(reloaded, name), getattr(flown, name), rtol=1e-5, atol=1e-9)
+    assert reloaded.opt.timestep == flown.opt.timestep

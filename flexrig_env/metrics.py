@@ -26,7 +26,9 @@ class FlightRecorder:
 
     columns: dict[str, list] = field(default_factory=dict)
 
-    def record(self, infos: dict[str, dict[str, Any]], rewards: dict[str, float] | None = None) -> None:
+    def record(self, infos: dict[str, dict[str, Any]], rewards: dict[str, float] | None = None,
+               inputs: dict[str, np.ndarray] | None = None) -> None:
+        """One sample; ``inputs`` (agent -> u1..u4 applied) is recorded when given (pass it every time or never)."""
         row = {"time": infos["leader"]["time"], "overlap": infos["leader"]["overlap"],
                "baseline": infos["leader"]["baseline"], "baseline_reference": infos["follower"]["baseline_reference"]}
         for agent, info in infos.items():
@@ -36,6 +38,8 @@ class FlightRecorder:
             row[f"{agent}_euler"] = np.asarray(info["euler"], dtype=float).copy()
             row[f"{agent}_reference"] = np.asarray(info["reference"]["position"], dtype=float).copy()
             row[f"{agent}_reward"] = float(rewards[agent]) if rewards else 0.0
+            if inputs is not None:
+                row[f"{agent}_inputs"] = np.asarray(inputs[agent], dtype=float).copy()
         for key, value in row.items():
             self.columns.setdefault(key, []).append(value)
 

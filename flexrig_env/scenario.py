@@ -238,6 +238,7 @@ class Scenario:
         path = Path(path)
         try:
             data = tomllib.loads(path.read_text())
+            data.pop("run", None)  # a run folder's config.toml: the [run] table is the CLI's
         except FileNotFoundError:
             raise ValueError(f"scenario file {str(path)!r} does not exist") from None
         except tomllib.TOMLDecodeError as exc:

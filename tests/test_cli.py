@@ -1,0 +1,104 @@
+"""The flexrig command: a run folder with every file, exact re-runs, clear errors, safe interruption."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from flexrig_env.cli import main
+
+FAST = ["--leader", "reference", "--follower", "reference", "--quiet"]
+
+
+def _fly(out, *extra):
+    return main(["fly", "--duration", "1.5", "--out", str(out), *FAST, *extra])
+
+
+def test_fly_writes_every_file(tmp_path):
+    out = tmp_path / "run"
+    assert _fly(out, "--video") == 0
+    for name in ("config.toml", "scene.xml", "trajectory.csv", "metrics.json", "cameras.mp4",
+                 "figures/trajectory_3d.png", "figures/attitude_difference.png", "figures/baseline.png",
+                 "figures/overlap.png", "figures/chase_view.png", "textures/floor_tex.png"):
+        assert (out / name).stat().st_size > 0, name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] is True and metrics["samples"] == 151
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "time" and "leader_inputs_0" in header and "follower_quaternion_3" in header
+    video = cv2.VideoCapture(str(out / "cameras.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 30  # 1.5 s at 20 Hz
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 1280
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_rerunning_config_reproduces_the_trajectory_exactly(tmp_path):
+    assert _fly(tmp_path / "a", "--seed", "4", "--baseline", "1.5") == 0
+    assert main(["fly", "--scenario", str(tmp_path / "a" / "config.toml"), "--out", str(tmp_path / "b"),
+                 "--quiet"]) == 0
+    a = (tmp_path / "a" / "trajectory.csv").read_text()
+    b = (tmp_path / "b" / "trajectory.csv").read_text()
+    assert a == b
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["seed"] == 4
+
+
+def test_evaluate_recomputes_the_metrics(tmp_path):
+    out = tmp_path / "run"
+    assert _fly(out) == 0
+    flown = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").unlink()
+    assert main(["evaluate", str(out)]) == 0
+    again = json.loads((out / "metrics.json").read_text())
+    for key in ("leader_path_rmse", "duration", "samples"):
+        assert again[key] == pytest.approx(flown[key], rel=1e-9, abs=1e-12), key
+
+
+def test_bad_scenario_file_gives_the_documented_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[path]\namplitude = 'big'\n")
+    assert main(["fly", "--scenario", str(bad), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "path.amplitude = 'big': expected a number" in err and "bad.toml" in err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--perception", "sfm"], "not available in this version"),
+    (["--rerun"], "not available in this version"),
+    (["--leader", "genius"], "expected one of"),
+])
+def test_missing_capabilities_fail_clearly(tmp_path, capsys, args, match):
+    assert main(["fly", "--out", str(tmp_path / "x"), "--quiet", *args]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_scenarios_lists_the_builtins(capsys):
+    assert main(["scenarios"]) == 0
+    assert "paper_sinusoid" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
+    out = tmp_path / "run"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--duration", "60", "--out", str(out),
+                             *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not (out / "scene.xml").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)  # fly for a while
+    proc.send_signal(sig)
+    proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] is False
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert 10 < len(rows) - 1 < 6001
+    times = np.array([float(r.split(",")[0]) for r in rows[1:]])
+    assert np.all(np.diff(times) > 0)
+    assert not list(out.rglob("*.tmp*"))

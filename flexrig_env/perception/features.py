@@ -1,0 +1,82 @@
+"""Features and matching: ORB keypoints, Hamming nearest neighbours with Lowe's ratio test.
+
+The first stages of the paper's Algorithm 1. Bad frames (wrong type, shape or dtype, uniform or
+black images) are reported as a :class:`Features` with no keypoints and a ``reason``; nothing here
+lets an OpenCV exception escape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MIN_CONTRAST = 2.0  # grey-level standard deviation under which a frame counts as uniform
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints (N, 2) in pixels (float64), descriptors (N, 32) uint8, colours (N, 3) uint8 RGB."""
+
+    points: np.ndarray
+    descriptors: np.ndarray
+    colors: np.ndarray
+    reason: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _empty(reason: str) -> Features:
+    return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros((0, 3), np.uint8), reason)
+
+
+def check_image(image: object) -> str | None:
+    """Why ``image`` cannot be used (None when it can): an HxWx3 uint8 RGB array with contrast."""
+    if not isinstance(image, np.ndarray):
+        return f"image is a {type(image).__name__}, expected a numpy array"
+    if image.dtype != np.uint8:
+        return f"image dtype is {image.dtype}, expected uint8"
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 16 or image.shape[1] < 16:
+        return f"image shape is {image.shape}, expected (H, W, 3) with H, W >= 16"
+    if float(image.std()) < MIN_CONTRAST:
+        return "image is uniform (no texture to detect features on)"
+    return None
+
+
+def detect(image: np.ndarray, n_features: int = 2000, orb: cv2.ORB | None = None) -> Features:
+    """ORB keypoints and descriptors of an RGB image."""
+    reason = check_image(image)
+    if reason is not None:
+        return _empty(reason)
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    orb = orb if orb is not None else cv2.ORB_create(nfeatures=n_features)
+    try:
+        keypoints, descriptors = orb.detectAndCompute(gray, None)
+    except cv2.error as exc:  # pragma: no cover - defensive: OpenCV rejected the input
+        return _empty(f"ORB failed: {exc}")
+    if descriptors is None or len(keypoints) == 0:
+        return _empty("no features found")
+    points = np.array([k.pt for k in keypoints], dtype=np.float64)
+    ij = np.clip(np.round(points).astype(int), 0, [image.shape[1] - 1, image.shape[0] - 1])
+    return Features(points, descriptors, image[ij[:, 1], ij[:, 0]].copy())
+
+
+def match(a: Features, b: Features, ratio: float = 0.8, cross_check: bool = False) -> np.ndarray:
+    """Index pairs (M, 2) of nearest neighbours in Hamming space passing the ratio test.
+
+    ``cross_check`` additionally keeps only mutual nearest neighbours.
+    """
+    if len(a) < 2 or len(b) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    pairs = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
+    good = [(m[0].queryIdx, m[0].trainIdx) for m in pairs
+            if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    out = np.array(good, dtype=np.int64).reshape(-1, 2)
+    if cross_check and len(out):
+        back = matcher.match(b.descriptors, a.descriptors)
+        best = {m.queryIdx: m.trainIdx for m in back}
+        out = out[[best.get(j) == i for i, j in out]]
+    return out

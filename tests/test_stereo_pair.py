@@ -1,0 +1,71 @@
+"""A synchronised pair from the simulated rig, reconstructed and checked against ground truth."""
+
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.controllers import ReferenceController
+from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
+from flexrig_env.perception.stereo import reconstruct_pair
+
+
+@pytest.fixture(scope="module")
+def pair():
+    env = flexrig_env.parallel_env()
+    pol = {a: ReferenceController(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    for _ in range(1000):  # t = 10 s: in formation, 1 m apart, facing the cubes
+        obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+    im = env.camera_images()
+    return env, im["leader"].copy(), im["follower"].copy(), env.camera_pose("leader"), env.camera_pose("follower")
+
+
+def test_pair_reconstruction_against_ground_truth(pair):
+    env, left, right, pl, pf = pair
+    baseline = float(np.linalg.norm(pf.position - pl.position))
+    res = reconstruct_pair(left, right, env.intrinsics, env.distortion, baseline, pl)
+    assert res.ok, res.reason
+    true_R = pf.rotation.T @ pl.rotation
+    rot, tdir = relative_pose_error(res.R, res.t, true_R, pf.rotation.T @ (pl.position - pf.position))
+    assert rot <= 0.2 and tdir <= 1.0  # the issue's targets for relative pose
+    acc = map_accuracy(res.points, env.world)
+    assert acc["points"] > 200
+    # One pair over a 1 m baseline at 3-15 m: centimetres, not the map's final accuracy.
+    assert acc["median"] < 0.1 and acc["precision_10cm"] > 0.5
+    assert res.reprojection_rms_px < 0.5
+    assert res.colors.shape == (len(res.points), 3) and res.colors.dtype == np.uint8
+
+
+def test_scale_comes_from_the_odometry_baseline(pair):
+    env, left, right, pl, pf = pair
+    b = float(np.linalg.norm(pf.position - pl.position))
+    r1 = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, adjust=False)
+    r2 = reconstruct_pair(left, right, env.intrinsics, env.distortion, 2 * b, pl, adjust=False)
+    assert np.linalg.norm(r1.t) == pytest.approx(b) and np.linalg.norm(r2.t) == pytest.approx(2 * b)
+    local1 = (r1.points - pl.position) @ pl.rotation
+    local2 = (r2.points - pl.position) @ pl.rotation
+    # The map scales with the baseline (DLT minimises an algebraic error, which is not exactly
+    # scale-covariant under noise: far, low-parallax points move by up to a few percent).
+    ratio = np.linalg.norm(local2, axis=1) / np.linalg.norm(local1, axis=1)
+    assert np.median(ratio) == pytest.approx(2.0, rel=1e-4)
+    assert np.mean(np.abs(ratio - 2.0) < 0.02) > 0.95
+
+
+@pytest.mark.parametrize("make, reason", [
+    (lambda a, b: (np.zeros_like(a), b), "left frame: image is uniform"),
+    (lambda a, b: (a, np.full_like(b, 90)), "right frame: image is uniform"),
+    (lambda a, b: (a, b[:240]), "image sizes differ"),
+    (lambda a, b: (a, b.astype(np.float32)), "dtype"),
+    (lambda a, b: (a, a), "parallax"),  # zero baseline: the same image twice
+])
+def test_bad_pairs_are_skipped_with_a_reason(pair, make, reason):
+    env, left, right, pl, _ = pair
+    a, b = make(left, right)
+    res = reconstruct_pair(a, b, env.intrinsics, env.distortion, 1.0, pl)
+    assert not res.ok and reason in res.reason and len(res.points) == 0
+
+
+def test_zero_odometry_baseline_is_rejected(pair):
+    env, left, right, pl, _ = pair
+    res = reconstruct_pair(left, right, env.intrinsics, env.distortion, 0.0, pl)
+    assert not res.ok and "baseline" in res.reason

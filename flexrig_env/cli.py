@@ -88,14 +88,11 @@ def fly(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else int(run.get("seed", 0))
     leader = args.leader or run.get("leader", "mpc")
     follower = args.follower or run.get("follower", "mpc")
-    perception = args.perception or run.get("perception", "geometric")
+    perception = args.perception or run.get("perception", "sfm")
     if args.baseline is not None:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
-    if perception == "sfm":
-        raise ValueError("--perception sfm: the structure-from-motion pipeline is not available in this version; "
-                         "use 'geometric' or 'none'")
     if perception not in PERCEPTION_CHOICES:
         raise ValueError(f"--perception {perception!r}: expected one of {list(PERCEPTION_CHOICES)}")
     if args.rerun:
@@ -161,6 +158,14 @@ def fly(args: argparse.Namespace) -> int:
                         "scenario": scenario.name, "seed": seed, "leader": leader, "follower": follower,
                         "paper": {"roll_mad": 0.02, "pitch_mad": 0.02, "yaw_mad": 0.07}})
         write_json(out / "metrics.json", metrics)
+        if env.sfm is not None:
+            from flexrig_env.perception.evaluation import map_accuracy
+            from flexrig_env.viz import save_reconstruction_figure
+
+            env.sfm.map.write_ply(out / "map.ply")
+            metrics["map"] = {**map_accuracy(env.sfm.map.points, env.world), "keyframes": env.sfm.keyframes}
+            write_json(out / "metrics.json", metrics)
+            save_reconstruction_figure(out / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
         if len(recorder) > 1:
             save_flight_figures(out / "figures", data, metrics.get("time_to_formation"), env.world)
             save_png(out / "figures" / "chase_view.png", env.render())
@@ -293,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int)
     f.add_argument("--leader", help=f"policy: {' | '.join(POLICY_CHOICES)} (default mpc)")
     f.add_argument("--follower", help=f"policy: {' | '.join(POLICY_CHOICES)} (default mpc)")
-    f.add_argument("--perception", help=f"{' | '.join(PERCEPTION_CHOICES)} (default geometric)")
+    f.add_argument("--perception", help=f"{' | '.join(PERCEPTION_CHOICES)} (default sfm)")
     f.add_argument("--out", default="runs/latest", help="run folder (default runs/latest)")
     f.add_argument("--video", action="store_true", help="write cameras.mp4 (both onboard streams, matches drawn)")
     f.add_argument("--rerun", action="store_true", help="write run.rrd (Rerun)")

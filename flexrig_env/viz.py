@@ -95,3 +95,26 @@ def save_flight_figures(folder: str | Path, data: dict[str, np.ndarray], t_form:
         out.append(save_figure(fig, folder / name))
         plt.close(fig)
     return out
+
+
+def save_reconstruction_figure(path: str | Path, points: np.ndarray, world: WorldGeometry) -> Path:
+    """The sparse map coloured by each point's distance to the true surfaces (the paper's Fig. 5,
+    made quantitative), over the cubes' outlines."""
+    err = world.distance_to_surface(points) if len(points) else np.zeros(0)
+    fig = plt.figure(figsize=(9, 6))
+    ax = fig.add_subplot(projection="3d")
+    for box in world.boxes:
+        c, h = box.center, box.half_extents
+        ax.bar3d(c[0] - h[0], c[1] - h[1], c[2] - h[2], 2 * h[0], 2 * h[1], 2 * h[2], color="0.85", alpha=0.08,
+                 edgecolor="0.6", linewidth=0.3)
+    if len(points):
+        sc = ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=np.minimum(err, 0.2) * 100, cmap="viridis",
+                        s=2, vmin=0, vmax=20)
+        fig.colorbar(sc, ax=ax, shrink=0.6, label="distance to the true surface (cm, clipped at 20)")
+        ax.set_title(f"Sparse map: {len(points)} voxels, median error {100 * np.median(err):.1f} cm")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    out = save_figure(fig, path)
+    plt.close(fig)
+    return out

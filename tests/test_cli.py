@@ -13,7 +13,7 @@ import pytest
 
 from flexrig_env.cli import main
 
-FAST = ["--leader", "reference", "--follower", "reference", "--quiet"]
+FAST = ["--leader", "reference", "--follower", "reference", "--perception", "geometric", "--quiet"]
 
 
 def _fly(out, *extra):
@@ -68,7 +68,6 @@ def test_bad_scenario_file_gives_the_documented_error(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, match", [
-    (["--perception", "sfm"], "not available in this version"),
     (["--rerun"], "not available in this version"),
     (["--leader", "genius"], "expected one of"),
 ])
@@ -102,3 +101,21 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     times = np.array([float(r.split(",")[0]) for r in rows[1:]])
     assert np.all(np.diff(times) > 0)
     assert not list(out.rglob("*.tmp*"))
+
+
+def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
+    from flexrig_env.assets.world import world_geometry
+    from flexrig_env.perception.map import read_ply
+
+    out = tmp_path / "run"
+    assert main(["fly", "--duration", "6", "--out", str(out), *FAST, "--perception", "sfm"]) == 0
+    xyz, rgb = read_ply(out / "map.ply")
+    assert len(xyz) > 300 and rgb.shape == (len(xyz), 3)
+    import mujoco
+
+    world = world_geometry(mujoco.MjModel.from_xml_path(str(out / "scene.xml")))
+    d = world.distance_to_surface(xyz)
+    assert np.median(d) < 0.15
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["map"]["points"] == len(xyz) and metrics["map"]["keyframes"] >= 2
+    assert (out / "figures" / "reconstruction.png").stat().st_size > 0

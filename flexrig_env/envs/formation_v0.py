@@ -17,13 +17,17 @@ from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
 from flexrig_env.envs.core import FlexRigSim
 from flexrig_env.envs.rewards import RewardWeights, attitude_term, formation_term, safety_term
 from flexrig_env.perception.overlap import GeometricOverlap
+from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
 from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
 OBS_TYPES = ("state", "rgb", "state_rgb")
-PERCEPTION_MODES = (None, "geometric")
-REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
+PERCEPTION_MODES = (None, "geometric", "sfm")
+REFERENCE_HORIZONS = (0.0, 0.5, 1.0)
+COVERAGE_VOXELS = 200  # new map voxels in one keyframe that earn the full coverage term
+SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
+SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's  # s: reference positions given ahead in the observation
 
 OBS_LAYOUT: dict[str, slice] = {
     "position": slice(0, 3),
@@ -114,6 +118,9 @@ class FlexRigParallelEnv(ParallelEnv):
       camera rate); 0 with ``perception=None``.
     - ``safety``: -1 on failure, minus ``1 - d / safe_distance`` when the drones are closer than
       ``safe_distance``.
+    - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 200, at most 1;
+      0 between keyframes) and ``match_overlap`` (RANSAC-verified matches between the two images at
+      the last keyframe / detected features, in [0, 1]).
 
     Default weights: formation 1, attitude 0.5, overlap 0.5, safety 10.
 
@@ -150,8 +157,13 @@ class FlexRigParallelEnv(ParallelEnv):
     - ``render_mode``: None or ``"rgb_array"`` (a chase view of both drones).
     - ``reward_weights``: a RewardWeights or a dict of its fields.
     - ``safe_distance`` (m, 0.4): drone distance under which the safety term turns negative.
-    - ``perception``: ``"geometric"`` (default, ground-truth overlap) or None (no overlap term,
-      fastest).
+    - ``perception``: ``"geometric"`` (default, ground-truth overlap), None (no overlap term,
+      fastest) or ``"sfm"`` (the structure-from-motion pipeline runs at the camera rate on both
+      onboard images once the drones fly in formation, as in the paper: follower within 0.1 m of its
+      slot and 0.05 rad of the leader's attitude; map terms in the reward, ``infos[agent]["map"]``,
+      the map in ``env.sfm.map``).
+    - ``odometry_noise`` (m, 0): standard deviation of the noise on the baseline length that the SfM
+      pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
 
     ## Version History
@@ -174,7 +186,8 @@ class FlexRigParallelEnv(ParallelEnv):
         render_mode: str | None = None,
         reward_weights: RewardWeights | dict[str, float] | None = None,
         safe_distance: float = 0.4,
-        perception: Literal["geometric"] | None = "geometric",
+        perception: Literal["geometric", "sfm"] | None = "geometric",
+        odometry_noise: float = 0.0,
         overlap_grid: tuple[int, int] = (12, 9),
     ) -> None:
         self.scenario = resolve_scenario(scenario)
@@ -184,8 +197,6 @@ class FlexRigParallelEnv(ParallelEnv):
             raise ValueError(f"action_type {action_type!r} is not one of {list(ACTION_TYPES)}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
-        if perception == "sfm":
-            raise ValueError("perception='sfm' is not available in this version; use 'geometric' or None")
         if perception not in PERCEPTION_MODES:
             raise ValueError(f"perception {perception!r} is not one of {list(PERCEPTION_MODES)}")
         if not (isinstance(control_rate, (int, float)) and math.isfinite(control_rate) and control_rate > 0):
@@ -230,7 +241,13 @@ class FlexRigParallelEnv(ParallelEnv):
         self.sim = FlexRigSim(self.scenario, physics_dt=physics_dt)
         self.actuation = Actuation(self.scenario.quadrotor, action_type)
         self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, overlap_grid) \
-            if perception == "geometric" else None
+            if perception in ("geometric", "sfm") else None
+        if not (isinstance(odometry_noise, (int, float)) and odometry_noise >= 0):
+            raise ValueError(f"odometry_noise must be >= 0 m, got {odometry_noise!r}")
+        self.odometry_noise = float(odometry_noise)
+        self.sfm: SfMPipeline | None = None
+        self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
+        self._map_info: dict[str, Any] = {}
         self.obs_layout = dict(OBS_LAYOUT)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
@@ -332,6 +349,10 @@ class FlexRigParallelEnv(ParallelEnv):
         self._steps = 0
         self._started = True
         self._actions[:] = 0.0
+        if self.perception == "sfm":
+            self.sfm = SfMPipeline(self.sim.camera_model.K, self.sim.camera_model.dist)
+            self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
+            self._map_info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
         self._camera_tick()
         reasons = {a: None for a in self.possible_agents}
         obs, _, infos = self._observe(reasons)
@@ -411,8 +432,34 @@ class FlexRigParallelEnv(ParallelEnv):
         if self.overlap is not None:
             self._overlap_value = self.overlap.fraction(self.sim.data, self.sim.camera_pose("leader"),
                                                         self.sim.camera_pose("follower"))
-        if self.obs_type != "state":
+        if self.obs_type != "state" or self.sfm is not None:
             self._render_images(tick)
+        if self.sfm is not None:
+            self._sfm_step()
+
+    def _sfm_step(self) -> None:
+        """Run the SfM pipeline on this camera tick with odometry (the true camera poses; the baseline
+        length perturbed by ``odometry_noise``): the paper's external scale source, made explicit."""
+        lead, fol = self.sim.state("leader"), self.sim.state("follower")
+        slot = lead.position + self.scenario.formation_offset(self.sim.time)
+        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(SFM_MAX_ANGLE / 2)
+        if np.linalg.norm(fol.position - slot) > SFM_MAX_SLOT_ERROR or not aligned:
+            # The paper activates the sensor once the drones fly in formation with the same attitude.
+            self._sfm_terms = {"coverage": 0.0, "match_overlap": self._map_info["match_overlap"]}
+            self._map_info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
+            return
+        pl, pf = self.sim.camera_pose("leader"), self.sim.camera_pose("follower")
+        baseline = float(np.linalg.norm(pf.position - pl.position))
+        if self.odometry_noise > 0:
+            baseline = max(1e-3, baseline + float(self._np_random.normal(0.0, self.odometry_noise)))
+        res = self.sfm.process(self._images["leader"], self._images["follower"], pl, baseline)
+        coverage = min(1.0, res.new_voxels / COVERAGE_VOXELS) if res.keyframe else 0.0
+        if res.reconstruction is not None:
+            detected = max(1, self.sfm.n_features)
+            self._map_info["match_overlap"] = min(1.0, res.inliers / detected)
+        self._sfm_terms = {"coverage": coverage, "match_overlap": self._map_info["match_overlap"]}
+        self._map_info.update({"points": res.map_points, "keyframes": self.sfm.keyframes,
+                               "last_reason": res.reason, "keyframe": res.keyframe, "new_voxels": res.new_voxels})
 
     def _render_images(self, tick: int) -> None:
         self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
@@ -515,6 +562,8 @@ class FlexRigParallelEnv(ParallelEnv):
                 "safety": safety_term(reason is not None and reason != "partner_terminated", distance,
                                       self.safe_distance),
             }
+            if self.sfm is not None:
+                terms.update(self._sfm_terms)
             rewards[agent] = weights.total(terms)
             ref_pos, ref_vel, ref_yaw = refs[k]
             infos[agent] = {
@@ -527,6 +576,8 @@ class FlexRigParallelEnv(ParallelEnv):
                 "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
                 "baseline": distance, "baseline_reference": dy, "time": t,
             }
+            if self.sfm is not None:
+                infos[agent]["map"] = dict(self._map_info)
         return obs, rewards, infos
 
 

@@ -22,12 +22,15 @@ class RewardWeights:
         overlap: geometric field-of-view overlap of the two cameras, shared by both agents; [0, 1].
         safety: -1 on a crash, leaving the flight volume or divergence, and -(1 - d / d_safe) when
             the drones are closer than ``d_safe``; term in [-2, 0].
+        coverage, match_overlap: the map terms, present only with ``perception="sfm"``; [0, 1].
     """
 
     formation: float = 1.0
     attitude: float = 0.5
     overlap: float = 0.5
     safety: float = 10.0
+    coverage: float = 0.5
+    match_overlap: float = 0.5
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -35,9 +38,12 @@ class RewardWeights:
                 raise ValueError(f"reward weight {name!r} must be a finite number, got {value!r}")
 
     def total(self, terms: dict[str, float]) -> float:
-        """The weighted sum of the four terms."""
-        return float(self.formation * terms["formation"] + self.attitude * terms["attitude"]
-                     + self.overlap * terms["overlap"] + self.safety * terms["safety"])
+        """The weighted sum of the terms present (the four base terms, and the map terms with SfM)."""
+        value = (self.formation * terms["formation"] + self.attitude * terms["attitude"]
+                 + self.overlap * terms["overlap"] + self.safety * terms["safety"])
+        if len(terms) > 4:
+            value += self.coverage * terms["coverage"] + self.match_overlap * terms["match_overlap"]
+        return float(value)
 
 
 def formation_term(position_error: float) -> float:

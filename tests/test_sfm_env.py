@@ -1,0 +1,79 @@
+"""perception="sfm": the pipeline runs inside the env at the camera rate and feeds the reward."""
+
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.controllers import ReferenceController
+from flexrig_env.perception.evaluation import map_accuracy
+from flexrig_env.perception.map import VoxelMap, read_ply
+from helpers import fly
+
+
+@pytest.fixture(scope="module")
+def flown():
+    env = flexrig_env.parallel_env(perception="sfm", max_cycles=700)
+    pol = {a: ReferenceController(env, a) for a in env.possible_agents}
+    log = fly(env, pol, 700)
+    return env, log
+
+
+def test_map_grows_once_in_formation_and_is_near_the_true_surfaces(flown):
+    env, log = flown
+    reasons = [entry["leader"]["map"]["last_reason"] for entry in log]
+    assert reasons[0] == "waiting for formation"  # the follower starts on the floor, facing away
+    assert env.sfm.keyframes >= 3
+    acc = map_accuracy(env.sfm.map.points, env.world)
+    assert acc["points"] > 500
+    assert acc["median"] < 0.15 and acc["precision_10cm"] > 0.4
+    assert log[-1]["leader"]["map"]["points"] == len(env.sfm.map)
+
+
+def test_map_terms_are_in_the_reward(flown):
+    env, log = flown
+    gained = False
+    for entry in log:
+        terms = entry["follower"]["reward_terms"]
+        assert set(terms) == {"formation", "attitude", "overlap", "safety", "coverage", "match_overlap"}
+        assert 0 <= terms["coverage"] <= 1 and 0 <= terms["match_overlap"] <= 1
+        gained |= terms["coverage"] > 0
+    assert gained
+    # The reward is the weighted sum of all six terms.
+    env2 = flexrig_env.parallel_env(perception="sfm", scenario="hover", max_cycles=30)
+    env2.reset(seed=0)
+    hover = env2.actuation.action_from_inputs([env2.scenario.quadrotor.hover_thrust, 0, 0, 0])
+    for _ in range(10):
+        _, rewards, _, _, infos = env2.step({a: hover for a in env2.agents})
+    w = env2.reward_weights
+    terms = infos["leader"]["reward_terms"]
+    assert rewards["leader"] == pytest.approx(sum(getattr(w, k) * v for k, v in terms.items()), rel=1e-12)
+    assert infos["leader"]["map"]["keyframes"] >= 1  # side by side from the start: mapping at once
+
+
+def test_voxel_map_merges_and_writes_a_readable_ply(tmp_path):
+    m = VoxelMap(voxel_size=0.1)
+    pts = np.array([[0.01, 0.01, 0.01], [0.02, 0.03, 0.04], [1.0, 1.0, 1.0]])
+    cols = np.array([[255, 0, 0], [0, 0, 255], [0, 255, 0]], np.uint8)
+    assert m.add(pts, cols) == 2 and len(m) == 2
+    assert m.add(pts[:1], cols[:1]) == 0
+    np.testing.assert_array_equal(m.counts, [3, 1])
+    path = m.write_ply(tmp_path / "map.ply")
+    xyz, rgb = read_ply(path)
+    np.testing.assert_allclose(xyz, m.points, atol=1e-6)
+    np.testing.assert_array_equal(rgb, m.colors)
+    assert path.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\n")
+
+
+def test_icp_recovers_a_known_offset():
+    rng = np.random.default_rng(0)
+    # A structured cloud: three faces of a box, as the cubes give.
+    a = rng.uniform(0, 2, (3000, 2))
+    cloud = np.vstack([np.column_stack([a[:1000], np.zeros(1000)]),
+                       np.column_stack([np.zeros(1000), a[1000:2000]]),
+                       np.column_stack([a[2000:, 0], np.zeros(1000), a[2000:, 1]])])
+    m = VoxelMap(0.02)
+    m.add(cloud, np.zeros((len(cloud), 3)))
+    offset = np.array([0.05, -0.04, 0.03])
+    pose = m.align(cloud + offset)
+    np.testing.assert_allclose(pose[:3, 3], -offset, atol=5e-3)
+    np.testing.assert_allclose(pose[:3, :3], np.eye(3), atol=5e-3)

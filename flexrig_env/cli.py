@@ -61,8 +61,9 @@ def _policy(env, agent: str, spec: str):
     if spec == "reference":
         return ReferenceController(env, agent)
     if spec.endswith(".zip"):
-        raise ValueError(f"--{agent} {spec!r}: SB3 checkpoints are not supported by this version yet; "
-                         f"use one of {list(POLICY_CHOICES)}")
+        from flexrig_env.policies import SB3Policy
+
+        return SB3Policy.load(spec)  # a trusted file only: SB3 checkpoints are pickles
     raise ValueError(f"--{agent} {spec!r}: expected one of {list(POLICY_CHOICES)} or an SB3 checkpoint .zip")
 
 
@@ -98,12 +99,14 @@ def fly(args: argparse.Namespace) -> int:
     if args.rerun:
         raise ValueError("--rerun: Rerun recordings are not available in this version")
 
-    env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array",
+    action_type = args.action_type or run.get("action_type", "thrust_torque")
+    env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array", action_type=action_type,
                                    perception=None if perception == "none" else perception)
     policies = {"leader": _policy(env, "leader", leader), "follower": _policy(env, "follower", follower)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_table = {"seed": seed, "leader": leader, "follower": follower, "perception": perception,
+                 "action_type": action_type,
                  "control_rate": env.control_rate, "physics_dt": env.sim.physics_dt,
                  "flexrig_env": flexrig_env.__version__}
     atomic_write_text(out / "config.toml", dump_toml({**scenario.to_dict(), "run": run_table}))
@@ -296,8 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--baseline", type=float, help="Dy in metres")
     f.add_argument("--duration", type=float, help="seconds")
     f.add_argument("--seed", type=int)
-    f.add_argument("--leader", help=f"policy: {' | '.join(POLICY_CHOICES)} (default mpc)")
-    f.add_argument("--follower", help=f"policy: {' | '.join(POLICY_CHOICES)} (default mpc)")
+    f.add_argument("--leader", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip (default mpc)")
+    f.add_argument("--follower", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip (default mpc)")
+    f.add_argument("--action-type", help="thrust_torque | rotor_speeds | thrust_rates (default thrust_torque; "
+                   "an SB3 checkpoint needs the one it was trained with)")
     f.add_argument("--perception", help=f"{' | '.join(PERCEPTION_CHOICES)} (default sfm)")
     f.add_argument("--out", default="runs/latest", help="run folder (default runs/latest)")
     f.add_argument("--video", action="store_true", help="write cameras.mp4 (both onboard streams, matches drawn)")

@@ -119,3 +119,20 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["map"]["points"] == len(xyz) and metrics["map"]["keyframes"] >= 2
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
+
+
+def test_fly_with_an_sb3_follower(tmp_path):
+    sb3 = pytest.importorskip("stable_baselines3", reason="the RL parts need the [rl] extra")
+    import gymnasium
+
+    env = gymnasium.make("FlexRig/Follower-v0", perception=None, action_type="thrust_rates")
+    model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=32, seed=0, device="cpu")
+    model.learn(64)
+    ckpt = tmp_path / "ppo_follower.zip"
+    model.save(str(ckpt))
+    out = tmp_path / "run"
+    code = main(["fly", "--duration", "0.5", "--out", str(out), "--quiet", "--perception", "none",
+                 "--action-type", "thrust_rates", "--leader", "reference", "--follower", str(ckpt)])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["follower"] == str(ckpt) and metrics["complete"]

@@ -1,0 +1,122 @@
+"""One policy interface for every agent, and ``rollout`` to compare policies on the same seeds.
+
+A policy has ``reset(seed=None)`` and ``act(observation, info) -> action``. Implementations:
+:class:`~flexrig_env.controllers.MPCPolicy` (the reference policy),
+:class:`~flexrig_env.controllers.ReferenceController` (geometric tracking), :class:`RandomPolicy`
+and :class:`SB3Policy` (a trained Stable-Baselines3 model). Any agent can be flown by any of them
+in the same loop; everything a policy needs arrives through ``(observation, info)``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from flexrig_env.controllers import MPCPolicy, ReferenceController
+from flexrig_env.metrics import FlightRecorder, formation_metrics
+
+__all__ = ["MPCPolicy", "Policy", "RandomPolicy", "ReferenceController", "SB3Policy", "rollout"]
+
+
+class Policy(Protocol):
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray: ...
+
+
+class RandomPolicy:
+    """Uniform random actions from the agent's action space, seeded by ``reset(seed)``."""
+
+    def __init__(self, env: Any, agent: str) -> None:
+        self.space = env.action_space(agent)
+        self.space.seed(None)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.space.seed(seed)
+
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
+        return self.space.sample()
+
+
+class SB3Policy:
+    """A trained Stable-Baselines3 model as a policy (deterministic actions by default).
+
+    SB3 model files are zip archives holding pickles: loading one runs code from it. Load only
+    files you trust (your own training runs, the checkpoints shipped in ``baselines/``).
+    """
+
+    def __init__(self, model: Any, deterministic: bool = True) -> None:
+        self.model = model
+        self.deterministic = deterministic
+
+    @classmethod
+    def load(cls, path: str | Path, algorithm: str | None = None, deterministic: bool = True) -> SB3Policy:
+        """Load ``path`` (a ``.zip`` saved by SB3); ``algorithm`` ("PPO", "SAC", ...) is read from
+        the file name when omitted (``ppo_follower.zip``)."""
+        try:
+            import stable_baselines3 as sb3
+        except ImportError:
+            raise ValueError("SB3Policy needs stable-baselines3: pip install 'flexrig-env[rl]'") from None
+        path = Path(path)
+        if not path.exists():
+            raise ValueError(f"SB3 checkpoint {str(path)!r} does not exist")
+        name = (algorithm or path.stem.split("_")[0]).upper()
+        if not hasattr(sb3, name):
+            raise ValueError(f"unknown SB3 algorithm {name!r} for {path.name}; pass algorithm='PPO' or 'SAC'")
+        return cls(getattr(sb3, name).load(str(path), device="cpu"), deterministic)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless (no recurrent policies here)."""
+
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
+        action, _ = self.model.predict(observation, deterministic=self.deterministic)
+        return np.asarray(action, dtype=np.float32)
+
+
+def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | None = None) -> list[dict[str, Any]]:
+    """Fly one episode per seed with ``policies`` (agent -> policy); per-episode metrics.
+
+    Each entry: ``seed``, ``steps``, ``return`` and ``reward_terms`` (summed per agent), the formation
+    metrics of :func:`~flexrig_env.metrics.formation_metrics` (baseline RMSE, roll/pitch/yaw mean
+    absolute differences, overlap min/mean, ...), the ``termination_reason`` and ``truncated``, the
+    map's size when perception is on, and the mean compute time per step of each agent's policy.
+    """
+    missing = [a for a in env.possible_agents if a not in policies]
+    if missing:
+        raise ValueError(f"no policy for agent(s) {missing}")
+    results = []
+    for seed in seeds:
+        obs, infos = env.reset(seed=int(seed))
+        for p in policies.values():
+            p.reset(int(seed))
+        rec = FlightRecorder()
+        rec.record(infos)
+        returns = {a: 0.0 for a in env.possible_agents}
+        terms = {a: {} for a in env.possible_agents}
+        compute = {a: 0.0 for a in env.possible_agents}
+        steps, truncated = 0, False
+        while env.agents and (max_steps is None or steps < max_steps):
+            actions = {}
+            for a in env.agents:
+                start = time.perf_counter()
+                actions[a] = policies[a].act(obs[a], infos[a])
+                compute[a] += time.perf_counter() - start
+            obs, rewards, _, truncs, infos = env.step(actions)
+            steps += 1
+            rec.record(infos, rewards)
+            for a in env.possible_agents:
+                returns[a] += rewards[a]
+                for k, v in infos[a]["reward_terms"].items():
+                    terms[a][k] = terms[a].get(k, 0.0) + v
+            truncated = any(truncs.values())
+        entry = {"seed": int(seed), "steps": steps, "return": returns, "reward_terms": terms,
+                 "termination_reason": infos["leader"]["termination_reason"], "truncated": truncated,
+                 "compute_ms_per_step": {a: 1e3 * compute[a] / max(steps, 1) for a in compute},
+                 **formation_metrics(rec.arrays())}
+        if "map" in infos["leader"]:
+            entry["map_points"] = infos["leader"]["map"]["points"]
+        results.append(entry)
+    return results

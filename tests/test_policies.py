@@ -1,0 +1,105 @@
+"""Policies swap freely per agent; rollout metrics; SB3 round trip; the training script's smoke run."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.policies import MPCPolicy, RandomPolicy, ReferenceController, SB3Policy, rollout
+
+sb3 = pytest.importorskip("stable_baselines3", reason="the RL parts need the [rl] extra")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A PPO follower trained for a few hundred steps (behaviour is not the point: plumbing is)."""
+    import gymnasium
+
+    env = gymnasium.make("FlexRig/Follower-v0", perception=None, action_type="thrust_rates")
+    model = sb3.PPO("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, device="cpu")
+    model.learn(256)
+    path = tmp_path_factory.mktemp("ckpt") / "ppo_follower.zip"
+    model.save(str(path))
+    return model, path
+
+
+def test_sb3_policy_round_trip_acts_identically(tiny_model):
+    model, path = tiny_model
+    loaded = SB3Policy.load(path)
+    direct = SB3Policy(model)
+    env = flexrig_env.parallel_env(perception=None, action_type="thrust_rates")
+    obs, infos = env.reset(seed=3)
+    for _ in range(20):
+        a1 = loaded.act(obs["follower"], infos["follower"])
+        a2 = direct.act(obs["follower"], infos["follower"])
+        np.testing.assert_array_equal(a1, a2)
+        obs, *_ , infos = env.step({"leader": np.zeros(4, np.float32), "follower": a1})
+        if not env.agents:
+            break
+
+
+def test_sb3_load_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        SB3Policy.load(tmp_path / "nope_follower.zip")
+    bogus = tmp_path / "xyz_follower.zip"
+    bogus.write_bytes(b"")
+    with pytest.raises(ValueError, match="unknown SB3 algorithm 'XYZ'"):
+        SB3Policy.load(bogus)
+
+
+@pytest.mark.parametrize("pairing", ["mpc+sb3", "sb3+sb3", "reference+random"])
+def test_policies_swap_in_the_parallel_loop(tiny_model, pairing):
+    model, _ = tiny_model
+    env = flexrig_env.parallel_env(perception=None, action_type="thrust_rates", max_cycles=40)
+    make = {"mpc": lambda a: MPCPolicy(env, a), "sb3": lambda a: SB3Policy(model),
+            "reference": lambda a: ReferenceController(env, a), "random": lambda a: RandomPolicy(env, a)}
+    lead, fol = pairing.split("+")
+    results = rollout(env, {"leader": make[lead]("leader"), "follower": make[fol]("follower")}, seeds=[0])
+    r = results[0]
+    assert r["steps"] >= 1 and set(r["compute_ms_per_step"]) == {"leader", "follower"}
+    assert all(v >= 0 for v in r["compute_ms_per_step"].values())
+
+
+def test_rollout_metrics_on_a_hand_checkable_case():
+    """Two reference controllers hovering in formation: nothing moves, every step is rewarded the same."""
+    env = flexrig_env.parallel_env(scenario="hover", perception=None, max_cycles=150)
+    pol = {a: ReferenceController(env, a) for a in env.possible_agents}
+    res = rollout(env, pol, seeds=[0, 1])
+    assert [r["seed"] for r in res] == [0, 1]
+    for r in res:
+        assert r["steps"] == 150 and r["truncated"] and r["termination_reason"] is None
+        w = env.reward_weights
+        for agent in env.possible_agents:
+            terms = r["reward_terms"][agent]
+            assert r["return"][agent] == pytest.approx(sum(getattr(w, k) * v for k, v in terms.items()), rel=1e-9)
+            # formation term in (0, 1] per step: the sum is at most the step count
+            assert 0 < terms["formation"] <= 150
+        assert r["baseline_rmse"] < 0.05 and r["yaw_mad"] < 0.05
+    # Different seeds perturb the start differently.
+    assert res[0]["return"]["leader"] != res[1]["return"]["leader"]
+
+
+def test_rollout_needs_every_agent():
+    env = flexrig_env.parallel_env(perception=None)
+    with pytest.raises(ValueError, match="no policy for agent"):
+        rollout(env, {"leader": ReferenceController(env, "leader")}, seeds=[0])
+
+
+@pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml"])
+def test_training_script_smoke(tmp_path, config):
+    out = tmp_path / "train"
+    proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
+                           str(ROOT / "baselines" / "configs" / config), "--timesteps", "300", "--out", str(out),
+                           "--eval-episodes", "1"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    model = config.replace(".toml", ".zip")
+    for name in (model, "config.toml", "progress.csv", "evaluation.json"):
+        assert (out / name).exists(), name
+    env = flexrig_env.parallel_env(perception=None, action_type="thrust_rates")
+    obs, infos = env.reset(seed=0)
+    action = SB3Policy.load(out / model).act(obs["follower"], infos["follower"])
+    assert action.shape == (4,) and np.isfinite(action).all()

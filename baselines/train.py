@@ -4,7 +4,8 @@
 
 Writes into ``--out``: the final model (``<config name>.zip``, e.g. ``ppo_follower.zip``), periodic
 checkpoints, the config used, SB3's progress log (``progress.csv``; TensorBoard event files too
-when tensorboard is installed) and ``evaluation.json`` (the trained policy flown on held-out seeds by ``flexrig_env.policies.rollout``).
+when tensorboard is installed) and ``evaluation.json`` (the trained policy flown on held-out seeds
+by ``flexrig_env.policies.rollout``).
 """
 
 from __future__ import annotations

@@ -306,9 +306,16 @@ def _hover() -> Scenario:
     )
 
 
+def _paper_in_formation() -> Scenario:
+    return Scenario(name="paper_in_formation",
+                    initial=InitialConditions(follower=DronePose((0.0, -1.0, 2.0), 0.0)))
+
+
 BUILTIN_SCENARIOS = {
     "paper_sinusoid": (_paper_sinusoid, "The paper's experiment: sinusoidal leader path, Dy = 1 m, "
                                         "follower taking off 4 m behind with yaw pi/2."),
+    "paper_in_formation": (_paper_in_formation, "The paper's path with both drones starting in formation "
+                                                "(the RL baselines' training task: no take-off and join)."),
     "hover": (_hover, "Both drones hovering in formation at the start; no path motion."),
 }
 

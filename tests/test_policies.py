@@ -103,3 +103,16 @@ def test_training_script_smoke(tmp_path, config):
     obs, infos = env.reset(seed=0)
     action = SB3Policy.load(out / model).act(obs["follower"], infos["follower"])
     assert action.shape == (4,) and np.isfinite(action).all()
+
+
+def test_benchmark_script_writes_table_json_and_plots(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "benchmark.py"), "--episodes", "1",
+                           "--duration", "3", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    md = (tmp_path / "benchmark.md").read_text()
+    assert md.startswith("| follower |") and "| mpc |" in md and "| random |" in md
+    import json
+
+    summary = json.loads((tmp_path / "benchmark.json").read_text())["summary"]
+    assert summary["mpc"]["crashes"] == 0 and summary["mpc"]["episodes"] == 1
+    assert (tmp_path / "benchmark.png").stat().st_size > 0

@@ -95,21 +95,38 @@ class WorldSpec:
 class PathSpec:
     """The leader's reference path.
 
-    ``"sinusoid"`` (the paper's): from ``start`` (the leader's initial position), advance along the
-    heading at ``speed`` while oscillating with ``amplitude`` and ``period`` along ``axis``
-    (``"lateral"``: world y, perpendicular to the heading; ``"vertical"``: world z). The reference
-    yaw is ``heading`` throughout, so the cameras keep looking at the structure.
+    All paths start at the leader's initial position and keep the reference yaw ``heading``, so the
+    cameras keep looking at the structure; ``speed`` (m/s) is the speed along the path.
+
+    - ``"sinusoid"`` (the paper's): advance along the heading while oscillating with ``amplitude``
+      and ``period`` along ``axis`` (``"lateral"``: perpendicular to the heading; ``"vertical"``).
+    - ``"circle"``: a horizontal circle of ``radius`` whose centre lies to the leader's left.
+    - ``"waypoints"``: straight segments through ``waypoints`` (offsets from the start, m), then hold.
+    - ``"lawnmower"``: ``lanes`` back-and-forth lanes of ``lane_length`` along the heading,
+      ``lane_spacing`` apart, stepping to the right.
     """
 
-    kind: Literal["sinusoid"] = "sinusoid"
+    kind: Literal["sinusoid", "circle", "waypoints", "lawnmower"] = "sinusoid"
     speed: float = 0.15
     amplitude: float = 1.0
     period: float = 20.0
     axis: Literal["lateral", "vertical"] = "lateral"
     heading: float = 0.0
+    radius: float = 2.0
+    waypoints: tuple[tuple[float, float, float], ...] = ()
+    lanes: int = 3
+    lane_length: float = 4.0
+    lane_spacing: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(self.kind in ("sinusoid",), "path.kind", self.kind, "'sinusoid'")
+        kinds = ("sinusoid", "circle", "waypoints", "lawnmower")
+        _check(self.kind in kinds, "path.kind", self.kind, f"one of {list(kinds)}")
+        _check(math.isfinite(self.radius) and self.radius > 0, "path.radius", self.radius, "> 0")
+        _check(self.kind != "waypoints" or len(self.waypoints) >= 1, "path.waypoints", self.waypoints,
+               "at least one (x, y, z) offset for kind 'waypoints'")
+        _check(self.lanes >= 1 and self.lane_length > 0 and self.lane_spacing >= 0,
+               "path.lanes/lane_length/lane_spacing", (self.lanes, self.lane_length, self.lane_spacing),
+               "lanes >= 1, lane_length > 0, lane_spacing >= 0")
         _check(self.axis in ("lateral", "vertical"), "path.axis", self.axis, "'lateral' or 'vertical'")
         _check(math.isfinite(self.speed) and self.speed >= 0, "path.speed", self.speed, ">= 0")
         _check(math.isfinite(self.amplitude) and self.amplitude >= 0, "path.amplitude", self.amplitude, ">= 0")
@@ -260,17 +277,55 @@ class PathEvaluator:
 
     def __init__(self, scenario: Scenario) -> None:
         p = scenario.path
+        self.kind = p.kind
         self.heading = p.heading
         self.start = np.asarray(scenario.initial.leader.position, dtype=float)
         self.forward = np.array([math.cos(p.heading), math.sin(p.heading), 0.0])
-        self.side = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0]) if p.axis == "lateral" \
-            else np.array([0.0, 0.0, 1.0])
+        self.left = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0])
+        self.side = self.left if p.axis == "lateral" else np.array([0.0, 0.0, 1.0])
         self.speed, self.amplitude = p.speed, p.amplitude
         self.omega = 2.0 * math.pi / p.period
+        self.radius = p.radius
         self._constants = (tuple(self.start.tolist()), tuple(self.forward.tolist()), tuple(self.side.tolist()))
+        if p.kind in ("waypoints", "lawnmower"):
+            if p.kind == "waypoints":
+                offsets = [np.asarray(w, dtype=float) for w in p.waypoints]
+            else:
+                offsets, at = [], np.zeros(3)
+                for lane in range(p.lanes):
+                    at = at + (1 if lane % 2 == 0 else -1) * p.lane_length * self.forward
+                    offsets.append(at.copy())
+                    if lane < p.lanes - 1:
+                        at = at - p.lane_spacing * self.left
+                        offsets.append(at.copy())
+            self._nodes = np.vstack([self.start] + [self.start + o for o in offsets])
+            seg = np.diff(self._nodes, axis=0)
+            self._seg_len = np.linalg.norm(seg, axis=1)
+            self._seg_dir = seg / np.maximum(self._seg_len[:, None], 1e-12)
+            self._seg_t = np.concatenate([[0.0], np.cumsum(self._seg_len / max(p.speed, 1e-12))])
 
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         tt = np.asarray(t, dtype=float)[..., None]
+        if self.kind == "circle":
+            w = self.speed / self.radius
+            s, c = np.sin(w * tt), np.cos(w * tt)
+            r, f, left = self.radius, self.forward, self.left
+            pos = self.start + r * left + r * (f * s - left * c)
+            vel = r * w * (f * c + left * s)
+            acc = r * w * w * (-f * s + left * c)
+            return pos, vel, acc, self.heading
+        if self.kind in ("waypoints", "lawnmower"):
+            flat = np.atleast_1d(np.asarray(t, dtype=float))
+            k = np.clip(np.searchsorted(self._seg_t, flat, side="right") - 1, 0, len(self._seg_len) - 1)
+            done = flat >= self._seg_t[-1]
+            along = np.minimum(flat - self._seg_t[k], self._seg_len[k] / max(self.speed, 1e-12)) * self.speed
+            pos = self._nodes[k] + self._seg_dir[k] * along[:, None]
+            pos[done] = self._nodes[-1]
+            vel = self._seg_dir[k] * self.speed
+            vel[done] = 0.0
+            acc = np.zeros_like(pos)
+            shape = np.shape(t) + (3,)
+            return pos.reshape(shape), vel.reshape(shape), acc.reshape(shape), self.heading
         s, c = np.sin(self.omega * tt), np.cos(self.omega * tt)
         a, w = self.amplitude, self.omega
         pos = self.start + self.forward * (self.speed * tt) + self.side * (a * s)
@@ -281,6 +336,9 @@ class PathEvaluator:
     def sample(self, t: float, horizons: tuple[float, ...]) -> tuple[list[list[float]], list[float], list[float]]:
         """Pure-Python evaluation for the env's hot path: positions at ``t + h`` for each horizon,
         and the velocity and acceleration at ``t``, as lists."""
+        if self.kind != "sinusoid":
+            pos, vel, acc, _ = self(t + np.asarray(horizons))
+            return pos.tolist(), vel[0].tolist(), acc[0].tolist()
         (sx, sy, sz), (fx, fy, fz), (ux, uy, uz) = self._constants
         v, a, w = self.speed, self.amplitude, self.omega
         positions = []

@@ -117,3 +117,46 @@ def test_exported_scene_reloads_as_the_simulated_model(tmp_path):
     for name in ("geom_pos", "geom_size", "body_mass", "body_inertia", "actuator_gear", "cam_quat", "cam_pos"):
         np.testing.assert_allclose(getattr(reloaded, name), getattr(flown, name), rtol=1e-5, atol=1e-9)
     assert reloaded.opt.timestep == flown.opt.timestep
+
+
+@pytest.mark.parametrize("path", [
+    dict(kind="circle", radius=1.5, speed=0.4),
+    dict(kind="waypoints", waypoints=((2.0, 0.0, 0.0), (2.0, 1.0, 0.5)), speed=0.5),
+    dict(kind="lawnmower", lanes=3, lane_length=2.0, lane_spacing=1.0, speed=0.5),
+])
+def test_path_kinds_start_at_the_leader_and_are_consistent(path):
+    from flexrig_env.scenario import PathSpec
+
+    sc = Scenario().replace(path=PathSpec(**path))
+    pos0 = sc.reference(0.0)[0]
+    np.testing.assert_allclose(pos0, sc.initial.leader.position, atol=1e-12)
+    h = 1e-5
+    for t in (0.7, 3.3):  # away from corners: velocity is the derivative of position
+        v_fd = (sc.reference(t + h)[0] - sc.reference(t - h)[0]) / (2 * h)
+        np.testing.assert_allclose(v_fd, sc.reference(t)[1], atol=1e-5)
+        assert np.linalg.norm(sc.reference(t)[1]) == pytest.approx(path["speed"], rel=1e-6)
+    # The TOML round trip keeps the path.
+    assert Scenario.from_dict(__import__("tomllib").loads(sc.to_toml())) == sc
+
+
+def test_waypoint_paths_end_and_hold():
+    from flexrig_env.scenario import PathSpec
+
+    sc = Scenario().replace(path=PathSpec(kind="lawnmower", lanes=2, lane_length=1.0, lane_spacing=0.5, speed=0.5))
+    end = np.asarray(sc.initial.leader.position) + [0.0, -0.5, 0.0]  # out 1 m, right 0.5 m, back 1 m
+    np.testing.assert_allclose(sc.reference(100.0)[0], end, atol=1e-12)
+    np.testing.assert_allclose(sc.reference(100.0)[1], 0.0)
+    with pytest.raises(ValueError, match=r"path\.waypoints"):
+        PathSpec(kind="waypoints")
+
+
+def test_reference_controller_flies_a_circle():
+    from flexrig_env.controllers import ReferenceController
+    from flexrig_env.scenario import PathSpec
+    from helpers import fly
+
+    sc = builtin_scenario("paper_in_formation").replace(path=PathSpec(kind="circle", radius=1.5, speed=0.3))
+    env = flexrig_env.parallel_env(scenario=sc, perception=None, max_cycles=600)
+    log = fly(env, {a: ReferenceController(env, a) for a in env.possible_agents}, 600)
+    err = [np.linalg.norm(e["leader"]["position"] - e["leader"]["reference"]["position"]) for e in log[200:]]
+    assert log[-1]["leader"]["termination_reason"] is None and max(err) < 0.05

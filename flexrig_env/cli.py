@@ -96,8 +96,6 @@ def fly(args: argparse.Namespace) -> int:
         scenario = scenario.replace(duration=args.duration)
     if perception not in PERCEPTION_CHOICES:
         raise ValueError(f"--perception {perception!r}: expected one of {list(PERCEPTION_CHOICES)}")
-    if args.rerun:
-        raise ValueError("--rerun: Rerun recordings are not available in this version")
 
     action_type = args.action_type or run.get("action_type", "thrust_torque")
     env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array", action_type=action_type,
@@ -113,6 +111,11 @@ def fly(args: argparse.Namespace) -> int:
     export_scene(scenario, out, physics_dt=env.sim.physics_dt)
 
     video = _VideoWriter(out / "cameras.mp4", env.scenario.camera) if args.video else None
+    recording = None
+    if args.rerun:
+        from flexrig_env.rerun_log import RerunRecorder
+
+        recording = RerunRecorder(out / "run.rrd", env)
     recorder = FlightRecorder()
     mixer_inputs = {a: np.zeros(4) for a in env.possible_agents}
     complete, reason = False, None
@@ -124,6 +127,8 @@ def fly(args: argparse.Namespace) -> int:
         for pol in policies.values():
             pol.reset(seed)
         recorder.record(infos, None, mixer_inputs)
+        if recording is not None:
+            recording.log(0, infos)
         if not args.quiet:
             from tqdm import tqdm
 
@@ -139,6 +144,8 @@ def fly(args: argparse.Namespace) -> int:
             ticks += 1
             if video is not None and ticks % env.camera_period == 0:
                 video.add(env.camera_image("leader"), env.camera_image("follower"))
+            if recording is not None:
+                recording.log(ticks, infos)
             if bar is not None and ticks % 20 == 0:
                 t = infos["leader"]["time"]
                 bar.n = round(t, 2)
@@ -174,6 +181,10 @@ def fly(args: argparse.Namespace) -> int:
             save_png(out / "figures" / "chase_view.png", env.render())
         if video is not None:
             video.close()
+        if recording is not None:
+            recording.close()
+            metrics["rerun_image_frames"] = recording.frames
+            write_json(out / "metrics.json", metrics)
         env.close()
     if not args.quiet:
         print(_summary(metrics, out))

@@ -68,7 +68,6 @@ def test_bad_scenario_file_gives_the_documented_error(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, match", [
-    (["--rerun"], "not available in this version"),
     (["--leader", "genius"], "expected one of"),
 ])
 def test_missing_capabilities_fail_clearly(tmp_path, capsys, args, match):
@@ -136,3 +135,13 @@ def test_fly_with_an_sb3_follower(tmp_path):
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["follower"] == str(ckpt) and metrics["complete"]
+
+
+def test_fly_writes_a_rerun_recording(tmp_path):
+    pytest.importorskip("rerun", reason="Rerun recordings need the [viz] extra")
+    out = tmp_path / "run"
+    assert main(["fly", "--duration", "1", "--out", str(out), "--rerun", *FAST]) == 0
+    data = (out / "run.rrd").read_bytes()
+    assert data[:4] == b"RRF2" and len(data) > 20_000  # Rerun's file magic; images and poses inside
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["rerun_image_frames"] == 6  # 1 s at 5 Hz, plus the first

@@ -150,6 +150,10 @@ def test_invalid_config():
         MPCConfig(horizon=0)
     with pytest.raises(ValueError, match="solver"):
         MPCConfig(solver="snopt")
+    with pytest.raises(ValueError, match="attitude_weight"):
+        MPCConfig(attitude_weight=-1.0)
+    with pytest.raises(ValueError, match="max_speed"):
+        MPCConfig(max_speed=0.0)
     with pytest.raises(ValueError, match="unknown agent"):
         MPCPolicy(flexrig_env.parallel_env(), "wingman")
 

@@ -93,6 +93,15 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.solver must be 'sqp' or 'ipopt', got {self.solver!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 0):
             raise ValueError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
+        if len(self.position_weight) != 3 or not all(np.isfinite(w) and w >= 0 for w in self.position_weight):
+            raise ValueError(f"MPCConfig.position_weight must be 3 finite numbers >= 0, got {self.position_weight!r}")
+        for name in ("velocity_weight", "attitude_weight", "join_attitude_weight", "rate_weight", "input_rate_weight"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"MPCConfig.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("max_speed", "max_rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
 
 @dataclass

@@ -4,6 +4,7 @@
     flexrig fly --scenario my_site.toml --baseline 2.0 --out runs/site --video
     flexrig evaluate runs/site          # recompute metrics.json from trajectory.csv
     flexrig scenarios                   # list the built-in scenarios
+    flexrig bench [env|mpc|reconstruction]   # the benchmarks (from a source checkout)
 
 A run folder holds ``config.toml`` (the resolved scenario plus a ``[run]`` table: ``flexrig fly
 --scenario runs/x/config.toml`` flies it again exactly), ``scene.xml`` (the MJCF flown, with its
@@ -292,6 +293,27 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return {name: body[:, j] for j, name in enumerate(header)}
 
 
+BENCHMARKS = {"env": "env_throughput.py", "mpc": "mpc_solve.py", "reconstruction": "reconstruction.py"}
+
+
+def bench(args: argparse.Namespace) -> int:
+    """Run the benchmark scripts of a source checkout (they write JSON under benchmarks/results/)."""
+    import subprocess
+
+    folder = Path(args.benchmarks) if args.benchmarks else Path(__file__).resolve().parents[1] / "benchmarks"
+    names = list(BENCHMARKS) if args.which == "all" else [args.which]
+    missing = [BENCHMARKS[n] for n in names if not (folder / BENCHMARKS[n]).exists()]
+    if missing:
+        raise ValueError(f"benchmark scripts {missing} not found in {folder}: `flexrig bench` runs from a source "
+                         "checkout (pip install -e .), or pass --benchmarks DIR")
+    for name in names:
+        print(f"== {name}: python {folder / BENCHMARKS[name]}", flush=True)
+        code = subprocess.call([sys.executable, str(folder / BENCHMARKS[name])], cwd=folder.parent)
+        if code != 0:
+            return code
+    return 0
+
+
 def scenarios(args: argparse.Namespace) -> int:
     from flexrig_env.scenario import BUILTIN_SCENARIOS
 
@@ -325,6 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=evaluate)
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(func=scenarios)
+    b = sub.add_parser("bench", help="run the speed and accuracy benchmarks (a source checkout)")
+    b.add_argument("which", nargs="?", default="all", choices=["all", *BENCHMARKS])
+    b.add_argument("--benchmarks", help="folder of the benchmark scripts (default: the checkout's benchmarks/)")
+    b.set_defaults(func=bench)
     return parser
 
 

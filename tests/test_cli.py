@@ -145,3 +145,16 @@ def test_fly_writes_a_rerun_recording(tmp_path):
     assert data[:4] == b"RRF2" and len(data) > 20_000  # Rerun's file magic; images and poses inside
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["rerun_image_frames"] == 6  # 1 s at 5 Hz, plus the first
+
+
+def test_bench_reports_missing_scripts_clearly(tmp_path, capsys):
+    assert main(["bench", "env", "--benchmarks", str(tmp_path)]) == 2
+    assert "env_throughput.py" in capsys.readouterr().err
+
+
+def test_bench_runs_a_benchmark_script(tmp_path):
+    (tmp_path / "benchmarks").mkdir()
+    script = tmp_path / "benchmarks" / "env_throughput.py"
+    script.write_text("import pathlib; pathlib.Path('ran.txt').write_text('yes')\n")
+    assert main(["bench", "env", "--benchmarks", str(tmp_path / "benchmarks")]) == 0
+    assert (tmp_path / "ran.txt").read_text() == "yes"  # run from the checkout's root

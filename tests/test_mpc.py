@@ -197,3 +197,18 @@ def test_mpc_flies_the_other_action_types(action_type):
     for agent in env.possible_agents:
         drift = np.linalg.norm(data[f"{agent}_position"] - data[f"{agent}_position"][0], axis=1)
         assert drift.max() < 0.05, (agent, action_type, drift.max())
+
+
+def test_centralized_mpc_holds_the_formation_with_coupled_attitudes():
+    from flexrig_env.controllers import CentralizedMPC
+
+    env = flexrig_env.parallel_env(scenario="paper_in_formation", perception=None, max_cycles=500)
+    pol = CentralizedMPC(env).policies()
+    data, infos, diag = _fly(env, pol, 500)
+    assert infos["leader"]["termination_reason"] is None and len(data["time"]) == 501
+    m = formation_metrics(data)
+    assert m["time_to_formation"] is not None
+    for axis in ("roll_mad", "pitch_mad", "yaw_mad"):
+        assert m[axis] <= 0.01, (axis, m[axis])
+    assert m["baseline_rmse"] <= 0.02 and m["leader_path_rmse"] < 0.05
+    assert diag[-1]["leader"]["success"] and diag[-1]["leader"] == diag[-1]["follower"]  # one solve for both

@@ -141,33 +141,28 @@ class MPCProblem:
         w_att = ca.SX.sym("w_att")
         mask = ca.SX.sym("mask", 3)
 
-        sq_p = np.sqrt(np.asarray(config.position_weight, dtype=float))
         residuals, gaps = [], [X[:, 0] - x0]
         for i in range(n):
             gaps.append(X[:, i + 1] - step(X[:, i], ca.mtimes(mixer, F[:, i])))
             prev = f_prev if i == 0 else F[:, i - 1]
-            residuals.append(np.sqrt(config.input_rate_weight) * ca.mtimes(mixer, F[:, i] - prev) / span)
-            xi = X[:, i + 1]
-            residuals.append(sq_p * (xi[0:3] - ref_p[:, i]))
-            residuals.append(np.sqrt(config.velocity_weight) * (xi[VEL] - ref_v[:, i]))
-            q, qr = xi[QUAT], ref_q[:, i]
-            vec = qr[0] * q[1:4] - q[0] * qr[1:4] - ca.cross(qr[1:4], q[1:4])  # vector part of qr* ⊗ q
-            residuals.append(ca.sqrt(w_att) * mask * vec)
-            residuals.append(np.sqrt(config.rate_weight) * xi[RATE])
-        r = ca.vertcat(*residuals)
+            residuals += _stage_residuals(config, mixer, span, X[:, i + 1], F[:, i], prev, ref_p[:, i], ref_v[:, i],
+                                          ref_q[:, i], w_att, mask)
         w = ca.vertcat(ca.vec(X), ca.vec(F))
         p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask)
-        g = ca.vertcat(*gaps)
-        self._cost = ca.Function("cost", [w, p], [0.5 * ca.dot(r, r)])
+        self._build(params, config, ca.vertcat(*residuals), w, p, ca.vertcat(*gaps), drones=1)
+
+    def _build(self, params: QuadrotorParams, config: MPCConfig, r, w, p, g, drones: int) -> None:
+        """Bounds and the solver for residuals ``r`` over variables ``w`` = [states..., thrusts...]."""
+        n = config.horizon
         nlp = {"x": w, "p": p, "f": 0.5 * ca.dot(r, r), "g": g}
         self.nw, self.np_, self.ng = w.shape[0], p.shape[0], g.shape[0]
-
         lbx = np.full((NX, n + 1), -np.inf)
         ubx = np.full((NX, n + 1), np.inf)
         lbx[VEL, 1:], ubx[VEL, 1:] = -config.max_speed, config.max_speed
         lbx[RATE, 1:], ubx[RATE, 1:] = -config.max_rate, config.max_rate
-        self.lbw = np.concatenate([lbx.ravel(order="F"), np.zeros(NU * n)])
-        self.ubw = np.concatenate([ubx.ravel(order="F"), np.full(NU * n, params.max_rotor_thrust)])
+        self.lbw = np.concatenate([np.tile(lbx.ravel(order="F"), drones), np.zeros(NU * n * drones)])
+        self.ubw = np.concatenate([np.tile(ubx.ravel(order="F"), drones),
+                                   np.full(NU * n * drones, params.max_rotor_thrust)])
         self.lbg = np.zeros(self.ng)
         self.ubg = np.zeros(self.ng)
 
@@ -243,6 +238,17 @@ class MPCProblem:
                          {"dynamics_gap": gap})
 
 
+def _stage_residuals(config: MPCConfig, mixer, span, xi, fi, prev, ref_p, ref_v, ref_q, w_att, mask) -> list:
+    """Least-squares residuals of one stage of one drone (Gauss-Newton uses their Jacobian)."""
+    q = xi[QUAT]
+    vec = ref_q[0] * q[1:4] - q[0] * ref_q[1:4] - ca.cross(ref_q[1:4], q[1:4])  # vector part of ref_q* ⊗ q
+    return [np.sqrt(config.input_rate_weight) * ca.mtimes(mixer, fi - prev) / span,
+            np.sqrt(np.asarray(config.position_weight, dtype=float)) * (xi[0:3] - ref_p),
+            np.sqrt(config.velocity_weight) * (xi[VEL] - ref_v),
+            ca.sqrt(w_att) * mask * vec,
+            np.sqrt(config.rate_weight) * xi[RATE]]
+
+
 def _cache_dir() -> Path:
     root = os.environ.get("FLEXRIG_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "flexrig_env")
     return Path(root) / "mpc"
@@ -277,3 +283,81 @@ def _compiled(solver: ca.Function, signature: str) -> tuple[ca.Function, str]:
         return ca.external("mpc", str(lib)), f"compiled ({lib})"
     except RuntimeError as exc:
         return solver, f"unavailable: loading {lib} failed ({exc})"
+
+
+class CentralizedMPCProblem(MPCProblem):
+    """Both drones in one NLP: the leader tracks the path, the follower the leader's own decision
+    variables plus the offset, and the vision constraint ``vec(q_L* ⊗ q_F)`` couples their attitudes
+    at every stage (the paper's Eq. 13 exactly, still as a soft penalty).
+
+    Variables ``[X_leader, X_follower, F_leader, F_follower]``; parameters ``[x0_L, x0_F, path
+    positions, path velocities, path yaw quaternions, offsets (N, 3), f_prev_L, f_prev_F, w_att]``.
+    """
+
+    def __init__(self, params: QuadrotorParams, config: MPCConfig | None = None) -> None:
+        self.params = params
+        self.config = config = config or MPCConfig()
+        n = self.n = config.horizon
+        step = rk4_step(params, config.dt)
+        mixer = params.mixer
+        lo, hi = params.input_bounds
+        span = hi - lo
+        XL, XF = ca.SX.sym("XL", NX, n + 1), ca.SX.sym("XF", NX, n + 1)
+        FL, FF = ca.SX.sym("FL", NU, n), ca.SX.sym("FF", NU, n)
+        x0L, x0F = ca.SX.sym("x0L", NX), ca.SX.sym("x0F", NX)
+        ref_p, ref_v, ref_q = ca.SX.sym("ref_p", 3, n), ca.SX.sym("ref_v", 3, n), ca.SX.sym("ref_q", 4, n)
+        offset = ca.SX.sym("offset", 3, n)
+        fpL, fpF = ca.SX.sym("fpL", NU), ca.SX.sym("fpF", NU)
+        w_att = ca.SX.sym("w_att")
+        yaw_only, full = np.array([0.0, 0.0, 1.0]), np.ones(3)
+        residuals, gaps = [], [XL[:, 0] - x0L, XF[:, 0] - x0F]
+        for i in range(n):
+            gaps += [XL[:, i + 1] - step(XL[:, i], ca.mtimes(mixer, FL[:, i])),
+                     XF[:, i + 1] - step(XF[:, i], ca.mtimes(mixer, FF[:, i]))]
+            pl, pf = (fpL, fpF) if i == 0 else (FL[:, i - 1], FF[:, i - 1])
+            xl = XL[:, i + 1]
+            residuals += _stage_residuals(config, mixer, span, xl, FL[:, i], pl, ref_p[:, i], ref_v[:, i],
+                                          ref_q[:, i], config.attitude_weight, yaw_only)
+            residuals += _stage_residuals(config, mixer, span, XF[:, i + 1], FF[:, i], pf, xl[0:3] + offset[:, i],
+                                          xl[VEL], xl[QUAT], w_att, full)
+        w = ca.vertcat(ca.vec(XL), ca.vec(XF), ca.vec(FL), ca.vec(FF))
+        p = ca.vertcat(x0L, x0F, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), ca.vec(offset), fpL, fpF, w_att)
+        self._build(params, config, ca.vertcat(*residuals), w, p, ca.vertcat(*gaps), drones=2)
+
+    def pack(self, x0_leader, x0_follower, ref_p, ref_v, ref_q, offsets, f_prev_leader, f_prev_follower,
+             w_att) -> np.ndarray:
+        return np.concatenate([x0_leader, x0_follower, np.ravel(ref_p), np.ravel(ref_v), np.ravel(ref_q),
+                               np.ravel(offsets), f_prev_leader, f_prev_follower, [w_att]])
+
+    def initial_guess(self, x0_leader: np.ndarray, x0_follower: np.ndarray) -> np.ndarray:
+        hover = np.full(NU, self.params.hover_thrust / NU)
+        return np.concatenate([np.tile(x0_leader, self.n + 1), np.tile(x0_follower, self.n + 1),
+                               np.tile(hover, 2 * self.n)])
+
+    def split(self, w: np.ndarray):
+        """((leader states, follower states), (leader thrusts, follower thrusts))."""
+        ns, nf = NX * (self.n + 1), NU * self.n
+        xs = (w[:ns].reshape(self.n + 1, NX), w[ns:2 * ns].reshape(self.n + 1, NX))
+        fs = (w[2 * ns:2 * ns + nf].reshape(self.n, NU), w[2 * ns + nf:].reshape(self.n, NU))
+        return xs, fs
+
+    def shift(self, w: np.ndarray) -> np.ndarray:
+        (xl, xf), (fl, ff) = self.split(w)
+        move = [np.vstack([a[1:], a[-1:]]).ravel() for a in (xl, xf, fl, ff)]
+        return np.concatenate(move)
+
+    def solve_both(self, params: np.ndarray, guess: np.ndarray):
+        """Solve; returns (success, status, iterations, seconds, w) and never raises."""
+        start = time.perf_counter()
+        try:
+            sol = self.solver(x0=guess, p=params, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        except RuntimeError as exc:
+            return False, f"exception: {exc}", 0, time.perf_counter() - start, guess
+        w = np.asarray(sol["x"]).ravel()
+        stats = self.solver.stats() if hasattr(self.solver, "stats") else {}
+        status = str(stats.get("return_status", "unknown"))
+        finite = bool(np.isfinite(w).all())
+        gap = float(np.abs(np.asarray(sol["g"])).max()) if finite else float("inf")
+        ok = finite and gap < MAX_DYNAMICS_GAP and (bool(stats.get("success", True))
+                                                    or status == "Maximum_Iterations_Exceeded")
+        return ok, status, int(stats.get("iter_count", -1)), time.perf_counter() - start, w

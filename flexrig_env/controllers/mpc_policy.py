@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from flexrig_env.controllers.dynamics import NU, QUAT, VEL
-from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
+from flexrig_env.controllers.mpc import CentralizedMPCProblem, MPCConfig, MPCProblem, MPCResult
 from flexrig_env.controllers.reference import _parallel_env
 from flexrig_env.rotations import yaw_quat
 from flexrig_env.scenario import PathEvaluator
@@ -196,13 +196,113 @@ class MPCPolicy:
             self.board.plans["leader"] = self._plan
 
     def _action(self, thrusts: np.ndarray, t: float) -> np.ndarray:
-        kind = self.actuation.action_type
-        if kind == "rotor_speeds":
-            omega = np.sqrt(np.clip(thrusts, 0.0, None) / self.params.thrust_coefficient)
-            return (2.0 * omega / self.params.max_rotor_speed - 1.0).astype(np.float32)
-        u = self.params.mixer @ thrusts
-        action = self.actuation.action_from_inputs(u)
-        if kind == "thrust_rates":
-            rates = self._plan.state_at(t + self.control_dt)[10:13] if self._plan is not None else np.zeros(3)
-            action = np.concatenate([action[:1], np.clip(rates / self.params.max_body_rate, -1.0, 1.0)])
-        return action.astype(np.float32)
+        return thrusts_to_action(self.actuation, self.params, thrusts, self._plan, t + self.control_dt)
+
+
+def thrusts_to_action(actuation, params, thrusts: np.ndarray, plan: Plan | None, t_next: float) -> np.ndarray:
+    """The env action for planned rotor thrusts, in the env's action type (body rates for
+    ``thrust_rates`` are the plan's at ``t_next``)."""
+    kind = actuation.action_type
+    if kind == "rotor_speeds":
+        omega = np.sqrt(np.clip(thrusts, 0.0, None) / params.thrust_coefficient)
+        return (2.0 * omega / params.max_rotor_speed - 1.0).astype(np.float32)
+    action = actuation.action_from_inputs(params.mixer @ thrusts)
+    if kind == "thrust_rates":
+        rates = plan.state_at(t_next)[10:13] if plan is not None else np.zeros(3)
+        action = np.concatenate([action[:1], np.clip(rates / params.max_body_rate, -1.0, 1.0)])
+    return action.astype(np.float32)
+
+
+def _state(info: dict[str, Any]) -> np.ndarray:
+    return np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])
+
+
+class CentralizedMPC:
+    """Both drones planned in one problem (:class:`~flexrig_env.controllers.mpc.CentralizedMPCProblem`).
+
+    ``CentralizedMPC(env).policies()`` returns a policy per agent; whichever acts first at a new
+    MPC period solves for both, from its own state and its partner's (``info["partner"]``).
+    """
+
+    def __init__(self, env: Any, config: MPCConfig | None = None) -> None:
+        par = _parallel_env(env)
+        self.config = config or MPCConfig()
+        self.params = par.scenario.quadrotor
+        self.scenario = par.scenario
+        self.actuation = par.actuation
+        self.control_dt = par.control_dt
+        self.path = PathEvaluator(par.scenario)
+        self.problem = CentralizedMPCProblem(self.params, self.config)
+        self._hover = np.full(NU, self.params.hover_thrust / NU)
+        self.reset()
+
+    def policies(self) -> dict[str, _CentralHandle]:
+        return {a: _CentralHandle(self, a) for a in ("leader", "follower")}
+
+    def reset(self, seed: int | None = None) -> None:
+        self.plans: dict[str, Plan] = {}
+        self._guess: np.ndarray | None = None
+        self._next_solve = -math.inf
+        self._f_prev = {a: self._hover.copy() for a in ("leader", "follower")}
+        self._vision = False
+        self.solves = 0
+        self.last_info: dict[str, Any] = {"status": "not started", "success": False, "solve_time": 0.0,
+                                          "iterations": 0, "fallback": None, "vision_active": False, "solve": 0}
+
+    def thrusts(self, agent: str, info: dict[str, Any]) -> np.ndarray:
+        t = float(info["time"])
+        if t + 1e-9 >= self._next_solve:
+            self._replan(t, agent, info)
+        plan = self.plans.get(agent)
+        thrusts = plan.thrust_at(t) if plan is not None else None
+        return self._hover if thrusts is None else thrusts
+
+    def _replan(self, t: float, agent: str, info: dict[str, Any]) -> None:
+        own, partner = _state(info), _state(info["partner"])
+        xl, xf = (own, partner) if agent == "leader" else (partner, own)
+        times = t + self.config.dt * np.arange(1, self.config.horizon + 1)
+        pos, vel, _, heading = self.path(times)
+        quat = np.tile(yaw_quat(heading), (len(times), 1))
+        offsets = np.array([self.scenario.formation_offset(s) for s in times])
+        if not self._vision:
+            self._vision = np.linalg.norm(xf[0:3] - (xl[0:3] + self.scenario.formation_offset(t))) < FORMATION_TOLERANCE
+        w_att = self.config.attitude_weight if self._vision else self.config.join_attitude_weight
+        params = self.problem.pack(xl, xf, pos, vel, quat, offsets, self._f_prev["leader"], self._f_prev["follower"],
+                                   w_att)
+        guess = self.problem.initial_guess(xl, xf) if self._guess is None else self._guess
+        ok, status, iterations, seconds, w = self.problem.solve_both(params, guess)
+        self._next_solve = t + self.config.dt - 1e-9
+        self.solves += 1
+        self._guess = self.problem.shift(w) if np.isfinite(w).all() else None
+        fallback = None
+        if ok:
+            (sl, sf), (fl, ff) = self.problem.split(w)
+            self.plans = {"leader": Plan(t, self.config.dt, sl, fl), "follower": Plan(t, self.config.dt, sf, ff)}
+            self._f_prev = {"leader": fl[0].copy(), "follower": ff[0].copy()}
+        elif all(p.thrust_at(t) is not None for p in self.plans.values()) and self.plans:
+            fallback = "previous_plan"
+        else:
+            fallback, self.plans = "hover", {}
+        self.last_info = {"status": status, "success": ok, "solve_time": seconds, "iterations": iterations,
+                          "fallback": fallback, "vision_active": self._vision, "solve": self.solves}
+
+
+class _CentralHandle:
+    """One agent's view of a :class:`CentralizedMPC` (the common policy interface)."""
+
+    def __init__(self, owner: CentralizedMPC, agent: str) -> None:
+        self.owner, self.agent = owner, agent
+
+    @property
+    def last_info(self) -> dict[str, Any]:
+        return self.owner.last_info
+
+    def reset(self, seed: int | None = None) -> None:
+        if self.agent == "leader":  # one reset for the pair
+            self.owner.reset(seed)
+
+    def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
+        o = self.owner
+        thrusts = o.thrusts(self.agent, info)
+        return thrusts_to_action(o.actuation, o.params, thrusts, o.plans.get(self.agent),
+                                 float(info["time"]) + o.control_dt)

@@ -143,7 +143,7 @@ class FlexRigParallelEnv(ParallelEnv):
 
     ``position`` (3,), ``quaternion`` (4,) (w, x, y, z), ``velocity`` (3,), ``angular_velocity``
     (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
-    yaw), ``partner`` (dict: the other drone's position, quaternion, velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``overlap``, ``baseline``
+    yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``overlap``, ``baseline``
     (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s).
 
     ## Arguments
@@ -572,7 +572,7 @@ class FlexRigParallelEnv(ParallelEnv):
                 "reference": {"position": np.array(ref_pos), "velocity": np.array(ref_vel),
                               "acceleration": np.array(path_acc), "yaw": ref_yaw},
                 "partner": {"position": qpos[1 - k, :3].copy(), "quaternion": qpos[1 - k, 3:].copy(),
-                            "velocity": qvel[1 - k, :3].copy()},
+                            "velocity": qvel[1 - k, :3].copy(), "angular_velocity": qvel[1 - k, 3:].copy()},
                 "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
                 "baseline": distance, "baseline_reference": dy, "time": t,
             }

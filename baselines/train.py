@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                  **cfg.get("algorithm_kwargs", {}))
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])
     model.set_logger(configure(str(out), formats))
-    every = max(total // 5, 1)
+    every = max(total // (5 * int(cfg.get("n_envs", 1))), 1)  # callback calls count vector-env steps
     name = Path(args.config).stem  # e.g. ppo_follower: SB3Policy.load reads the algorithm from it
     model.learn(total_timesteps=total, callback=CheckpointCallback(every, str(out / "checkpoints"), name_prefix=name))
     model.save(str(out / name))

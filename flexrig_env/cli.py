@@ -150,8 +150,9 @@ def fly(args: argparse.Namespace) -> int:
             if bar is not None and ticks % 20 == 0:
                 t = infos["leader"]["time"]
                 bar.n = round(t, 2)
+                points = f", map {infos['leader']['map']['points']} pts" if "map" in infos["leader"] else ""
                 bar.set_postfix_str(f"{t / (time.perf_counter() - wall):.1f}x real time, "
-                                    f"overlap {infos['leader']['overlap']:.2f}", refresh=True)
+                                    f"overlap {infos['leader']['overlap']:.2f}{points}", refresh=True)
         reason = infos["leader"]["termination_reason"]
         complete = True
     except (KeyboardInterrupt, _Stop):

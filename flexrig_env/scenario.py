@@ -183,6 +183,8 @@ class Scenario:
     """A complete mission: world, drones, cameras, path, baseline, start, duration.
 
     ``baseline`` is the paper's Dy (m): the follower's desired lateral offset from the leader.
+    ``odometry_noise`` (m) is the standard deviation of the noise on the baseline length that the
+    structure-from-motion pipeline takes from odometry as its scale (the paper's external source).
     ``baseline_schedule`` optionally changes it during flight: ``((t0, dy0), (t1, dy1), ...)`` holds
     ``dy_k`` from ``t_k`` on (piecewise constant), ``baseline`` before the first entry.
     """
@@ -190,6 +192,7 @@ class Scenario:
     name: str = "paper_sinusoid"
     duration: float = 40.0
     baseline: float = 1.0
+    odometry_noise: float = 0.0
     baseline_schedule: tuple[tuple[float, float], ...] = ()
     world: WorldSpec = field(default_factory=WorldSpec)
     path: PathSpec = field(default_factory=PathSpec)
@@ -201,6 +204,8 @@ class Scenario:
     def __post_init__(self) -> None:
         _check(math.isfinite(self.duration) and self.duration > 0, "duration", self.duration, "> 0 seconds")
         _check(math.isfinite(self.baseline) and self.baseline >= 0, "baseline", self.baseline, ">= 0 metres")
+        _check(math.isfinite(self.odometry_noise) and self.odometry_noise >= 0, "odometry_noise",
+               self.odometry_noise, ">= 0 metres")
         last = -math.inf
         for entry in self.baseline_schedule:
             _check(len(entry) == 2, "baseline_schedule", entry, "(time, baseline) pairs")

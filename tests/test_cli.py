@@ -103,12 +103,15 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
 
 
 def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
+    from plyfile import PlyData  # a standard PLY reader, not ours
+
     from flexrig_env.assets.world import world_geometry
-    from flexrig_env.perception.map import read_ply
 
     out = tmp_path / "run"
     assert main(["fly", "--duration", "6", "--out", str(out), *FAST, "--perception", "sfm"]) == 0
-    xyz, rgb = read_ply(out / "map.ply")
+    vertex = PlyData.read(str(out / "map.ply"))["vertex"]
+    xyz = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(float)
+    rgb = np.column_stack([vertex["red"], vertex["green"], vertex["blue"]])
     assert len(xyz) > 300 and rgb.shape == (len(xyz), 3)
     import mujoco
 

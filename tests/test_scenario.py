@@ -160,3 +160,13 @@ def test_reference_controller_flies_a_circle():
     log = fly(env, {a: ReferenceController(env, a) for a in env.possible_agents}, 600)
     err = [np.linalg.norm(e["leader"]["position"] - e["leader"]["reference"]["position"]) for e in log[200:]]
     assert log[-1]["leader"]["termination_reason"] is None and max(err) < 0.05
+
+
+def test_the_documented_default_scenario_is_the_default():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    assert block == Scenario().to_toml()
+    assert Scenario.from_dict(__import__("tomllib").loads(block)) == Scenario()

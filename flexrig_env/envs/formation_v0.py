@@ -162,8 +162,8 @@ class FlexRigParallelEnv(ParallelEnv):
       onboard images once the drones fly in formation, as in the paper: follower within 0.1 m of its
       slot and 0.05 rad of the leader's attitude; map terms in the reward, ``infos[agent]["map"]``,
       the map in ``env.sfm.map``).
-    - ``odometry_noise`` (m, 0): standard deviation of the noise on the baseline length that the SfM
-      pipeline takes from odometry as its scale.
+    - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
+      baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
 
     ## Version History
@@ -187,7 +187,7 @@ class FlexRigParallelEnv(ParallelEnv):
         reward_weights: RewardWeights | dict[str, float] | None = None,
         safe_distance: float = 0.4,
         perception: Literal["geometric", "sfm"] | None = "geometric",
-        odometry_noise: float = 0.0,
+        odometry_noise: float | None = None,
         overlap_grid: tuple[int, int] = (12, 9),
     ) -> None:
         self.scenario = resolve_scenario(scenario)
@@ -242,6 +242,8 @@ class FlexRigParallelEnv(ParallelEnv):
         self.actuation = Actuation(self.scenario.quadrotor, action_type)
         self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, overlap_grid) \
             if perception in ("geometric", "sfm") else None
+        if odometry_noise is None:
+            odometry_noise = self.scenario.odometry_noise
         if not (isinstance(odometry_noise, (int, float)) and odometry_noise >= 0):
             raise ValueError(f"odometry_noise must be >= 0 m, got {odometry_noise!r}")
         self.odometry_noise = float(odometry_noise)

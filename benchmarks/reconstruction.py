@@ -32,7 +32,7 @@ from _common import machine, pin_to_one_core, write_json
 
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
-from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
+from flexrig_env.perception.evaluation import completeness, map_accuracy, relative_pose_error, seen_cells, surface_cells
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import reconstruct_pair
 from flexrig_env.scenario import DronePose, InitialConditions, PathSpec
@@ -47,7 +47,7 @@ def paper_flight(duration: float) -> dict:
     pol = {a: ReferenceController(env, a) for a in env.possible_agents}
     pipe = SfMPipeline(env.intrinsics, env.distortion)
     obs, infos = env.reset(seed=0)
-    frame_s, key_s, rot_err, dir_err, centres, failures = [], [], [], [], [], []
+    frame_s, key_s, rot_err, dir_err, centres, failures, kf_poses = [], [], [], [], [], [], []
     while env.agents:
         obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
         if env._steps % env.camera_period or infos["follower"]["time"] < 4.0:
@@ -62,18 +62,23 @@ def paper_flight(duration: float) -> dict:
             rot_err.append(r)
             dir_err.append(d)
             centres.append(pl.position)
+            kf_poses += [pl, pf]
         elif res.reason is None:
             frame_s.append(res.seconds)
         else:
             key_s.append(res.seconds)
             failures.append(res.reason)
     points = pipe.map.points
+    cells = surface_cells(env.world)
+    cam = env.scenario.camera
+    seen = seen_cells(env.model, env.data, cells, kf_poses, env.intrinsics, cam.width, cam.height)
     near = np.zeros(len(points), dtype=bool)
     for c in centres:
         near |= np.linalg.norm(points - c, axis=1) <= 10.0
     return {
         "keyframes": pipe.keyframes, "failed_keyframes": len(failures), "failure_reasons": sorted(set(failures)),
         "map_all": map_accuracy(points, env.world), "map_within_10m": map_accuracy(points[near], env.world),
+        "completeness_of_seen_cells": completeness(points, env.world, cells, seen), "cells_seen": int(seen.sum()),
         "relative_rotation_error_deg": {"median": float(np.median(rot_err)), "max": float(np.max(rot_err))},
         "translation_direction_error_deg": {"median": float(np.median(dir_err)), "max": float(np.max(dir_err))},
         "ms_per_frame_between_keyframes": {"mean": 1e3 * float(np.mean(frame_s)),
@@ -164,15 +169,15 @@ def main() -> None:
         "ms_per_frame_between_keyframes": {"target": 25.0,
                                            "measured": flight["ms_per_frame_between_keyframes"]["mean"]},
         "ms_per_keyframe": {"target": 150.0, "measured": flight["ms_per_keyframe"]["mean"]},
+        "completeness_of_seen_cells": {"target": 0.5, "measured": flight["completeness_of_seen_cells"]},
     }
     for name, t in targets.items():
-        higher_is_better = name.startswith("precision")
+        higher_is_better = name.startswith(("precision", "completeness"))
         t["met"] = bool(t["measured"] is not None and (t["measured"] >= t["target"] if higher_is_better
                                                        else t["measured"] <= t["target"]))
         print(f"{name:42s} {t['measured']!s:>24s}  target {t['target']}  {'met' if t['met'] else 'NOT met'}")
     payload = {"benchmark": "reconstruction", "machine": machine(), "pinned_core": core, "flight": flight,
-               "baseline_study": study, "sigma_d_px_fitted_at_1m": sigma_d, "targets": targets,
-               "not_measured_yet": ["completeness of seen 25 cm surface cells"]}
+               "baseline_study": study, "sigma_d_px_fitted_at_1m": sigma_d, "targets": targets}
     print("wrote", write_json(args.out, payload))
 
 

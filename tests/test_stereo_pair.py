@@ -69,3 +69,25 @@ def test_zero_odometry_baseline_is_rejected(pair):
     env, left, right, pl, _ = pair
     res = reconstruct_pair(left, right, env.intrinsics, env.distortion, 0.0, pl)
     assert not res.ok and "baseline" in res.reason
+
+
+def test_completeness_counts_seen_cells_that_hold_points():
+    from flexrig_env.perception.camera import CameraPose
+    from flexrig_env.perception.evaluation import completeness, seen_cells, surface_cells
+    from flexrig_env.scenario import Scenario, WorldSpec
+
+    env = flexrig_env.parallel_env(scenario=Scenario(world=WorldSpec(columns=((5.0, 0.0, 1),))))
+    env.reset(seed=0)
+    cells = surface_cells(env.world, floor_extent=3.0)
+    assert len(cells) == 5 * 16 + 24 * 24  # five visible cube faces (the bottom rests on the floor), 6 m of floor
+    # A camera 3 m in front of the cube, looking at its -x face (OpenCV axes: z forward = +x world).
+    pose = CameraPose(np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]), np.array([1.5, 0.0, 0.5]))
+    cam = env.scenario.camera
+    seen = seen_cells(env.model, env.data, cells, [pose], env.intrinsics, cam.width, cam.height)
+    face = np.isclose(cells[:, 0], 4.5)
+    assert seen[face].all() and not seen[np.isclose(cells[:, 0], 5.5)].any()  # the back face is hidden
+    # Points on half of the front face's cells: completeness is that share of what was seen.
+    front = cells[face][:8] + [0.0, 0.01, 0.0]
+    c = completeness(front, env.world, cells, seen)
+    assert c == pytest.approx(8 / seen.sum())
+    assert completeness(np.zeros((0, 3)), env.world, cells, seen) == 0.0

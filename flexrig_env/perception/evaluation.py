@@ -32,3 +32,81 @@ def relative_pose_error(R_est: np.ndarray, t_est: np.ndarray, R_true: np.ndarray
     a = np.asarray(t_est, dtype=float) / max(np.linalg.norm(t_est), 1e-12)
     b = np.asarray(t_true, dtype=float) / max(np.linalg.norm(t_true), 1e-12)
     return rot, float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
+def surface_cells(world: WorldGeometry, size: float = 0.25, floor_extent: float = 15.0) -> np.ndarray:
+    """Centres (N, 3) of a ``size`` grid of cells on the visible surfaces: every box face and the
+    floor within ``floor_extent`` of the origin. A cell counts when a point just off it, along its
+    outward normal, is in free space: faces between stacked cubes and floor under cubes drop out."""
+    centres, normals = [], []
+    for box in world.boxes:
+        h = box.half_extents
+        for axis in range(3):
+            u, v = [a for a in range(3) if a != axis]
+            nu, nv = max(1, int(round(2 * h[u] / size))), max(1, int(round(2 * h[v] / size)))
+            uu, vv = np.meshgrid((np.arange(nu) + 0.5) / nu * 2 * h[u] - h[u],
+                                 (np.arange(nv) + 0.5) / nv * 2 * h[v] - h[v])
+            for sign in (-1.0, 1.0):
+                local = np.zeros((uu.size, 3))
+                local[:, u], local[:, v], local[:, axis] = uu.ravel(), vv.ravel(), sign * h[axis]
+                centres.append(local @ box.rotation.T + box.center)
+                normals.append(np.tile(box.rotation[:, axis] * sign, (uu.size, 1)))
+    g = (np.arange(int(round(2 * floor_extent / size))) + 0.5) * size - floor_extent
+    fx, fy = np.meshgrid(g, g)
+    centres.append(np.column_stack([fx.ravel(), fy.ravel(), np.full(fx.size, world.floor_height)]))
+    normals.append(np.tile([0.0, 0.0, 1.0], (fx.size, 1)))
+    centres, normals = np.vstack(centres), np.vstack(normals)
+    probe = centres + 1e-3 * normals
+    free = probe[:, 2] > world.floor_height
+    for box in world.boxes:
+        free &= ~np.all(np.abs((probe - box.center) @ box.rotation) < box.half_extents, axis=1)
+    return centres[free]
+
+
+def seen_cells(model, data, centres: np.ndarray, poses, K: np.ndarray, width: int, height: int,
+               max_range: float = 12.0) -> np.ndarray:
+    """Mask of cell centres that some camera pose saw: in front, inside the image, within
+    ``max_range`` and not occluded (a ray from the camera reaches the cell)."""
+    import mujoco
+
+    group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+    group[0] = 1
+    seen = np.zeros(len(centres), dtype=bool)
+    for pose in poses:
+        delta = centres - pose.position
+        pc = delta @ pose.rotation
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = pc[:, 0] / z * K[0, 0] + K[0, 2]
+            v = pc[:, 1] / z * K[1, 1] + K[1, 2]
+        rng = np.linalg.norm(delta, axis=1)
+        cand = np.flatnonzero((z > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height) & (rng <= max_range)
+                              & ~seen)
+        if len(cand) == 0:
+            continue
+        dirs = np.ascontiguousarray(delta[cand] / rng[cand, None])
+        geomid = np.zeros(len(cand), dtype=np.int32)
+        dist = np.zeros(len(cand))
+        mujoco.mj_multiRay(model, data, pose.position, dirs.ravel(), group, 1, -1, geomid, dist, None, len(cand),
+                           mujoco.mjMAXVAL)
+        hit = np.where(geomid >= 0, dist, np.inf)
+        seen[cand[hit >= rng[cand] - 0.02]] = True
+    return seen
+
+
+def completeness(points: np.ndarray, world: WorldGeometry, centres: np.ndarray, seen: np.ndarray,
+                 size: float = 0.25, tau: float = 0.05) -> float | None:
+    """Fraction of the seen cells that hold at least one map point within ``tau`` of the surface."""
+    if not seen.any():
+        return None
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    near = points[world.distance_to_surface(points) <= tau] if len(points) else points
+    held = np.zeros(len(centres), dtype=bool)
+    if len(near):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(centres)
+        dist, idx = tree.query(near)
+        ok = dist <= size / 2 * np.sqrt(2) + tau
+        held[idx[ok]] = True
+    return float((held & seen).sum() / seen.sum())

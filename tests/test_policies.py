@@ -116,3 +116,16 @@ def test_benchmark_script_writes_table_json_and_plots(tmp_path):
     summary = json.loads((tmp_path / "benchmark.json").read_text())["summary"]
     assert summary["mpc"]["crashes"] == 0 and summary["mpc"]["episodes"] == 1
     assert (tmp_path / "benchmark.png").stat().st_size > 0
+
+
+def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
+    """The issue's targets for the learned follower, on seeds it was not trained on (shortened flights)."""
+    ckpt = ROOT / "baselines" / "checkpoints" / "ppo_follower.zip"
+    sc = flexrig_env.builtin_scenario("paper_in_formation").replace(duration=15.0)
+    env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
+    results = rollout(env, {"leader": ReferenceController(env, "leader"), "follower": SB3Policy.load(ckpt)},
+                      seeds=[2000, 2001])
+    for r in results:
+        assert r["termination_reason"] is None and r["steps"] == 1500
+        assert r["baseline_rmse"] <= 0.05
+        assert max(r["roll_mad"], r["pitch_mad"], r["yaw_mad"]) <= 0.05

@@ -54,7 +54,8 @@ def paper_flight(duration: float) -> dict:
             continue  # camera ticks only, once the formation is reached (3.3 s)
         im = env.camera_images()
         pl, pf = env.camera_pose("leader"), env.camera_pose("follower")
-        res = pipe.process(im["leader"], im["follower"], pl, float(np.linalg.norm(pf.position - pl.position)))
+        res = pipe.process(im["leader"], im["follower"], pl, float(np.linalg.norm(pf.position - pl.position)),
+                           right_pose=pf)
         if res.keyframe:
             key_s.append(res.seconds)
             r, d = relative_pose_error(res.reconstruction.R, res.reconstruction.t, pf.rotation.T @ pl.rotation,

@@ -282,6 +282,17 @@ def evaluate(args: argparse.Namespace) -> int:
 
         old = json.loads((folder / "metrics.json").read_text())
     metrics = {**old, **formation_metrics(data), "evaluated_from": "trajectory.csv"}
+    if (folder / "map.ply").exists() and (folder / "scene.xml").exists():
+        import mujoco
+
+        from flexrig_env.assets.world import world_geometry
+        from flexrig_env.perception.evaluation import map_accuracy
+        from flexrig_env.perception.map import read_ply
+
+        world = world_geometry(mujoco.MjModel.from_xml_path(str(folder / "scene.xml")))
+        points, _ = read_ply(folder / "map.ply")
+        metrics["map"] = {**old.get("map", {}), **map_accuracy(points, world)}
+        metrics["evaluated_from"] = "trajectory.csv, map.ply, scene.xml"
     write_json(folder / "metrics.json", metrics)
     print(_summary(metrics, folder))
     return 0

@@ -81,8 +81,9 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
 
     Each entry: ``seed``, ``steps``, ``return`` and ``reward_terms`` (summed per agent), the formation
     metrics of :func:`~flexrig_env.metrics.formation_metrics` (baseline RMSE, roll/pitch/yaw mean
-    absolute differences, overlap min/mean, ...), the ``termination_reason`` and ``truncated``, the
-    map's size when perception is on, and the mean compute time per step of each agent's policy.
+    absolute differences, overlap min/mean, ...), the ``termination_reason`` and ``truncated``, with
+    ``perception="sfm"`` the map's size and accuracy (``map``), and the mean compute time per step of
+    each agent's policy.
     """
     missing = [a for a in env.possible_agents if a not in policies]
     if missing:
@@ -116,7 +117,10 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
                  "termination_reason": infos["leader"]["termination_reason"], "truncated": truncated,
                  "compute_ms_per_step": {a: 1e3 * compute[a] / max(steps, 1) for a in compute},
                  **formation_metrics(rec.arrays())}
-        if "map" in infos["leader"]:
-            entry["map_points"] = infos["leader"]["map"]["points"]
+        sfm = getattr(env, "sfm", None)
+        if sfm is not None:  # perception on: the map's size and its accuracy against ground truth
+            from flexrig_env.perception.evaluation import map_accuracy
+
+            entry["map"] = {**map_accuracy(sfm.map.points, env.world), "keyframes": sfm.keyframes}
         results.append(entry)
     return results

@@ -121,6 +121,12 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["map"]["points"] == len(xyz) and metrics["map"]["keyframes"] >= 2
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
+    # evaluate recomputes the map's accuracy from map.ply and scene.xml alone.
+    flown = metrics["map"]["median"]
+    (out / "metrics.json").unlink()
+    assert main(["evaluate", str(out)]) == 0
+    again = json.loads((out / "metrics.json").read_text())["map"]
+    assert again["points"] == len(xyz) and again["median"] == pytest.approx(flown, rel=1e-4)
 
 
 def test_fly_with_an_sb3_follower(tmp_path):

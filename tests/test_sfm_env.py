@@ -47,7 +47,7 @@ def test_map_terms_are_in_the_reward(flown):
     w = env2.reward_weights
     terms = infos["leader"]["reward_terms"]
     assert rewards["leader"] == pytest.approx(sum(getattr(w, k) * v for k, v in terms.items()), rel=1e-12)
-    assert infos["leader"]["map"]["keyframes"] >= 1  # side by side from the start: mapping at once
+    assert len(terms) == 6
 
 
 def test_voxel_map_merges_and_writes_a_readable_ply(tmp_path):
@@ -77,3 +77,12 @@ def test_icp_recovers_a_known_offset():
     pose = m.align(cloud + offset)
     np.testing.assert_allclose(pose[:3, 3], -offset, atol=5e-3)
     np.testing.assert_allclose(pose[:3, :3], np.eye(3), atol=5e-3)
+
+
+def test_rollout_reports_the_map_with_perception_on():
+    from flexrig_env.policies import rollout
+
+    env = flexrig_env.parallel_env(scenario="paper_in_formation", perception="sfm", max_cycles=200)
+    res = rollout(env, {a: ReferenceController(env, a) for a in env.possible_agents}, seeds=[0])
+    assert res[0]["map"]["points"] == len(env.sfm.map) > 100 and res[0]["map"]["keyframes"] >= 1
+    assert set(res[0]["map"]) >= {"median", "precision_5cm", "precision_10cm"}

@@ -91,3 +91,14 @@ def test_completeness_counts_seen_cells_that_hold_points():
     c = completeness(front, env.world, cells, seen)
     assert c == pytest.approx(8 / seen.sum())
     assert completeness(np.zeros((0, 3)), env.world, cells, seen) == 0.0
+
+
+def test_a_solution_that_disagrees_with_odometry_is_rejected(pair):
+    env, left, right, pl, pf = pair
+    b = float(np.linalg.norm(pf.position - pl.position))
+    true_t = pf.rotation.T @ (pl.position - pf.position)
+    good = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, expected_direction=true_t)
+    assert good.ok
+    wrong = np.cross(true_t, [0.0, 0.0, 1.0])  # perpendicular to the truth
+    bad = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, expected_direction=wrong)
+    assert not bad.ok and "disagrees with odometry" in bad.reason

@@ -454,7 +454,7 @@ class FlexRigParallelEnv(ParallelEnv):
         baseline = float(np.linalg.norm(pf.position - pl.position))
         if self.odometry_noise > 0:
             baseline = max(1e-3, baseline + float(self._np_random.normal(0.0, self.odometry_noise)))
-        res = self.sfm.process(self._images["leader"], self._images["follower"], pl, baseline)
+        res = self.sfm.process(self._images["leader"], self._images["follower"], pl, baseline, right_pose=pf)
         coverage = min(1.0, res.new_voxels / COVERAGE_VOXELS) if res.keyframe else 0.0
         if res.reconstruction is not None:
             detected = max(1, self.sfm.n_features)

@@ -73,7 +73,10 @@ class SfMPipeline:
         self._track_start = 0
         self._since = 0
 
-    def process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float) -> FrameResult:
+    def process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float,
+                right_pose: CameraPose | None = None) -> FrameResult:
+        """One synchronised pair with odometry: the left camera's pose, the baseline length, and
+        optionally the right camera's pose (then used to reject degenerate two-view solutions)."""
         start = time.perf_counter()
         reason = check_image(left) or check_image(right)
         if reason is not None:
@@ -84,7 +87,12 @@ class SfMPipeline:
         if (self._track is not None and tracked >= self.keyframe_ratio * self._track_start
                 and self._since < self.max_interval):
             return FrameResult(False, None, tracked, map_points=len(self.map), seconds=time.perf_counter() - start)
-        rec = reconstruct_pair(left, right, self.K, self.dist, baseline, left_pose, n_features=self.n_features)
+        expected = None
+        if right_pose is not None:  # x_right = R x_left + t: t = R_r^T (c_l - c_r), a unit vector
+            d = right_pose.rotation.T @ (left_pose.position - right_pose.position)
+            expected = d / max(np.linalg.norm(d), 1e-12)
+        rec = reconstruct_pair(left, right, self.K, self.dist, baseline, left_pose, n_features=self.n_features,
+                               expected_direction=expected)
         self._start_tracking(gray)
         self._since = 0
         if not rec.ok:

@@ -44,7 +44,8 @@ class PairReconstruction:
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                      baseline: float, left_pose: CameraPose, n_features: int = 2000, ratio: float = 0.8,
-                     adjust: bool = True) -> PairReconstruction:
+                     adjust: bool = True, expected_direction: np.ndarray | None = None,
+                     max_direction_error_deg: float = 20.0) -> PairReconstruction:
     """Sparse 3D points (world frame) seen by both cameras of one synchronised pair.
 
     Args:
@@ -52,6 +53,10 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
         K, dist: intrinsics and distortion (OpenCV).
         baseline: distance between the two camera centres from odometry (m): the scale.
         left_pose: the left camera's pose in the world from odometry (OpenCV axes): the anchor.
+        expected_direction: the unit translation ``t`` (right camera frame) that odometry expects;
+            a two-view solution more than ``max_direction_error_deg`` away is rejected. Scenes
+            dominated by one plane (the floor) make the 5-point solution ambiguous; odometry, which
+            the rig has anyway for the scale, tells the right solution from the wrong one.
     """
     if isinstance(left, np.ndarray) and isinstance(right, np.ndarray) and left.shape != right.shape:
         return PairReconstruction(False, f"image sizes differ: {left.shape} and {right.shape}")
@@ -69,6 +74,13 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
     pose = relative_pose(x1, x2, threshold=1.5 / K[0, 0])
     if not pose.ok:
         return PairReconstruction(False, pose.reason, matches=len(pairs))
+    if expected_direction is not None:
+        e = np.asarray(expected_direction, dtype=float)
+        angle = float(np.degrees(np.arccos(np.clip(pose.t @ e / max(np.linalg.norm(e), 1e-12), -1.0, 1.0))))
+        if angle > max_direction_error_deg:
+            return PairReconstruction(False, f"two-view solution disagrees with odometry by {angle:.0f} degrees "
+                                      "(degenerate, e.g. planar, scene)", matches=len(pairs),
+                                      inliers=int(pose.inliers.sum()))
     t = pose.t * baseline  # metric: |t| = |c_right - c_left| for x_right = R x_left + t
     P1, P2 = projection_matrices(pose.R, t)
     inl = pose.inliers

@@ -83,6 +83,19 @@ class PlanBoard:
         return board
 
 
+def _bind(policy: Any, env: Any, config: MPCConfig | None) -> Any:
+    """What every MPC policy reads from its env once: parameters, path, actuation, rates."""
+    par = _parallel_env(env)
+    policy.config = config or MPCConfig()
+    policy.params = par.scenario.quadrotor
+    policy.scenario = par.scenario
+    policy.actuation = par.actuation
+    policy.control_dt = par.control_dt
+    policy.path = PathEvaluator(par.scenario)
+    policy._hover = np.full(NU, policy.params.hover_thrust / NU)
+    return par
+
+
 class MPCPolicy:
     """NMPC policy for ``agent`` of ``env`` (the parallel env or a Gymnasium view of it).
 
@@ -94,19 +107,12 @@ class MPCPolicy:
     """
 
     def __init__(self, env: Any, agent: str, config: MPCConfig | None = None, board: PlanBoard | None = None) -> None:
-        par = _parallel_env(env)
+        par = _bind(self, env, config)
         if agent not in par.possible_agents:
             raise ValueError(f"unknown agent {agent!r}; agents are {par.possible_agents}")
         self.agent = agent
-        self.config = config or MPCConfig()
-        self.params = par.scenario.quadrotor
-        self.scenario = par.scenario
-        self.actuation = par.actuation
-        self.control_dt = par.control_dt
-        self.path = PathEvaluator(par.scenario)
         self.problem = MPCProblem(self.params, self.config)
         self.board = board or PlanBoard.for_env(par)
-        self._hover = np.full(NU, self.params.hover_thrust / NU)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -225,15 +231,8 @@ class CentralizedMPC:
     """
 
     def __init__(self, env: Any, config: MPCConfig | None = None) -> None:
-        par = _parallel_env(env)
-        self.config = config or MPCConfig()
-        self.params = par.scenario.quadrotor
-        self.scenario = par.scenario
-        self.actuation = par.actuation
-        self.control_dt = par.control_dt
-        self.path = PathEvaluator(par.scenario)
+        _bind(self, env, config)
         self.problem = CentralizedMPCProblem(self.params, self.config)
-        self._hover = np.full(NU, self.params.hover_thrust / NU)
         self.reset()
 
     def policies(self) -> dict[str, _CentralHandle]:

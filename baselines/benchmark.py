@@ -9,6 +9,10 @@ trained). Scenario ``paper_in_formation`` (the paper's path, starting in formati
 ``thrust_rates``, held-out seeds 1000+. Writes ``benchmark.md`` (a Markdown table), ``benchmark.json``
 and ``benchmark.png`` (box plots of the metrics per policy), plus ``learning_curves.png`` for the
 checkpoints whose ``progress.csv`` lies beside them.
+
+A second table flies both drones with one kind of policy (MPC + MPC, reference + reference, and
+the shared PPO policy of ``ppo_shared.zip`` on both), on the same seeds, and adds the leader's
+path-tracking RMSE.
 """
 
 from __future__ import annotations
@@ -40,21 +44,35 @@ def followers(env) -> dict:
     return out
 
 
-def summarise(results: list[dict]) -> dict:
+def pairs(env) -> dict:
+    """Both drones flown by one kind of policy."""
+    out = {"mpc": lambda: {a: MPCPolicy(env, a) for a in env.possible_agents},
+           "reference": lambda: {a: ReferenceController(env, a) for a in env.possible_agents}}
+    ckpt = HERE / "checkpoints" / "ppo_shared.zip"
+    if ckpt.exists():
+        def shared():
+            policy = SB3Policy.load(ckpt)  # one network for both drones
+            return {a: policy for a in env.possible_agents}
+        out["ppo_shared"] = shared
+    return out
+
+
+def summarise(results: list[dict], agents: tuple[str, ...] = ("follower",)) -> dict:
     row = {"episodes": len(results), "crashes": sum(r["termination_reason"] is not None for r in results),
-           "return": float(np.mean([r["return"]["follower"] for r in results])),
-           "compute_ms": float(np.mean([r["compute_ms_per_step"]["follower"] for r in results]))}
-    for m in METRICS:
+           "return": float(np.mean([sum(r["return"][a] for a in agents) for r in results])),
+           "compute_ms": float(np.mean([sum(r["compute_ms_per_step"][a] for a in agents) for r in results]))}
+    for m in (*METRICS, "leader_path_rmse"):
         vals = [r[m] for r in results if r.get(m) is not None]
         row[m] = float(np.median(vals)) if vals else None
         row[f"{m}_n"] = len(vals)
     return row
 
 
-def table(rows: dict[str, dict]) -> str:
-    head = ("| follower | episodes | crashes | mean return | baseline RMSE (m) | roll MAD | pitch MAD | yaw MAD (rad) "
-            "| overlap min | compute (ms/step) | baseline RMSE / MPC's |")
-    lines = [head, "|" + "---|" * 11]
+def table(rows: dict[str, dict], first: str = "follower", leader_column: bool = False) -> str:
+    head = (f"| {first} | episodes | crashes | mean return | baseline RMSE (m) | roll MAD | pitch MAD | yaw MAD (rad) "
+            "| overlap min | compute (ms/step) | baseline RMSE / MPC's |"
+            + (" leader path RMSE (m) |" if leader_column else ""))
+    lines = [head, "|" + "---|" * (12 if leader_column else 11)]
     ref = rows.get("mpc", {}).get("baseline_rmse")
 
     def f(v, fmt="{:.4f}"):
@@ -64,7 +82,8 @@ def table(rows: dict[str, dict]) -> str:
         ratio = None if (r["baseline_rmse"] is None or not ref) else r["baseline_rmse"] / ref
         lines.append(f"| {name} | {r['episodes']} | {r['crashes']} | {r['return']:.1f} | {f(r['baseline_rmse'])} | "
                      f"{f(r['roll_mad'])} | {f(r['pitch_mad'])} | {f(r['yaw_mad'])} | "
-                     f"{f(r['overlap_min'], '{:.2f}')} | {r['compute_ms']:.2f} | {f(ratio, '{:.1f}x')} |")
+                     f"{f(r['overlap_min'], '{:.2f}')} | {r['compute_ms']:.2f} | {f(ratio, '{:.1f}x')} |"
+                     + (f" {f(r['leader_path_rmse'])} |" if leader_column else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -85,7 +104,7 @@ def plots(out: Path, per_policy: dict[str, list[dict]]) -> None:
         ax.set_title(label)
     save_figure(fig, out / "benchmark.png")
     plt.close(fig)
-    curves = [(n, HERE / "checkpoints" / f"{n}_follower_progress.csv") for n in ("ppo", "sac")]
+    curves = [(n, HERE / "checkpoints" / f"{n}_progress.csv") for n in ("ppo_follower", "sac_follower", "ppo_shared")]
     curves = [(n, p) for n, p in curves if p.exists()]
     if curves:
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -94,7 +113,7 @@ def plots(out: Path, per_policy: dict[str, list[dict]]) -> None:
                 rows = [r for r in csv.DictReader(fh) if r.get("rollout/ep_rew_mean")]
             ax.plot([float(r["time/total_timesteps"]) for r in rows], [float(r["rollout/ep_rew_mean"]) for r in rows],
                     label=name)
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel("environment steps (drone-steps for ppo_shared)")
         ax.set_ylabel("mean episode return")
         ax.legend()
         save_figure(fig, out / "learning_curves.png")
@@ -119,11 +138,18 @@ def main(argv: list[str] | None = None) -> int:
         per_policy[name] = rollout(env, pol, seeds)
         rows[name] = summarise(per_policy[name])
         print(f"{name:10s} {rows[name]}")
+    per_pair, pair_rows = {}, {}
+    for name, make in pairs(env).items():
+        per_pair[name] = rollout(env, make(), seeds)
+        pair_rows[name] = summarise(per_pair[name], agents=tuple(env.possible_agents))
+        print(f"both {name:10s} {pair_rows[name]}")
     out = Path(args.out)
-    md = table(rows)
+    md = (table(rows) + "\nBoth drones flown by the same kind of policy (return and compute summed over the two):\n\n"
+          + table(pair_rows, first="both drones", leader_column=True))
     atomic_write_text(out / "benchmark.md", md)
     write_json(out / "benchmark.json", {"scenario": scenario.name, "seeds": seeds, "summary": rows,
-                                        "episodes": per_policy, "wall_s": time.perf_counter() - start})
+                                        "episodes": per_policy, "pairs_summary": pair_rows, "pairs_episodes": per_pair,
+                                        "wall_s": time.perf_counter() - start})
     plots(out, per_policy)
     print(md)
     print(f"wrote {out}/ in {time.perf_counter() - start:.0f} s")

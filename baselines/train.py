@@ -2,6 +2,13 @@
 
     python baselines/train.py --config baselines/configs/ppo_follower.toml [--timesteps N] [--out runs/train/ppo]
 
+``policy`` (default ``"MlpPolicy"``) names the SB3 policy; ``"MultiInputPolicy"`` with
+``obs_type = "state_rgb"`` puts a CNN on the camera image beside an MLP on the state. A config with
+``env_id`` a Gymnasium id (``FlexRig/Follower-v0``) trains one agent in that view; one
+with ``shared_policy = true`` (and ``env_id = "flexrig_formation_v0"``) trains one policy that flies
+both drones of the parallel env (:class:`~flexrig_env.envs.shared_vec.SharedPolicyVecEnv`; each
+drone is a sub-environment, so ``total_timesteps`` counts drone-steps).
+
 Writes into ``--out``: the final model (``<config name>.zip``, e.g. ``ppo_follower.zip``), periodic
 checkpoints, the config used, SB3's progress log (``progress.csv``; TensorBoard event files too
 when tensorboard is installed) and ``evaluation.json`` (the trained policy flown on held-out seeds
@@ -17,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-import flexrig_env  # noqa: F401  (registers the FlexRig/ Gymnasium ids)
+import flexrig_env  # registers the FlexRig/ Gymnasium ids
 from flexrig_env.runs import atomic_write_text, write_json
-from flexrig_env.scenario import dump_toml, tomllib
+from flexrig_env.scenario import Scenario, dump_toml, resolve_scenario, tomllib
 
 EVAL_SEEDS = range(1000, 1003)  # never used in training (training seeds start at the config's seed)
 
@@ -32,10 +39,22 @@ def load_config(path: str | Path) -> dict:
     return cfg
 
 
+def _merge(base: dict, changes: dict) -> dict:
+    out = dict(base)
+    for key, value in changes.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
 def env_kwargs(cfg: dict) -> dict:
+    """The env's keyword arguments: ``[env]``, with ``[scenario]`` (a partial scenario table, e.g.
+    ``[scenario.camera] width = 64``) applied on top of ``[env] scenario`` (a built-in name)."""
     kwargs = dict(cfg.get("env", {}))
     if kwargs.get("perception") == "none":
         kwargs["perception"] = None
+    if cfg.get("scenario"):
+        base = resolve_scenario(kwargs.get("scenario"))
+        kwargs["scenario"] = Scenario.from_dict(_merge(base.to_dict(), cfg["scenario"]))
     return kwargs
 
 
@@ -60,14 +79,21 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(out / "config.toml", dump_toml({**cfg, "total_timesteps": total}))
 
     kwargs = env_kwargs(cfg)
-    venv = make_vec_env(cfg["env_id"], n_envs=int(cfg.get("n_envs", 1)), seed=int(cfg.get("seed", 0)),
-                        env_kwargs=kwargs)
+    shared = bool(cfg.get("shared_policy", False))
+    if shared:
+        from flexrig_env.envs.shared_vec import SharedPolicyVecEnv
+
+        venv = SharedPolicyVecEnv(int(cfg.get("n_envs", 1)), **kwargs)
+        venv.seed(int(cfg.get("seed", 0)))
+    else:
+        venv = make_vec_env(cfg["env_id"], n_envs=int(cfg.get("n_envs", 1)), seed=int(cfg.get("seed", 0)),
+                            env_kwargs=kwargs)
     algo = getattr(sb3, cfg["algorithm"].upper())
-    model = algo("MlpPolicy", venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
+    model = algo(cfg.get("policy", "MlpPolicy"), venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
                  **cfg.get("algorithm_kwargs", {}))
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])
     model.set_logger(configure(str(out), formats))
-    every = max(total // (5 * int(cfg.get("n_envs", 1))), 1)  # callback calls count vector-env steps
+    every = max(total // (5 * venv.num_envs), 1)  # callback calls count vector-env steps
     name = Path(args.config).stem  # e.g. ppo_follower: SB3Policy.load reads the algorithm from it
     model.learn(total_timesteps=total, callback=CheckpointCallback(every, str(out / "checkpoints"), name_prefix=name))
     model.save(str(out / name))
@@ -75,13 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     # Held-out evaluation through the common policy interface, beside the built-in leader.
     from flexrig_env.policies import ReferenceController, SB3Policy, rollout
 
-    gym_env = gymnasium.make(cfg["env_id"], **kwargs).unwrapped
-    par = gym_env.parallel_env
-    policies = {"leader": ReferenceController(par, "leader"), "follower": SB3Policy(model)}
+    if shared:  # the one policy flies both drones
+        par = flexrig_env.parallel_env(**kwargs)
+        policies = {"leader": SB3Policy(model), "follower": SB3Policy(model)}
+    else:
+        par = gymnasium.make(cfg["env_id"], **kwargs).unwrapped.parallel_env
+        policies = {"leader": ReferenceController(par, "leader"), "follower": SB3Policy(model)}
     results = rollout(par, policies, list(EVAL_SEEDS)[: args.eval_episodes])
     summary = {k: float(np.mean([r[k] for r in results if r.get(k) is not None]))
                if any(r.get(k) is not None for r in results) else None
-               for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "steps")}
+               for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps")}
     write_json(out / "evaluation.json", {"timesteps": total, "episodes": results, "mean": summary})
     print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
     venv.close()

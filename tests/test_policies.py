@@ -89,7 +89,8 @@ def test_rollout_needs_every_agent():
         rollout(env, {"leader": ReferenceController(env, "leader")}, seeds=[0])
 
 
-@pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml"])
+@pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml",
+                                    "ppo_follower_rgb.toml"])
 def test_training_script_smoke(tmp_path, config):
     out = tmp_path / "train"
     proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
@@ -99,10 +100,15 @@ def test_training_script_smoke(tmp_path, config):
     model = config.replace(".toml", ".zip")
     for name in (model, "config.toml", "progress.csv", "evaluation.json"):
         assert (out / name).exists(), name
-    env = flexrig_env.parallel_env(perception=None, action_type="thrust_rates")
+    sys.path.insert(0, str(ROOT / "baselines"))
+    from train import env_kwargs, load_config
+
+    env = flexrig_env.parallel_env(**env_kwargs(load_config(ROOT / "baselines" / "configs" / config)))
     obs, infos = env.reset(seed=0)
-    action = SB3Policy.load(out / model).act(obs["follower"], infos["follower"])
-    assert action.shape == (4,) and np.isfinite(action).all()
+    policy = SB3Policy.load(out / model)
+    for agent in env.possible_agents:  # the shared policy flies either drone
+        action = policy.act(obs[agent], infos[agent])
+        assert action.shape == (4,) and np.isfinite(action).all()
 
 
 def test_benchmark_script_writes_table_json_and_plots(tmp_path):

@@ -19,9 +19,12 @@ Departures from the paper, each a decision recorded in ``docs/decisions.md``:
 - A small velocity-tracking and body-rate term is added to the paper's position and Δu cost; it
   damps the solution at short horizons.
 
-Solvers: ``"sqp"`` (CasADi ``sqpmethod`` + ``qrqp`` with a Gauss-Newton Hessian built from the
-residuals, warm-started from the shifted previous solution, a few iterations per call: real-time
-iterations) and ``"ipopt"`` (exact Hessian). ``codegen=True`` generates C for the whole SQP solver,
+Solvers: ``"sqp"`` (CasADi ``sqpmethod`` with a Gauss-Newton Hessian built from the residuals,
+warm-started from the shifted previous solution, at most ``max_iter`` iterations per call; its QPs
+solved by HPIPM, an interior point method with a Riccati recursion over the stages, or by
+``qrqp``) and ``"ipopt"`` (exact Hessian). The variables are laid out stage by stage with the
+previous thrusts carried as extra states (so that the Δu cost is local to a stage): the OCP
+structure HPIPM needs. ``codegen=True`` generates C for the whole SQP solver,
 compiles it with the system's C compiler and caches the library on disk, keyed by a hash of the
 problem; without a compiler it falls back to the interpreted solver and says so.
 """
@@ -56,7 +59,9 @@ class MPCConfig:
     Attributes:
         horizon: prediction horizon Np (stages). The paper: 4.
         dt: stage length (s). The paper: 0.1.
-        solver: ``"sqp"`` (Gauss-Newton SQP with qrqp) or ``"ipopt"``.
+        solver: ``"sqp"`` (Gauss-Newton SQP) or ``"ipopt"``.
+        qp_solver: the SQP's QP solver: ``"qrqp"`` (CasADi's active set on the sparse KKT system)
+            or ``"hpipm"`` (interior point with a Riccati recursion over the stages).
         max_iter: iteration cap per solve. Warm-started SQP needs one or two iterations in steady
             flight; hitting the cap is not a failure when the plan is dynamically consistent.
         codegen: compile the SQP solver to C (cached on disk).
@@ -73,7 +78,8 @@ class MPCConfig:
     horizon: int = 15
     dt: float = 0.07
     solver: Literal["sqp", "ipopt"] = "sqp"
-    max_iter: int = 15
+    qp_solver: Literal["qrqp", "hpipm"] = "hpipm"
+    max_iter: int = 8
     codegen: bool = False
     position_weight: tuple[float, float, float] = (20.0, 20.0, 30.0)
     velocity_weight: float = 1.0
@@ -91,6 +97,8 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.dt must be > 0, got {self.dt!r}")
         if self.solver not in ("sqp", "ipopt"):
             raise ValueError(f"MPCConfig.solver must be 'sqp' or 'ipopt', got {self.solver!r}")
+        if self.qp_solver not in ("qrqp", "hpipm"):
+            raise ValueError(f"MPCConfig.qp_solver must be 'qrqp' or 'hpipm', got {self.qp_solver!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 0):
             raise ValueError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
         if len(self.position_weight) != 3 or not all(np.isfinite(w) and w >= 0 for w in self.position_weight):
@@ -133,6 +141,7 @@ class MPCProblem:
 
         X = ca.SX.sym("X", NX, n + 1)
         F = ca.SX.sym("F", NU, n)
+        P = ca.SX.sym("P", NU, n + 1)  # P_i: the thrusts of stage i - 1 (P_0 = f_prev)
         x0 = ca.SX.sym("x0", NX)
         ref_p = ca.SX.sym("ref_p", 3, n)
         ref_v = ca.SX.sym("ref_v", 3, n)
@@ -141,28 +150,40 @@ class MPCProblem:
         w_att = ca.SX.sym("w_att")
         mask = ca.SX.sym("mask", 3)
 
-        residuals, gaps = [], [X[:, 0] - x0]
+        residuals, dynamics = [], []
         for i in range(n):
-            gaps.append(X[:, i + 1] - step(X[:, i], ca.mtimes(mixer, F[:, i])))
-            prev = f_prev if i == 0 else F[:, i - 1]
-            residuals += _stage_residuals(config, mixer, span, X[:, i + 1], F[:, i], prev, ref_p[:, i], ref_v[:, i],
-                                          ref_q[:, i], w_att, mask)
-        w = ca.vertcat(ca.vec(X), ca.vec(F))
+            dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i])) - X[:, i + 1])
+            residuals += _stage_residuals(config, mixer, span, X[:, i + 1], F[:, i], P[:, i], ref_p[:, i],
+                                          ref_v[:, i], ref_q[:, i], w_att, mask)
         p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask)
-        self._build(params, config, ca.vertcat(*residuals), w, p, ca.vertcat(*gaps), drones=1)
+        self._build(params, config, ca.vertcat(*residuals), X, P, F, p, dynamics, ca.vertcat(x0, f_prev))
 
-    def _build(self, params: QuadrotorParams, config: MPCConfig, r, w, p, g, drones: int) -> None:
-        """Bounds and the solver for residuals ``r`` over variables ``w`` = [states..., thrusts...]."""
+    def _build(self, params: QuadrotorParams, config: MPCConfig, r, X, P, F, p, dynamics, initial) -> None:
+        """Bounds and the solver for residuals ``r``.
+
+        Stage ``i`` holds the state ``s_i = [X_i, P_i]`` (the drones' states and the previous
+        stage's thrusts, so that the Δu cost is local to a stage) and the thrusts ``F_i``; the
+        variables are laid out stage by stage ``[s_0, f_0, s_1, f_1, ..., s_N]`` and the
+        constraints ``g_i = [dynamics_i, F_i - P_{i+1}]`` in stage order: the OCP structure HPIPM
+        needs. ``s_0`` is fixed to ``initial`` (an expression of the parameters) by bounds."""
         n = config.horizon
+        nx, nu = X.shape[0] + P.shape[0], F.shape[0]
+        self.nx, self.nu, self.n_states = nx, nu, X.shape[0]
+        S = ca.vertcat(X, P)
+        w = ca.vertcat(*[ca.vertcat(S[:, i], F[:, i]) for i in range(n)], S[:, n])
+        g = ca.vertcat(*[ca.vertcat(dynamics[i], F[:, i] - P[:, i + 1]) for i in range(n)])
         nlp = {"x": w, "p": p, "f": 0.5 * ca.dot(r, r), "g": g}
+        self._initial = ca.Function("initial", [p], [initial])
         self.nw, self.np_, self.ng = w.shape[0], p.shape[0], g.shape[0]
-        lbx = np.full((NX, n + 1), -np.inf)
-        ubx = np.full((NX, n + 1), np.inf)
-        lbx[VEL, 1:], ubx[VEL, 1:] = -config.max_speed, config.max_speed
-        lbx[RATE, 1:], ubx[RATE, 1:] = -config.max_rate, config.max_rate
-        self.lbw = np.concatenate([np.tile(lbx.ravel(order="F"), drones), np.zeros(NU * n * drones)])
-        self.ubw = np.concatenate([np.tile(ubx.ravel(order="F"), drones),
-                                   np.full(NU * n * drones, params.max_rotor_thrust)])
+        drones = X.shape[0] // NX
+        lbs, ubs = np.full((drones, NX), -np.inf), np.full((drones, NX), np.inf)
+        lbs[:, VEL], ubs[:, VEL] = -config.max_speed, config.max_speed
+        lbs[:, RATE], ubs[:, RATE] = -config.max_rate, config.max_rate
+        lbs = np.concatenate([lbs.ravel(), np.full(nu, -np.inf)])  # the memory states are free
+        ubs = np.concatenate([ubs.ravel(), np.full(nu, np.inf)])
+        lbf, ubf = np.zeros(nu), np.full(nu, params.max_rotor_thrust)
+        self.lbw = np.concatenate([np.full(nx, -np.inf), lbf] + [lbs, lbf] * (n - 1) + [lbs])
+        self.ubw = np.concatenate([np.full(nx, np.inf), ubf] + [ubs, ubf] * (n - 1) + [ubs])
         self.lbg = np.zeros(self.ng)
         self.ubg = np.zeros(self.ng)
 
@@ -177,8 +198,13 @@ class MPCProblem:
             sigma, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", self.ng)
             hess = ca.Function("nlp_hess_l", [w, p, sigma, lam], [sigma * ca.mtimes(jac.T, jac)],
                                ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-            opts = {"hess_lag": hess, "qpsol": "qrqp", "max_iter": config.max_iter, "error_on_fail": False,
-                    "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+            if config.qp_solver == "hpipm":
+                qp_opts = {"N": n, "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": [0] * (n + 1),
+                           "error_on_fail": False, "hpipm": {"iter_max": 50, "warm_start": 0, "mode": "speed"}}
+            else:
+                qp_opts = {"print_iter": False, "print_header": False, "error_on_fail": False}
+            opts = {"hess_lag": hess, "qpsol": config.qp_solver, "max_iter": config.max_iter, "error_on_fail": False,
+                    "qpsol_options": qp_opts,
                     "print_header": False, "print_iteration": False, "print_time": False, "print_status": False,
                     "show_eval_warnings": False}
             self.solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)
@@ -187,7 +213,7 @@ class MPCProblem:
 
     def _signature(self) -> str:
         payload = json.dumps({"params": asdict(self.params), "config": asdict(self.config),
-                              "casadi": ca.__version__, "layout": 2}, sort_keys=True)
+                              "casadi": ca.__version__, "layout": 3}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask) -> np.ndarray:
@@ -197,26 +223,44 @@ class MPCProblem:
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """Hover in place: the cold start."""
-        hover = np.full(NU, self.params.hover_thrust / NU)
-        return np.concatenate([np.tile(x0, self.n + 1), np.tile(hover, self.n)])
+        hover = np.full(self.nu, self.params.hover_thrust / NU)
+        return self.join(np.tile(x0, (self.n + 1, 1)), np.tile(hover, (self.n, 1)))
+
+    def join(self, states: np.ndarray, thrusts: np.ndarray) -> np.ndarray:
+        """The variable vector from states (N + 1, 13 per drone) and thrusts (N, 4 per drone)."""
+        memory = np.vstack([thrusts[:1], thrusts])  # P_0 is fixed by the bounds when solving
+        stages = np.hstack([states[:-1], memory[:-1], thrusts]).ravel()
+        return np.concatenate([stages, states[-1], memory[-1]])
 
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        states = w[: NX * (self.n + 1)].reshape(self.n + 1, NX)
-        thrusts = w[NX * (self.n + 1):].reshape(self.n, NU)
-        return states, thrusts
+        """(states (N + 1, 13 per drone), thrusts (N, 4 per drone)) from the variable vector."""
+        stages = w[: -self.nx].reshape(self.n, self.nx + self.nu)
+        states = np.vstack([stages[:, : self.n_states], w[-self.nx: len(w) - self.nx + self.n_states]])
+        return states, stages[:, self.nx:]
 
     def shift(self, w: np.ndarray) -> np.ndarray:
         """The previous solution moved one stage forward (last stage repeated): the warm start."""
         states, thrusts = self.split(w)
-        states = np.vstack([states[1:], states[-1:]])
-        thrusts = np.vstack([thrusts[1:], thrusts[-1:]])
-        return np.concatenate([states.ravel(), thrusts.ravel()])
+        return self.join(np.vstack([states[1:], states[-1:]]), np.vstack([thrusts[1:], thrusts[-1:]]))
+
+    def warm_start(self, result: MPCResult) -> np.ndarray:
+        """The next solve's initial guess: ``result``'s plan shifted one stage forward."""
+        return self.shift(self.join(result.states, result.thrusts))
+
+    def _call(self, params: np.ndarray, guess: np.ndarray):
+        """One call of the solver with the first stage's state fixed by bounds."""
+        lbw, ubw = self.lbw.copy(), self.ubw.copy()
+        s0 = np.asarray(self._initial(params)).ravel()
+        lbw[: self.nx] = ubw[: self.nx] = s0
+        guess = np.array(guess, dtype=float)
+        guess[: self.nx] = s0
+        return self.solver(x0=guess, p=params, lbx=lbw, ubx=ubw, lbg=self.lbg, ubg=self.ubg)
 
     def solve(self, params: np.ndarray, guess: np.ndarray) -> MPCResult:
         """Solve from ``guess``; never raises on a numerical failure."""
         start = time.perf_counter()
         try:
-            sol = self.solver(x0=guess, p=params, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+            sol = self._call(params, guess)
         except RuntimeError as exc:  # CasADi raises only on programming errors with error_on_fail off
             return MPCResult(False, f"exception: {exc}", 0, time.perf_counter() - start,
                              *self.split(guess))
@@ -274,7 +318,11 @@ def _compiled(solver: ca.Function, signature: str) -> tuple[ca.Function, str]:
             finally:
                 os.chdir(cwd)
             out = Path(tmp) / "mpc.so"
-            proc = subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(src), "-o", str(out), "-lm"],
+            # CasADi's wheel ships HPIPM/BLASFEO headers and libraries; generated HPIPM code needs them.
+            home = os.path.dirname(ca.__file__)
+            extra = ([f"-I{home}/include", f"-L{home}", f"-Wl,-rpath,{home}", "-lhpipm", "-lblasfeo"]
+                     if "hpipm" in src.read_text() else [])
+            proc = subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(src), "-o", str(out), *extra, "-lm"],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
                 return solver, f"unavailable: compiling failed ({proc.stderr.strip()[:200]})"
@@ -290,7 +338,7 @@ class CentralizedMPCProblem(MPCProblem):
     variables plus the offset, and the vision constraint ``vec(q_L* ⊗ q_F)`` couples their attitudes
     at every stage (the paper's Eq. 13 exactly, still as a soft penalty).
 
-    Variables ``[X_leader, X_follower, F_leader, F_follower]``; parameters ``[x0_L, x0_F, path
+    Stage variables ``[x_leader, x_follower, f_leader, f_follower]``; parameters ``[x0_L, x0_F, path
     positions, path velocities, path yaw quaternions, offsets (N, 3), f_prev_L, f_prev_F, w_att]``.
     """
 
@@ -310,19 +358,19 @@ class CentralizedMPCProblem(MPCProblem):
         fpL, fpF = ca.SX.sym("fpL", NU), ca.SX.sym("fpF", NU)
         w_att = ca.SX.sym("w_att")
         yaw_only, full = np.array([0.0, 0.0, 1.0]), np.ones(3)
-        residuals, gaps = [], [XL[:, 0] - x0L, XF[:, 0] - x0F]
+        P = ca.SX.sym("P", 2 * NU, n + 1)  # previous thrusts: leader's, then follower's
+        residuals, dynamics = [], []
         for i in range(n):
-            gaps += [XL[:, i + 1] - step(XL[:, i], ca.mtimes(mixer, FL[:, i])),
-                     XF[:, i + 1] - step(XF[:, i], ca.mtimes(mixer, FF[:, i]))]
-            pl, pf = (fpL, fpF) if i == 0 else (FL[:, i - 1], FF[:, i - 1])
+            dynamics.append(ca.vertcat(step(XL[:, i], ca.mtimes(mixer, FL[:, i])) - XL[:, i + 1],
+                                       step(XF[:, i], ca.mtimes(mixer, FF[:, i])) - XF[:, i + 1]))
             xl = XL[:, i + 1]
-            residuals += _stage_residuals(config, mixer, span, xl, FL[:, i], pl, ref_p[:, i], ref_v[:, i],
+            residuals += _stage_residuals(config, mixer, span, xl, FL[:, i], P[:NU, i], ref_p[:, i], ref_v[:, i],
                                           ref_q[:, i], config.attitude_weight, yaw_only)
-            residuals += _stage_residuals(config, mixer, span, XF[:, i + 1], FF[:, i], pf, xl[0:3] + offset[:, i],
-                                          xl[VEL], xl[QUAT], w_att, full)
-        w = ca.vertcat(ca.vec(XL), ca.vec(XF), ca.vec(FL), ca.vec(FF))
+            residuals += _stage_residuals(config, mixer, span, XF[:, i + 1], FF[:, i], P[NU:, i],
+                                          xl[0:3] + offset[:, i], xl[VEL], xl[QUAT], w_att, full)
         p = ca.vertcat(x0L, x0F, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), ca.vec(offset), fpL, fpF, w_att)
-        self._build(params, config, ca.vertcat(*residuals), w, p, ca.vertcat(*gaps), drones=2)
+        self._build(params, config, ca.vertcat(*residuals), ca.vertcat(XL, XF), P, ca.vertcat(FL, FF), p,
+                    dynamics, ca.vertcat(x0L, x0F, fpL, fpF))
 
     def pack(self, x0_leader, x0_follower, ref_p, ref_v, ref_q, offsets, f_prev_leader, f_prev_follower,
              w_att) -> np.ndarray:
@@ -330,27 +378,18 @@ class CentralizedMPCProblem(MPCProblem):
                                np.ravel(offsets), f_prev_leader, f_prev_follower, [w_att]])
 
     def initial_guess(self, x0_leader: np.ndarray, x0_follower: np.ndarray) -> np.ndarray:
-        hover = np.full(NU, self.params.hover_thrust / NU)
-        return np.concatenate([np.tile(x0_leader, self.n + 1), np.tile(x0_follower, self.n + 1),
-                               np.tile(hover, 2 * self.n)])
+        return super().initial_guess(np.concatenate([x0_leader, x0_follower]))
 
-    def split(self, w: np.ndarray):
+    def split_both(self, w: np.ndarray):
         """((leader states, follower states), (leader thrusts, follower thrusts))."""
-        ns, nf = NX * (self.n + 1), NU * self.n
-        xs = (w[:ns].reshape(self.n + 1, NX), w[ns:2 * ns].reshape(self.n + 1, NX))
-        fs = (w[2 * ns:2 * ns + nf].reshape(self.n, NU), w[2 * ns + nf:].reshape(self.n, NU))
-        return xs, fs
-
-    def shift(self, w: np.ndarray) -> np.ndarray:
-        (xl, xf), (fl, ff) = self.split(w)
-        move = [np.vstack([a[1:], a[-1:]]).ravel() for a in (xl, xf, fl, ff)]
-        return np.concatenate(move)
+        states, thrusts = self.split(w)
+        return (states[:, :NX], states[:, NX:]), (thrusts[:, :NU], thrusts[:, NU:])
 
     def solve_both(self, params: np.ndarray, guess: np.ndarray):
         """Solve; returns (success, status, iterations, seconds, w) and never raises."""
         start = time.perf_counter()
         try:
-            sol = self.solver(x0=guess, p=params, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+            sol = self._call(params, guess)
         except RuntimeError as exc:
             return False, f"exception: {exc}", 0, time.perf_counter() - start, guess
         w = np.asarray(sol["x"]).ravel()

@@ -181,7 +181,7 @@ class MPCPolicy:
         fallback = None
         if np.isfinite(result.states).all() and np.isfinite(result.thrusts).all():
             # Real-time iterations: even an unconverged iterate is the best start for the next solve.
-            self._guess = self.problem.shift(np.concatenate([result.states.ravel(), result.thrusts.ravel()]))
+            self._guess = self.problem.warm_start(result)
         else:
             self._guess = None
         if result.success:
@@ -275,7 +275,7 @@ class CentralizedMPC:
         self._guess = self.problem.shift(w) if np.isfinite(w).all() else None
         fallback = None
         if ok:
-            (sl, sf), (fl, ff) = self.problem.split(w)
+            (sl, sf), (fl, ff) = self.problem.split_both(w)
             self.plans = {"leader": Plan(t, self.config.dt, sl, fl), "follower": Plan(t, self.config.dt, sf, ff)}
             self._f_prev = {"leader": fl[0].copy(), "follower": ff[0].copy()}
         elif all(p.thrust_at(t) is not None for p in self.plans.values()) and self.plans:

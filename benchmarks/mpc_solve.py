@@ -26,16 +26,17 @@ import numpy as np
 from _common import machine, pin_to_one_core, write_json
 
 import flexrig_env
-from flexrig_env.controllers import MPCConfig, MPCPolicy, MPCProblem
+from flexrig_env.controllers import CascadeMPCPolicy, MPCConfig, MPCPolicy, MPCProblem
 
 DEFAULT = MPCConfig()
 FORMATION_TIME = 2.0  # s: when the default MPC reaches the formation in this flight (examples/paper_sinusoid.py)
+CASCADE_FORMATION_TIME = 8.16  # s: the same for the cascade (examples/paper_sinusoid.py --controller cascade)
 
 
-def fly(duration: float, perception, record: bool):
+def fly(duration: float, perception, record: bool, policy=MPCPolicy):
     scenario = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=duration)
     env = flexrig_env.parallel_env(scenario=scenario, perception=perception)
-    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    policies = {a: policy(env, a) for a in env.possible_agents}
     obs, infos = env.reset(seed=0)
     problems, solves = [], []  # solves: (time, agent, seconds)
     counts = {a: 0 for a in env.possible_agents}
@@ -45,7 +46,8 @@ def fly(duration: float, perception, record: bool):
         for a, policy in policies.items():
             if policy.solves != counts[a]:  # a new solve: keep its time (and the follower's inputs)
                 counts[a] = policy.solves
-                solves.append((infos[a]["time"], a, policy.last_info["solve_time"]))
+                solves.append((infos[a]["time"], a, policy.last_info["solve_time"]
+                               + policy.last_info.get("outer_solve_time", 0.0)))
                 if record and a == "follower":
                     problems.append(policy.last_problem)
         obs, _, _, _, infos = env.step(actions)
@@ -100,6 +102,14 @@ def main() -> None:
     rtf_geometric, problems, reason, _ = fly(args.duration, "geometric", record=True)
     rtf_none, _, _, solves = fly(args.duration, None, record=False)
     closed = closed_loop_stats(solves, FORMATION_TIME)
+    rtf_cascade, _, reason_cascade, solves_cascade = fly(args.duration, None, record=False, policy=CascadeMPCPolicy)
+    cascade = {"real_time_factor": rtf_cascade, "end": reason_cascade,
+               "closed_loop": closed_loop_stats(solves_cascade, CASCADE_FORMATION_TIME),
+               "note": "the paper's structure: outer QP (Np = 4 x 0.1 s) + inner NMPC (Np = 4 x 0.025 s); "
+                       "solve time = inner solve + the outer QP when one ran in the same step"}
+    print(f"cascade (the paper's loops): {rtf_cascade:.2f}x real time, closed-loop median "
+          f"{cascade['closed_loop']['whole_flight']['median_ms']:.2f} ms, p99 "
+          f"{cascade['closed_loop']['whole_flight']['p99_ms']:.2f} ms; end: {reason_cascade}")
     print(f"paper experiment on MPC: {rtf_geometric:.2f}x real time (geometric overlap), "
           f"{rtf_none:.2f}x (perception=None); end: {reason}")
 
@@ -126,6 +136,7 @@ def main() -> None:
                     "dt": DEFAULT.dt, "max_iter": DEFAULT.max_iter, "codegen": DEFAULT.codegen},
         "real_time_factor": {"geometric_overlap": rtf_geometric, "perception_none": rtf_none},
         "closed_loop": closed,
+        "cascade": cascade,
         "results": results,
         "targets": {
             "median_ms_default": {"target": 2.0, "measured": default["median_ms"], "met": default["median_ms"] <= 2.0,

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import flexrig_env
-from flexrig_env.controllers import MPCConfig, MPCPolicy, ReferenceController
+from flexrig_env.controllers import CascadeMPCPolicy, MPCConfig, MPCPolicy, ReferenceController
 from flexrig_env.metrics import FlightRecorder, formation_metrics
 from flexrig_env.runs import save_png, write_csv, write_json
 from flexrig_env.viz import save_flight_figures
@@ -41,7 +41,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's 40 s)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--baseline", type=float, default=None, help="Dy in metres (default: the paper's 1 m)")
-    parser.add_argument("--controller", choices=["mpc", "reference"], default="mpc")
+    parser.add_argument("--controller", choices=["mpc", "cascade", "reference"], default="mpc",
+                        help="mpc: one NMPC loop (default); cascade: the paper's outer/inner MPC loops, Np = 4 each")
     parser.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp", help="MPC solver")
     parser.add_argument("--horizon", type=int, default=MPCConfig.horizon, help="MPC horizon Np (stages)")
     parser.add_argument("--dt", type=float, default=MPCConfig.dt, help="MPC stage length (s)")
@@ -59,6 +60,9 @@ def main() -> None:
         config = MPCConfig(horizon=args.horizon, dt=args.dt, solver=args.solver)
         policies = {a: MPCPolicy(env, a, config) for a in env.possible_agents}
         controller = f"MPC ({args.solver}, Np = {args.horizon}, dt = {args.dt} s)"
+    elif args.controller == "cascade":
+        policies = {a: CascadeMPCPolicy(env, a) for a in env.possible_agents}
+        controller = "cascade MPC (the paper's structure: outer Np = 4 x 0.1 s, inner Np = 4 x 0.025 s)"
     else:
         policies = {a: ReferenceController(env, a) for a in env.possible_agents}
         controller = "reference (geometric SE(3) tracking)"

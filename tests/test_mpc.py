@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 import flexrig_env
-from flexrig_env.controllers import MPCConfig, MPCPolicy, MPCProblem, ReferenceController
+from flexrig_env.controllers import (CascadeConfig, CascadeMPCPolicy, MPCConfig, MPCPolicy, MPCProblem,
+                                     ReferenceController)
+from flexrig_env.controllers.cascade import OuterProblem, attitude_for
 from flexrig_env.controllers.dynamics import dynamics, rk4_step
 from flexrig_env.metrics import FlightRecorder, formation_metrics
 from flexrig_env.params import QuadrotorParams
@@ -212,3 +214,39 @@ def test_centralized_mpc_holds_the_formation_with_coupled_attitudes():
         assert m[axis] <= 0.01, (axis, m[axis])
     assert m["baseline_rmse"] <= 0.02 and m["leader_path_rmse"] < 0.05
     assert diag[-1]["leader"]["success"] and diag[-1]["leader"] == diag[-1]["follower"]  # one solve for both
+
+
+def test_cascade_reproduces_the_paper_structure_and_beats_its_attitude_figures():
+    """The paper's inner/outer loops with Np = 4 each: take off, join, hold the formation."""
+    env = flexrig_env.parallel_env(max_cycles=1200, perception="geometric")
+    pol = {a: CascadeMPCPolicy(env, a) for a in env.possible_agents}
+    assert pol["leader"].cascade.horizon == 4 and pol["leader"].cascade.dt == 0.1
+    assert pol["leader"].config.horizon == 4
+    data, infos, diag = _fly(env, pol, 1200)
+    assert infos["leader"]["termination_reason"] is None
+    m = formation_metrics(data)
+    assert m["time_to_formation"] is not None and m["time_to_formation"] < 10.0
+    for axis in ("roll_mad", "pitch_mad", "yaw_mad"):
+        assert m[axis] <= 0.01, (axis, m[axis])
+    assert m["baseline_rmse"] <= 0.02
+    assert diag[-1]["follower"]["outer_status"] and diag[-1]["follower"]["success"]
+
+
+def test_cascade_outer_loop_respects_its_bounds():
+    cfg = CascadeConfig()
+    outer = OuterProblem(cfg)
+    # far away and moving: the accelerations saturate at the tilt limit, the speed bound holds
+    ok, _, ps, vs, acc, _ = outer.solve(np.zeros(3), np.array([2.9, 0.0, 0.0]), np.array([0.0, 0.0, 9.81]),
+                                        np.tile([-20.0, 10.0, 5.0], (4, 1)), np.zeros((4, 3)))
+    assert ok
+    horizontal = cfg.max_accel * np.sin(cfg.max_tilt)
+    assert np.all(np.abs(acc[:, :2]) <= horizontal + 1e-6) and np.all(acc[:, 2] <= cfg.max_accel + 1e-6)
+    assert np.all(np.abs(vs[1:]) <= cfg.max_speed + 1e-6)
+    assert acc[0, 0] < 0 and acc[0, 1] > 0  # pushed towards the reference
+    q = attitude_for(np.array([1.0, 0.0, 9.81]), 0.3)
+    from flexrig_env.rotations import quat_to_mat
+
+    R = quat_to_mat(q)
+    np.testing.assert_allclose(R[:, 2], np.array([1.0, 0.0, 9.81]) / np.linalg.norm([1.0, 0.0, 9.81]), atol=1e-9)
+    with pytest.raises(ValueError, match="max_accel"):
+        CascadeConfig(max_accel=5.0)

@@ -130,8 +130,10 @@ class MPCPolicy:
     def _stage_times(self, t: float) -> np.ndarray:
         return t + self.config.dt * np.arange(1, self.config.horizon + 1)
 
-    def _references(self, t: float, info: dict[str, Any]) -> tuple[np.ndarray, ...]:
-        times = self._stage_times(t)
+    def _references(self, t: float, info: dict[str, Any], times: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Position, velocity and orientation references at ``times`` (default: the stages from
+        ``t``), the attitude weight and the attitude mask."""
+        times = self._stage_times(t) if times is None else times
         pos_ref, vel_ref, _, heading = self.path(times)
         if self.agent == "leader":
             quat = np.tile(yaw_quat(heading), (len(times), 1))

@@ -36,6 +36,10 @@ class Actuation:
         self._fmax = params.max_rotor_thrust
         self._inertia = np.array([params.ixx, params.iyy, params.izz])
         self.needs_rate_loop = action_type == "thrust_rates"
+        # thrust_torque in one affine map, thrusts = action @ W.T + c (the hot path of env.step)
+        half = 0.5 * (self._hi - self._lo)
+        self._W = self._mixer_inv * half
+        self._c = self._mixer_inv @ (self._lo + half)
 
     def inputs_from_action(self, action: np.ndarray) -> np.ndarray:
         """(u1, u2, u3, u4) from a ``thrust_torque`` action; also the inverse of :meth:`action_from_inputs`."""
@@ -53,7 +57,10 @@ class Actuation:
         """Rotor thrusts (..., 4) in newtons for actions (..., 4) given the body rates (..., 3) (rad/s;
         only ``thrust_rates`` reads them). Works on one drone or on a stack of drones."""
         if self.action_type == "thrust_torque":
-            return self.thrusts_from_inputs(self.inputs_from_action(action))
+            thrusts = np.asarray(action) @ self._W.T
+            thrusts += self._c
+            np.maximum(thrusts, 0.0, out=thrusts)
+            return np.minimum(thrusts, self._fmax, out=thrusts)
         if self.action_type == "rotor_speeds":
             omega = 0.5 * (action + 1.0) * self.params.max_rotor_speed
             return self.params.thrust_coefficient * omega * omega

@@ -20,7 +20,6 @@ import numpy as np
 from flexrig_env.assets.drone import ROTORS, rest_height
 from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
 from flexrig_env.perception.camera import CameraModel, CameraPose
-from flexrig_env.rotations import quat_to_mat
 from flexrig_env.scenario import Scenario
 
 # Floor contact is a landing, not a crash, when gentle and upright.
@@ -72,6 +71,7 @@ class FlexRigSim:
         self._geom_owner = np.full(self.model.ngeom, -1, dtype=np.int64)
         for k, agent in enumerate(AGENTS):
             self._geom_owner[self.handles[agent].geoms] = k
+        self._owner_list = self._geom_owner.tolist()  # the hot path loops over a few contacts in Python
         self._floor = self.model.geom(FLOOR).id
         self._renderer: mujoco.Renderer | None = None
         # Index arrays for reading and writing both drones at once (agent order as AGENTS).
@@ -190,34 +190,39 @@ class FlexRigSim:
         counts = self._warning_counts()
         diverged = counts != self._warnings  # counters only grow: any change is a new warning
         self._warnings = counts
+        q, v = qpos.tolist(), qvel.tolist()
         # A sum is non-finite when any entry is (or when entries are so large that it overflows).
-        if diverged or not math.isfinite(float(qpos.sum() + qvel.sum())):
+        if diverged or not math.isfinite(sum(q[0]) + sum(q[1]) + sum(v[0]) + sum(v[1])):
             return {a: "diverged" for a in AGENTS}
 
-        reasons: dict[str, str | None] = {a: None for a in AGENTS}
+        reasons: list[str | None] = [None] * len(AGENTS)
         ncon = self.data.ncon
-        if ncon:
-            geoms = self.data.contact.geom[:ncon]
-            owner = self._geom_owner[geoms]
-            if ((owner[:, 0] >= 0) & (owner[:, 1] >= 0)).any():
-                return {a: "collision_with_partner" for a in AGENTS}
-            first = owner[:, 0] >= 0
-            side = np.where(first, owner[:, 0], owner[:, 1])
-            other = np.where(first, geoms[:, 1], geoms[:, 0])
-            on_floor = other == self._floor
-            for k, agent in enumerate(AGENTS):
-                mine = side == k
-                if (mine & ~on_floor).any():
-                    reasons[agent] = "collision_with_world"
-                elif (mine & on_floor).any() and not _gentle(qpos[k, 3:], qvel[k, :3]):
-                    reasons[agent] = "crash_on_floor"
+        if ncon:  # a handful of contacts: plain Python is cheaper than array operations
+            own, floor = self._owner_list, self._floor
+            on_floor = [False] * len(AGENTS)
+            for g1, g2 in self.data.contact.geom[:ncon].tolist():
+                o1, o2 = own[g1], own[g2]
+                if o1 >= 0 and o2 >= 0:
+                    return {a: "collision_with_partner" for a in AGENTS}
+                if o1 >= 0:
+                    k, other = o1, g2
+                elif o2 >= 0:
+                    k, other = o2, g1
+                else:
+                    continue
+                if other != floor:
+                    reasons[k] = "collision_with_world"
+                else:
+                    on_floor[k] = True
+            for k in range(len(AGENTS)):
+                if reasons[k] is None and on_floor[k] and not _gentle(q[k][3:], v[k][:3]):
+                    reasons[k] = "crash_on_floor"
         lo, hi = self._volume
-        for k, agent in enumerate(AGENTS):
-            x, y, z = qpos[k, :3].tolist()
-            inside = lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
-            if reasons[agent] is None and not inside:
-                reasons[agent] = "out_of_bounds"
-        return reasons
+        for k in range(len(AGENTS)):
+            x, y, z = q[k][:3]
+            if reasons[k] is None and not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+                reasons[k] = "out_of_bounds"
+        return dict(zip(AGENTS, reasons))
 
     # -- pickling: the renderer holds a GL context and is rebuilt on demand -----------------------
     def __getstate__(self) -> dict:
@@ -226,7 +231,9 @@ class FlexRigSim:
         return state
 
 
-def _gentle(quat: np.ndarray, velocity: np.ndarray) -> bool:
-    """A floor contact slow and upright enough to be a landing."""
-    up = quat_to_mat(quat)[2, 2]  # world z of the body z axis
-    return float(np.linalg.norm(velocity)) <= LANDING_SPEED and up >= math.cos(LANDING_TILT)
+def _gentle(quat, velocity) -> bool:
+    """A floor contact slow and upright enough to be a landing (quaternion w, x, y, z and velocity
+    as sequences)."""
+    _, x, y, _ = quat
+    up = 1.0 - 2.0 * (x * x + y * y)  # world z of the body z axis
+    return math.hypot(*velocity) <= LANDING_SPEED and up >= math.cos(LANDING_TILT)

@@ -403,17 +403,20 @@ class FlexRigParallelEnv(ParallelEnv):
                 raise ValueError(f"actions for unknown or finished agent(s) {unknown}; active agents are {self.agents}")
             missing = [a for a in self.agents if a not in actions]
             raise ValueError(f"no action for agent(s) {missing}; every active agent must act each step")
-        try:  # fast path: well-formed real-valued actions
-            raw = [np.asarray(actions[a]) for a in self.agents]
-            stacked = np.array(raw, dtype=np.float64)
-            ok = (stacked.shape == (len(self.agents), 4) and math.isfinite(float(stacked.sum()))
-                  and all(r.dtype.kind in "fiu" for r in raw))
-        except (TypeError, ValueError):
-            ok = False
+        raw = [actions[a] for a in self.agents]
+        ok = all(type(r) is np.ndarray and r.dtype.kind in "fiu" for r in raw)
+        if ok:  # fast path: real-valued arrays
+            try:
+                stacked = np.array(raw, dtype=np.float64)
+                ok = stacked.shape == (len(self.agents), 4) and math.isfinite(stacked.sum())
+            except ValueError:  # ragged
+                ok = False
         if not ok:
             for agent in self.agents:
                 self._check_one(agent, actions[agent])
-        return stacked.clip(-1.0, 1.0)
+            stacked = np.array([np.asarray(actions[a]) for a in self.agents], dtype=np.float64)
+        np.maximum(stacked, -1.0, out=stacked)
+        return np.minimum(stacked, 1.0, out=stacked)
 
     @staticmethod
     def _check_one(agent: str, raw: Any) -> None:
@@ -536,14 +539,17 @@ class FlexRigParallelEnv(ParallelEnv):
             rows.append([x, y, z, *vel, *q, *w, ox - x, oy - y, oz - z, *quat_conj_mul(q, qo), *rel_ref, *rvel,
                          math.cos(ryaw), math.sin(ryaw)])
         state_obs = np.array(rows, dtype=np.float32)
-        np.clip(state_obs, self._obs_low2, self._obs_high2, out=state_obs)
+        np.maximum(state_obs, self._obs_low2, out=state_obs)  # two ufuncs: cheaper than np.clip
+        np.minimum(state_obs, self._obs_high2, out=state_obs)
 
         hq = self._heading_quat
         cos_half = (abs(ql[0] * hq[0] + ql[1] * hq[1] + ql[2] * hq[2] + ql[3] * hq[3]),
                     abs(qf[0] * ql[0] + qf[1] * ql[1] + qf[2] * ql[2] + qf[3] * ql[3]))
         errors = (math.dist((lx, ly, lz), ref_l[0]), math.dist((fx, fy, fz), ref_f[0]))
         distance = math.dist((lx, ly, lz), (fx, fy, fz))
-        refs = ((ref_l[0], path_vel, heading), (ref_f[0], [lvx, lvy, lvz], leader_yaw))
+        # one array for every small vector of the infos; the infos hold views of it
+        block = np.array([ref_l[0], path_vel, ref_f[0], [lvx, lvy, lvz], path_acc, euler[0], euler[1]])
+        refs = ((block[0], block[1], heading), (block[2], block[3], leader_yaw))
         dy = dys[0]
         weights = self.reward_weights
         overlap = self._overlap_value
@@ -568,13 +574,13 @@ class FlexRigParallelEnv(ParallelEnv):
                 terms.update(self._sfm_terms)
             rewards[agent] = weights.total(terms)
             ref_pos, ref_vel, ref_yaw = refs[k]
+            # qpos and qvel are fresh arrays every step (sim.states): views of them are safe to keep
             infos[agent] = {
                 "position": qpos[k, :3], "quaternion": qpos[k, 3:], "velocity": qvel[k, :3],
-                "angular_velocity": qvel[k, 3:], "euler": np.array(euler[k]),
-                "reference": {"position": np.array(ref_pos), "velocity": np.array(ref_vel),
-                              "acceleration": np.array(path_acc), "yaw": ref_yaw},
-                "partner": {"position": qpos[1 - k, :3].copy(), "quaternion": qpos[1 - k, 3:].copy(),
-                            "velocity": qvel[1 - k, :3].copy(), "angular_velocity": qvel[1 - k, 3:].copy()},
+                "angular_velocity": qvel[k, 3:], "euler": block[5 + k],
+                "reference": {"position": ref_pos, "velocity": ref_vel, "acceleration": block[4], "yaw": ref_yaw},
+                "partner": {"position": qpos[1 - k, :3], "quaternion": qpos[1 - k, 3:],
+                            "velocity": qvel[1 - k, :3], "angular_velocity": qvel[1 - k, 3:]},
                 "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
                 "baseline": distance, "baseline_reference": dy, "time": t,
             }

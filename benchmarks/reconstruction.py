@@ -2,10 +2,17 @@
 
 Part 1: the paper's experiment (1 m baseline, both drones on the reference controller, which
 flies the same formation as the MPC to a millimetre and is faster), the SfM pipeline on both
-camera streams at 20 Hz once in formation. Reports map accuracy (distance of every map point to
-the true surfaces: median, mean, p90), precision at 5 and 10 cm (all points, and points within
-10 m of the leader camera at some keyframe), relative-pose errors per keyframe pair against the
-true camera poses, and timing per frame pair (between keyframes) and per keyframe.
+camera streams at 20 Hz once in formation, recorded once and replayed through four pipeline
+configurations (the default, which fuses the images' relative rotation with odometry's; the
+paper's as written, images alone plus ICP; each change alone). Odometry: the leader's camera
+pose exact (the map's anchor, the paper's motion capture), the follower's attitude with a constant
+0.5 degree bias and 0.02 degrees of white noise per frame (``--odometry-bias-deg``,
+``--odometry-noise-deg``). Reports map accuracy (distance of every map point to the true
+surfaces: median, mean, p90), precision at 5 and 10 cm (every voxel, and the confirmed map: voxels
+seen by two or more keyframes; all points, and points within 10 m of the leader camera at some
+keyframe), completeness, relative-pose errors per keyframe pair against the true camera poses
+(and the images' own two-view rotation beside the fused one), and timing per frame pair
+(between keyframes) and per keyframe. Writes the default map as PLY and a figure.
 
 Part 2: the flexible-baseline study the paper argues for: both drones hovering side by side at
 baselines 0.25, 0.5, 1, 2 and 4 m facing the cubes; one pair reconstructed per baseline; depth
@@ -33,6 +40,8 @@ from _common import machine, pin_to_one_core, write_json
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
 from flexrig_env.perception.evaluation import completeness, map_accuracy, relative_pose_error, seen_cells, surface_cells
+from flexrig_env.perception.bundle import rotation_matrix
+from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import reconstruct_pair
 from flexrig_env.scenario import DronePose, InitialConditions, PathSpec
@@ -41,50 +50,90 @@ BASELINES = (0.25, 0.5, 1.0, 2.0, 4.0)
 DEPTH_BINS = (2.0, 4.0, 6.0, 8.0, 10.0, 14.0)
 
 
-def paper_flight(duration: float) -> dict:
+def record_flight(duration: float) -> tuple:
+    """The paper's experiment at 20 Hz once in formation: frames and true camera poses."""
     scenario = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=duration)
     env = flexrig_env.parallel_env(scenario=scenario, perception=None)
     pol = {a: ReferenceController(env, a) for a in env.possible_agents}
-    pipe = SfMPipeline(env.intrinsics, env.distortion)
     obs, infos = env.reset(seed=0)
-    frame_s, key_s, rot_err, dir_err, centres, failures, kf_poses = [], [], [], [], [], [], []
+    frames = []
     while env.agents:
         obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
         if env._steps % env.camera_period or infos["follower"]["time"] < 4.0:
             continue  # camera ticks only, once the formation is reached (3.3 s)
         im = env.camera_images()
-        pl, pf = env.camera_pose("leader"), env.camera_pose("follower")
-        res = pipe.process(im["leader"], im["follower"], pl, float(np.linalg.norm(pf.position - pl.position)),
-                           right_pose=pf)
+        frames.append((im["leader"], im["follower"], env.camera_pose("leader"), env.camera_pose("follower")))
+    return env, frames
+
+
+def follower_odometry(frames: list, bias_deg: float, noise_deg: float, seed: int = 0) -> list[CameraPose]:
+    """The follower's camera pose as its odometry reports it: the true pose with a constant attitude
+    bias of ``bias_deg`` (a random axis) and white attitude noise of ``noise_deg`` per frame. The
+    leader's pose, the map's anchor, is the paper's external reference (motion capture): exact."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    bias = rotation_matrix(np.radians(bias_deg) * axis / np.linalg.norm(axis))
+    out = []
+    for _, _, _, pf in frames:
+        noise = rotation_matrix(rng.normal(0.0, np.radians(noise_deg) / np.sqrt(3), 3))
+        out.append(CameraPose(pf.rotation @ bias @ noise, pf.position))
+    return out
+
+
+def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwargs) -> dict:
+    pipe = SfMPipeline(env.intrinsics, env.distortion, **pipeline_kwargs)
+    frame_s, key_s, failures, latest = [], [], [], {}
+    for (left, right, pl, pf), odo in zip(frames, odometry):
+        res = pipe.process(left, right, pl, float(np.linalg.norm(pf.position - pl.position)), right_pose=odo)
         if res.keyframe:
             key_s.append(res.seconds)
-            r, d = relative_pose_error(res.reconstruction.R, res.reconstruction.t, pf.rotation.T @ pl.rotation,
-                                       pf.rotation.T @ (pl.position - pf.position))
-            rot_err.append(r)
-            dir_err.append(d)
-            centres.append(pl.position)
-            kf_poses += [pl, pf]
+            latest.update({rec.frame: rec for rec in res.merged})  # provisional keyframes are merged again
         elif res.reason is None:
             frame_s.append(res.seconds)
         else:
             key_s.append(res.seconds)
             failures.append(res.reason)
+    rot_err, dir_err, two_view_err, centres, kf_poses = [], [], [], [], []
+    for k in sorted(latest):
+        rec = latest[k]
+        _, _, pl, pf = frames[k]
+        true_R, true_t = pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
+        r, d = relative_pose_error(rec.R, rec.t, true_R, true_t)
+        rot_err.append(r)
+        dir_err.append(d)
+        two_view = rec.two_view_R if rec.two_view_R is not None else rec.R
+        two_view_err.append(relative_pose_error(two_view, rec.t, true_R, true_t)[0])
+        centres.append(pl.position)
+        kf_poses += [pl, pf]
     points = pipe.map.points
+    confirmed = pipe.map.confirmed(2)
     cells = surface_cells(env.world)
     cam = env.scenario.camera
     seen = seen_cells(env.model, env.data, cells, kf_poses, env.intrinsics, cam.width, cam.height)
     near = np.zeros(len(points), dtype=bool)
     for c in centres:
         near |= np.linalg.norm(points - c, axis=1) <= 10.0
+
+    def stats(values: list) -> dict:
+        return {"median": float(np.median(values)), "max": float(np.max(values))} if values else {}
+
     return {
+        "pipeline": {k: v for k, v in pipeline_kwargs.items()},
         "keyframes": pipe.keyframes, "failed_keyframes": len(failures), "failure_reasons": sorted(set(failures)),
+        "keyframes_from_odometry": int(sum(latest[k].from_odometry for k in latest)),
         "map_all": map_accuracy(points, env.world), "map_within_10m": map_accuracy(points[near], env.world),
-        "completeness_of_seen_cells": completeness(points, env.world, cells, seen), "cells_seen": int(seen.sum()),
-        "relative_rotation_error_deg": {"median": float(np.median(rot_err)), "max": float(np.max(rot_err))},
-        "translation_direction_error_deg": {"median": float(np.median(dir_err)), "max": float(np.max(dir_err))},
+        "map_confirmed": map_accuracy(points[confirmed], env.world),
+        "map_confirmed_within_10m": map_accuracy(points[confirmed & near], env.world),
+        "completeness_of_seen_cells": completeness(points, env.world, cells, seen),
+        "completeness_of_seen_cells_confirmed": completeness(points[confirmed], env.world, cells, seen),
+        "cells_seen": int(seen.sum()),
+        "relative_rotation_error_deg": stats(rot_err),
+        "two_view_rotation_error_deg": stats(two_view_err),
+        "translation_direction_error_deg": stats(dir_err),
         "ms_per_frame_between_keyframes": {"mean": 1e3 * float(np.mean(frame_s)),
                                            "median": 1e3 * float(np.median(frame_s))},
         "ms_per_keyframe": {"mean": 1e3 * float(np.mean(key_s)), "median": 1e3 * float(np.median(key_s))},
+        "_map": pipe.map,
     }
 
 
@@ -150,35 +199,74 @@ def plot(study: dict, f: float, path: str) -> float | None:
     return sigma_d
 
 
+CONFIGS = {
+    # The default pipeline: the images' rotation fused with odometry's over 20 keyframes, no ICP.
+    "default": {},
+    # The paper's Algorithm 1-2 as written: each pair's rotation from its images alone, ICP merge.
+    "paper": {"rotation_window": 0, "icp": True},
+    # Each ingredient alone.
+    "images_only_no_icp": {"rotation_window": 0},
+    "fused_with_icp": {"icp": True},
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--duration", type=float, default=40.0)
+    parser.add_argument("--odometry-bias-deg", type=float, default=0.5,
+                        help="constant attitude bias of the follower's odometry (degrees)")
+    parser.add_argument("--odometry-noise-deg", type=float, default=0.02,
+                        help="white attitude noise of the follower's odometry per frame (degrees)")
     parser.add_argument("--out", default="benchmarks/results/reconstruction.json")
     args = parser.parse_args()
     core = pin_to_one_core()
-    flight = paper_flight(args.duration)
+    env, frames = record_flight(args.duration)
+    odometry = follower_odometry(frames, args.odometry_bias_deg, args.odometry_noise_deg)
+    flights = {}
+    for name, kwargs in CONFIGS.items():
+        flights[name] = paper_flight(env, frames, odometry, **kwargs)
+        f = flights[name]
+        print(f"{name:20s} map median {f['map_all']['median']:.4f} m (confirmed {f['map_confirmed']['median']:.4f}), "
+              f"rotation {f['relative_rotation_error_deg']['median']:.3f} deg, "
+              f"{f['ms_per_keyframe']['mean']:.0f} ms/keyframe", flush=True)
+    results = os.path.dirname(args.out)
+    best = flights["default"].pop("_map")
+    for f in flights.values():
+        f.pop("_map", None)
+    best.write_ply(os.path.join(results, "reconstruction_map.ply"))
+    from flexrig_env.viz import save_reconstruction_figure
+
+    save_reconstruction_figure(os.path.join(results, "reconstruction.png"), best.points[best.confirmed(2)], env.world)
     study = baseline_study()
-    f = float(flexrig_env.parallel_env().intrinsics[0, 0])
-    sigma_d = plot(study, f, os.path.join(os.path.dirname(args.out), "depth_error_vs_baseline.png"))
-    m = flight["map_within_10m"]
+    fx = float(env.intrinsics[0, 0])
+    sigma_d = plot(study, fx, os.path.join(results, "depth_error_vs_baseline.png"))
+    flight = flights["default"]
+    m = flight["map_confirmed_within_10m"]
     targets = {
-        "median_point_error_m": {"target": 0.02, "measured": flight["map_all"]["median"]},
-        "precision_5cm_within_10m": {"target": 0.9, "measured": m["precision_5cm"]},
+        "median_point_error_m (confirmed map)": {"target": 0.02, "measured": flight["map_confirmed"]["median"]},
+        "precision_5cm_within_10m (confirmed map)": {"target": 0.9, "measured": m["precision_5cm"]},
+        "median_point_error_m (every voxel)": {"target": 0.02, "measured": flight["map_all"]["median"]},
+        "precision_5cm_within_10m (every voxel)": {"target": 0.9,
+                                                   "measured": flight["map_within_10m"]["precision_5cm"]},
         "median_rotation_error_deg": {"target": 0.2, "measured": flight["relative_rotation_error_deg"]["median"]},
         "median_translation_direction_error_deg": {"target": 1.0,
                                                    "measured": flight["translation_direction_error_deg"]["median"]},
         "ms_per_frame_between_keyframes": {"target": 25.0,
                                            "measured": flight["ms_per_frame_between_keyframes"]["mean"]},
         "ms_per_keyframe": {"target": 150.0, "measured": flight["ms_per_keyframe"]["mean"]},
-        "completeness_of_seen_cells": {"target": 0.5, "measured": flight["completeness_of_seen_cells"]},
+        "completeness_of_seen_cells (every voxel)": {"target": 0.5, "measured": flight["completeness_of_seen_cells"]},
     }
     for name, t in targets.items():
         higher_is_better = name.startswith(("precision", "completeness"))
         t["met"] = bool(t["measured"] is not None and (t["measured"] >= t["target"] if higher_is_better
                                                        else t["measured"] <= t["target"]))
-        print(f"{name:42s} {t['measured']!s:>24s}  target {t['target']}  {'met' if t['met'] else 'NOT met'}")
-    payload = {"benchmark": "reconstruction", "machine": machine(), "pinned_core": core, "flight": flight,
-               "baseline_study": study, "sigma_d_px_fitted_at_1m": sigma_d, "targets": targets}
+        print(f"{name:48s} {t['measured']!s:>24s}  target {t['target']}  {'met' if t['met'] else 'NOT met'}")
+    payload = {"benchmark": "reconstruction", "machine": machine(), "pinned_core": core,
+               "odometry": {"follower_attitude_bias_deg": args.odometry_bias_deg,
+                            "follower_attitude_noise_deg": args.odometry_noise_deg,
+                            "leader": "exact (the map's anchor: the paper's external reference)"},
+               "flight": flight, "configurations": flights, "baseline_study": study,
+               "sigma_d_px_fitted_at_1m": sigma_d, "targets": targets}
     print("wrote", write_json(args.out, payload))
 
 

@@ -171,11 +171,11 @@ def fly(args: argparse.Namespace) -> int:
                         "paper": {"roll_mad": 0.02, "pitch_mad": 0.02, "yaw_mad": 0.07}})
         write_json(out / "metrics.json", metrics)
         if env.sfm is not None:
-            from flexrig_env.perception.evaluation import map_accuracy
+            from flexrig_env.perception.evaluation import map_report
             from flexrig_env.viz import save_reconstruction_figure
 
             env.sfm.map.write_ply(out / "map.ply")
-            metrics["map"] = {**map_accuracy(env.sfm.map.points, env.world), "keyframes": env.sfm.keyframes}
+            metrics["map"] = map_report(env.sfm.map, env.world, env.sfm.keyframes)
             write_json(out / "metrics.json", metrics)
             save_reconstruction_figure(out / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
         if len(recorder) > 1:

@@ -119,8 +119,8 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
                  **formation_metrics(rec.arrays())}
         sfm = getattr(env, "sfm", None)
         if sfm is not None:  # perception on: the map's size and its accuracy against ground truth
-            from flexrig_env.perception.evaluation import map_accuracy
+            from flexrig_env.perception.evaluation import map_report
 
-            entry["map"] = {**map_accuracy(sfm.map.points, env.world), "keyframes": sfm.keyframes}
+            entry["map"] = map_report(sfm.map, env.world, sfm.keyframes)
         results.append(entry)
     return results

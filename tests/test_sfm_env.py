@@ -56,12 +56,33 @@ def test_voxel_map_merges_and_writes_a_readable_ply(tmp_path):
     cols = np.array([[255, 0, 0], [0, 0, 255], [0, 255, 0]], np.uint8)
     assert m.add(pts, cols) == 2 and len(m) == 2
     assert m.add(pts[:1], cols[:1]) == 0
-    np.testing.assert_array_equal(m.counts, [3, 1])
+    np.testing.assert_array_equal(m.counts, [2, 1])  # keyframes (add calls), not points
+    np.testing.assert_array_equal(m.confirmed(2), [True, False])
+    np.testing.assert_allclose(m.points[0], np.mean(pts[[0, 1, 0]], axis=0))  # the mean of all 3 points
     path = m.write_ply(tmp_path / "map.ply")
     xyz, rgb = read_ply(path)
     np.testing.assert_allclose(xyz, m.points, atol=1e-6)
     np.testing.assert_array_equal(rgb, m.colors)
     assert path.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\n")
+
+
+def test_voxel_map_remove_takes_back_exactly_one_add():
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 1, (200, 3)), rng.uniform(0.5, 1.5, (200, 3))
+    ca, cb = rng.integers(0, 255, (200, 3)), rng.integers(0, 255, (200, 3))
+    both, only_b = VoxelMap(0.1), VoxelMap(0.1)
+    both.add(a, ca)
+    both.add(b, cb)
+    only_b.add(b, cb)
+    assert both.remove(a, ca) > 0  # voxels only a filled are gone
+    order = np.lexsort(both.points.T), np.lexsort(only_b.points.T)
+    np.testing.assert_allclose(both.points[order[0]], only_b.points[order[1]], atol=1e-12)
+    np.testing.assert_array_equal(both.colors[order[0]], only_b.colors[order[1]])
+    np.testing.assert_array_equal(both.counts[order[0]], only_b.counts[order[1]])
+    before = both.points.copy()
+    with pytest.raises(ValueError, match="only a cloud that was added"):
+        both.remove(a + 10.0, ca)  # never added: refused, the map untouched
+    np.testing.assert_array_equal(both.points, before)
 
 
 def test_icp_recovers_a_known_offset():

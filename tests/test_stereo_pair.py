@@ -93,12 +93,37 @@ def test_completeness_counts_seen_cells_that_hold_points():
     assert completeness(np.zeros((0, 3)), env.world, cells, seen) == 0.0
 
 
-def test_a_solution_that_disagrees_with_odometry_is_rejected(pair):
+def test_an_ambiguous_two_view_solution_restarts_from_odometry(pair):
+    from flexrig_env.perception.bundle import rotation_matrix
+
     env, left, right, pl, pf = pair
     b = float(np.linalg.norm(pf.position - pl.position))
-    true_t = pf.rotation.T @ (pl.position - pf.position)
-    good = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, expected_direction=true_t)
-    assert good.ok
-    wrong = np.cross(true_t, [0.0, 0.0, 1.0])  # perpendicular to the truth
-    bad = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, expected_direction=wrong)
-    assert not bad.ok and "disagrees with odometry" in bad.reason
+    true_R, true_t = pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
+    odometry = (rotation_matrix(np.radians([0.3, -0.3, 0.2])) @ true_R, true_t)  # 0.47 degrees off
+    agreed = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, odometry_pose=odometry)
+    assert agreed.ok and not agreed.from_odometry  # the images' own solution
+    # A tolerance of 0 treats every two-view solution as the ambiguous one: BA starts from odometry.
+    forced = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, odometry_pose=odometry,
+                              max_direction_error_deg=0.0)
+    assert forced.ok and forced.from_odometry
+    start = relative_pose_error(odometry[0], true_t, true_R, true_t)[0]
+    rot = relative_pose_error(forced.R, forced.t, true_R, true_t)[0]
+    assert rot < start / 2  # the images refined odometry's rotation...
+    assert relative_pose_error(forced.R, forced.t, agreed.R, agreed.t)[0] < 0.01  # ...to the images' own minimum
+    assert map_accuracy(forced.points, env.world)["median"] < 0.1
+
+
+def test_bundle_adjustment_jacobian_is_the_derivative_of_its_residuals():
+    from scipy.optimize._numdiff import approx_derivative
+
+    from flexrig_env.perception.bundle import bundle_problem, rotation_matrix
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-2, -1, 4], [2, 1, 8], (30, 3))
+    Rs = [np.eye(3), rotation_matrix([0.01, 0.3, -0.02]), rotation_matrix([0.2, -0.1, 0.05])]
+    ts = [np.zeros(3), np.array([-1.0, 0.1, 0.05]), np.array([0.3, -0.2, 0.5])]
+    problem = bundle_problem(Rs, ts, X, np.repeat([0, 1, 2], 30), np.tile(np.arange(30), 3),
+                             rng.normal(0, 0.01, (90, 2)), baseline_prior=[(0, 1, 1.0, 0.1), (1, 2, 0.8, 0.1)],
+                             rotation_prior=(1, np.eye(3), 10.0))
+    numeric = approx_derivative(problem.residuals, problem.z0, method="3-point")
+    np.testing.assert_allclose(problem.jacobian(problem.z0).toarray(), numeric, atol=1e-6)

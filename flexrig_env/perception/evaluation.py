@@ -24,6 +24,16 @@ def map_accuracy(points: np.ndarray, world: WorldGeometry, taus: tuple[float, ..
             **{f"precision_{int(round(t * 100))}cm": float((d <= t).mean()) for t in taus}}
 
 
+def map_report(voxel_map, world: WorldGeometry, keyframes: int | None = None) -> dict:
+    """:func:`map_accuracy` of every voxel of a :class:`~flexrig_env.perception.map.VoxelMap`, with
+    the same for its confirmed part (voxels seen by two or more keyframes) under ``"confirmed"``."""
+    points = voxel_map.points
+    report = {**map_accuracy(points, world), "confirmed": map_accuracy(points[voxel_map.confirmed(2)], world)}
+    if keyframes is not None:
+        report["keyframes"] = int(keyframes)
+    return report
+
+
 def relative_pose_error(R_est: np.ndarray, t_est: np.ndarray, R_true: np.ndarray,
                         t_true: np.ndarray) -> tuple[float, float]:
     """Rotation error and translation-direction error (degrees) of an estimated relative pose."""

@@ -12,15 +12,17 @@ odometry only, so it runs on recorded images as well as inside the env.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.features import check_image
 from flexrig_env.perception.map import VoxelMap
-from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair
+from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
 
 FB_TOLERANCE = 0.5  # px
 LK_PARAMS = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
@@ -38,7 +40,18 @@ class FrameResult:
     matches: int = 0
     inliers: int = 0
     seconds: float = 0.0
-    reconstruction: PairReconstruction | None = None
+    reconstruction: PairReconstruction | None = None  # this pair's (before any rotation fusion)
+    merged: list[PairReconstruction] = field(default_factory=list)  # merged into the map by this call
+
+
+def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0.05)) -> np.ndarray:
+    """Mean of the rows (N, 3) within ``k`` median absolute deviations (at least ``floor``) of their
+    component-wise median: a two-view solution that passed the odometry gate but sits a degree or
+    two off (one of the 5-point problem's near-ambiguous minima) must not drag the estimate."""
+    med = np.median(vectors, axis=0)
+    dist = np.linalg.norm(vectors - med, axis=1)
+    keep = dist <= max(k * 1.4826 * float(np.median(dist)), floor)
+    return vectors[keep].mean(axis=0)
 
 
 class SfMPipeline:
@@ -53,12 +66,32 @@ class SfMPipeline:
             that a slow, smooth flight still adds to the map.
         max_depth: points farther from the left camera are not mapped (m): over a ~1 m baseline
             their depth error grows as z^2.
-        icp: align each keyframe cloud to the map before merging.
+        icp: align each keyframe cloud to the map with ICP before merging (the paper's step; off by
+            default: clouds arrive anchored by odometry, and ICP then only fits each cloud's depth
+            errors to the map's, which measured 1.8 -> 3.8 cm median error; see docs/decisions.md).
+        rotation_window: 0 (the paper's Algorithm 1: the relative rotation from each keyframe pair's
+            images alone) or the number of recent keyframes over which the images' measurements of
+            odometry's relative-attitude error are averaged (needs ``right_pose``). Two-view rotation
+            in this world is good to about 0.15 degrees per keyframe (the cubes span a narrow depth
+            range), and at 6 m depth over a 1 m baseline each 0.01 degree costs 6 mm of depth (z^2 dθ / b); odometry's
+            relative attitude changes are precise but its absolute relative attitude carries a slowly
+            varying bias. The average of ``R_images R_odometry^T`` over the window estimates that bias;
+            each keyframe is then re-adjusted with its rotation held near ``bias R_odometry``.
+        rotation_weight: how hard the fused rotation is held (weight per radian, against reprojection
+            residuals in normalised units).
+        rotation_settle: keyframes merged before this many measurements of the bias exist (or the
+            window's size, if smaller) are provisional: once the estimate has settled they are taken
+            out of the map and merged again with it.
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
                  keyframe_ratio: float = 0.6, max_interval: int = 20, max_depth: float = 12.0, n_features: int = 2000,
-                 icp: bool = True) -> None:
+                 icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
+                 rotation_settle: int = 10) -> None:
+        if not (isinstance(rotation_window, int) and rotation_window >= 0):
+            raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
+        if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
+            raise ValueError(f"rotation_settle must be an int >= 1, got {rotation_settle!r}")
         self.K = np.asarray(K, dtype=float)
         self.dist = None if dist is None else np.asarray(dist, dtype=float)
         self.map = VoxelMap(voxel_size)
@@ -67,6 +100,12 @@ class SfMPipeline:
         self.max_depth = max_depth
         self.n_features = n_features
         self.icp = icp
+        self.rotation_window = rotation_window
+        self.rotation_weight = float(rotation_weight)
+        self.rotation_settle = rotation_settle
+        self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))
+        self._provisional: list[tuple[PairReconstruction, np.ndarray, float, CameraPose, PairReconstruction]] = []
+        self.frames = 0
         self.keyframes = 0
         self._gray: np.ndarray | None = None
         self._track: np.ndarray | None = None
@@ -76,8 +115,10 @@ class SfMPipeline:
     def process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float,
                 right_pose: CameraPose | None = None) -> FrameResult:
         """One synchronised pair with odometry: the left camera's pose, the baseline length, and
-        optionally the right camera's pose (then used to reject degenerate two-view solutions)."""
+        optionally the right camera's pose from odometry (then the start for the images' refinement
+        when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`)."""
         start = time.perf_counter()
+        self.frames += 1
         reason = check_image(left) or check_image(right)
         if reason is not None:
             return FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
@@ -87,23 +128,80 @@ class SfMPipeline:
         if (self._track is not None and tracked >= self.keyframe_ratio * self._track_start
                 and self._since < self.max_interval):
             return FrameResult(False, None, tracked, map_points=len(self.map), seconds=time.perf_counter() - start)
-        expected = None
-        if right_pose is not None:  # x_right = R x_left + t: t = R_r^T (c_l - c_r), a unit vector
-            d = right_pose.rotation.T @ (left_pose.position - right_pose.position)
-            expected = d / max(np.linalg.norm(d), 1e-12)
+        odometry = None
+        if right_pose is not None:  # x_right = R x_left + t: R = R_r^T R_l, t = R_r^T (c_l - c_r)
+            odometry = (right_pose.rotation.T @ left_pose.rotation,
+                        right_pose.rotation.T @ (left_pose.position - right_pose.position))
+        fusing = bool(self.rotation_window and odometry is not None)
+        # When fusing, the one bundle adjustment runs in _fuse(), with the fused rotation.
         rec = reconstruct_pair(left, right, self.K, self.dist, baseline, left_pose, n_features=self.n_features,
-                               expected_direction=expected)
+                               odometry_pose=odometry, adjust=not fusing)
         self._start_tracking(gray)
         self._since = 0
         if not rec.ok:
             return FrameResult(False, rec.reason, tracked, map_points=len(self.map), matches=rec.matches,
                                inliers=rec.inliers, seconds=time.perf_counter() - start, reconstruction=rec)
+        rec.frame = self.frames - 1
+        self.keyframes += 1
+        before = len(self.map)
+        if not fusing:
+            return self._result(start, tracked, rec, [self._integrate(rec, left_pose)], before)
+        if not rec.from_odometry:  # an ambiguous two-view solution measures nothing
+            self._bias.append(rotation_vector(rec.R @ odometry[0].T))
+        settling = len(self._bias) < self._settle
+        merged = [self._integrate(self._fuse(rec, odometry[0], baseline, left_pose), left_pose)]
+        if settling:  # merged now, re-estimated once the bias estimate has settled
+            self._provisional.append((rec, odometry[0], baseline, left_pose, merged[0]))
+        elif self._provisional:
+            merged += self._refit_provisional()
+        return self._result(start, tracked, rec, merged, before)
+
+    @property
+    def _settle(self) -> int:
+        return min(self.rotation_settle, self.rotation_window)
+
+    def _fuse(self, rec: PairReconstruction, R_odo: np.ndarray, baseline: float,
+              left_pose: CameraPose) -> PairReconstruction:
+        """Re-adjust a keyframe with its rotation held near ``bias R_odometry`` (the bias: the robust
+        mean of the window's measurements, as rotation vectors: the angles are small)."""
+        R_fused = rotation_matrix(robust_mean(np.array(self._bias))) @ R_odo if self._bias else R_odo
+        y1, y2 = rec.observations
+        fused = structure(y1, y2, rec.colors, R_fused, rec.t, baseline, self.K, left_pose,
+                          rotation_prior=(R_fused, self.rotation_weight))
+        if not fused.ok:  # keep the images' own adjustment
+            fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
+            if not fused.ok:
+                return rec
+        else:
+            fused.two_view_R = rec.R
+        fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
+                                                                          rec.from_odometry, rec.frame)
+        return fused
+
+    def _refit_provisional(self) -> list[PairReconstruction]:
+        """The keyframes merged while the bias estimate was young, taken out of the map and merged
+        again with the settled estimate (each was off by its young estimate's error)."""
+        refits = []
+        for rec, R_odo, baseline, left_pose, merged in self._provisional:
+            if merged.merged_points is not None:
+                self.map.remove(merged.merged_points, merged.merged_colors)
+            refits.append(self._integrate(self._fuse(rec, R_odo, baseline, left_pose), left_pose))
+        self._provisional.clear()
+        return refits
+
+    def _integrate(self, rec: PairReconstruction, left_pose: CameraPose) -> PairReconstruction:
         depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
         stats = self.map.integrate(rec.points[near], rec.colors[near], icp=self.icp)
-        self.keyframes += 1
-        return FrameResult(True, None, tracked, stats.voxels_added, len(self.map), rec.matches, rec.inliers,
-                           time.perf_counter() - start, rec)
+        rec.voxels_added, rec.icp_accepted = stats.voxels_added, stats.icp_accepted
+        rec.merged_points, rec.merged_colors = stats.merged, rec.colors[near]
+        return rec
+
+    def _result(self, start: float, tracked: int, rec: PairReconstruction, merged: list[PairReconstruction],
+                before: int) -> FrameResult:
+        new = max(0, len(self.map) - before)  # net: a refit may drop voxels as well as add them
+        return FrameResult(True, None, tracked, new, len(self.map), rec.matches,
+                           rec.inliers, time.perf_counter() - start, rec, merged)
 
     def _start_tracking(self, gray: np.ndarray) -> None:
         corners = cv2.goodFeaturesToTrack(gray, maxCorners=500, qualityLevel=0.01, minDistance=8)

@@ -15,10 +15,11 @@ import numpy as np
 
 from flexrig_env.perception.bundle import bundle_adjust
 from flexrig_env.perception.camera import CameraPose
-from flexrig_env.perception.features import detect, match
+from flexrig_env.perception.features import detect, match, refine_subpixel
 from flexrig_env.perception.twoview import (
     filter_points,
     projection_matrices,
+    refine_pose,
     relative_pose,
     triangulate,
     undistort,
@@ -40,12 +41,21 @@ class PairReconstruction:
     matches: int = 0
     inliers: int = 0
     reprojection_rms_px: float = float("nan")
+    from_odometry: bool = False  # the images' two-view solution was ambiguous; BA started from odometry
+    observations: tuple[np.ndarray, np.ndarray] | None = None  # normalised (x_left, x_right) of the points
+    two_view_R: np.ndarray | None = None  # the images' own rotation when R was fused with odometry
+    frame: int = -1  # index of the frame pair in the pipeline's sequence
+    voxels_added: int = 0  # new map voxels when merged
+    icp_accepted: bool = False  # whether ICP's correction was applied when merged
+    merged_points: np.ndarray | None = None  # what went into the map (after ICP), to take it out again
+    merged_colors: np.ndarray | None = None
 
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                      baseline: float, left_pose: CameraPose, n_features: int = 2000, ratio: float = 0.8,
-                     adjust: bool = True, expected_direction: np.ndarray | None = None,
-                     max_direction_error_deg: float = 20.0) -> PairReconstruction:
+                     adjust: bool = True, odometry_pose: tuple[np.ndarray, np.ndarray] | None = None,
+                     max_direction_error_deg: float = 20.0, subpixel: bool = True, loss: str = "huber",
+                     loss_scale_px: float = 1.0) -> PairReconstruction:
     """Sparse 3D points (world frame) seen by both cameras of one synchronised pair.
 
     Args:
@@ -53,10 +63,15 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
         K, dist: intrinsics and distortion (OpenCV).
         baseline: distance between the two camera centres from odometry (m): the scale.
         left_pose: the left camera's pose in the world from odometry (OpenCV axes): the anchor.
-        expected_direction: the unit translation ``t`` (right camera frame) that odometry expects;
-            a two-view solution more than ``max_direction_error_deg`` away is rejected. Scenes
-            dominated by one plane (the floor) make the 5-point solution ambiguous; odometry, which
-            the rig has anyway for the scale, tells the right solution from the wrong one.
+        odometry_pose: ``(R, t)`` of the right camera relative to the left (``x_right = R x_left + t``)
+            as odometry has it, or None. When the two-view translation is more than
+            ``max_direction_error_deg`` from odometry's, the images' solution is one of the 5-point
+            problem's ambiguous minima (in this world a 6-15 degree rotation that trades lateral
+            translation for forward motion over the cubes' narrow depth range, with as many inliers
+            as the true one); the reconstruction then starts from odometry's pose and the images
+            refine it by bundle adjustment. ``reason`` stays None and ``from_odometry`` is True.
+        subpixel: refine the right-image matches by Lucas-Kanade before geometry (0.25 -> 0.05 px).
+        loss, loss_scale_px: the bundle adjustment's robust loss and its threshold (px).
     """
     if isinstance(left, np.ndarray) and isinstance(right, np.ndarray) and left.shape != right.shape:
         return PairReconstruction(False, f"image sizes differ: {left.shape} and {right.shape}")
@@ -69,43 +84,63 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
     pairs = match(fa, fb, ratio=ratio)
     if len(pairs) < MIN_POINTS:
         return PairReconstruction(False, f"{len(pairs)} matches, at least {MIN_POINTS} needed", matches=len(pairs))
+    p2 = fb.points[pairs[:, 1]]
+    if subpixel:
+        p2, _ = refine_subpixel(left, right, fa.points[pairs[:, 0]], p2)
     x1 = undistort(fa.points[pairs[:, 0]], K, dist)
-    x2 = undistort(fb.points[pairs[:, 1]], K, dist)
+    x2 = undistort(p2, K, dist)
     pose = relative_pose(x1, x2, threshold=1.5 / K[0, 0])
     if not pose.ok:
         return PairReconstruction(False, pose.reason, matches=len(pairs))
-    if expected_direction is not None:
-        e = np.asarray(expected_direction, dtype=float)
-        angle = float(np.degrees(np.arccos(np.clip(pose.t @ e / max(np.linalg.norm(e), 1e-12), -1.0, 1.0))))
+    R, t, from_odometry = pose.R, pose.t, False
+    if odometry_pose is not None:
+        R_odo, t_odo = (np.asarray(a, dtype=float) for a in odometry_pose)
+        e = t_odo / max(np.linalg.norm(t_odo), 1e-12)
+        angle = float(np.degrees(np.arccos(np.clip(pose.t @ e, -1.0, 1.0))))
         if angle > max_direction_error_deg:
-            return PairReconstruction(False, f"two-view solution disagrees with odometry by {angle:.0f} degrees "
-                                      "(degenerate, e.g. planar, scene)", matches=len(pairs),
-                                      inliers=int(pose.inliers.sum()))
-    t = pose.t * baseline  # metric: |t| = |c_right - c_left| for x_right = R x_left + t
-    P1, P2 = projection_matrices(pose.R, t)
+            # Odometry's basin; the 5-parameter epipolar refinement converges where the full bundle
+            # adjustment, with its hundreds of points, would stall in the flat valley along the way.
+            R, t = refine_pose(R_odo, e, x1[pose.inliers], x2[pose.inliers], 1.5 / K[0, 0])
+            from_odometry = True
     inl = pose.inliers
-    X = triangulate(P1, P2, x1[inl], x2[inl])
-    keep = filter_points(X, P1, P2, x1[inl], x2[inl], max_error=2.0 / K[0, 0])
+    rec = structure(x1[inl], x2[inl], fa.colors[pairs[inl, 0]], R, t * baseline, baseline, K, left_pose,
+                    adjust=adjust or from_odometry, loss=loss, loss_scale_px=loss_scale_px,
+                    max_error_px=6.0 if from_odometry else 2.0)
+    rec.matches, rec.inliers, rec.from_odometry = len(pairs), int(inl.sum()), from_odometry
+    if from_odometry and rec.reason is not None:
+        rec.reason += " (started from odometry)"
+    return rec
+
+
+def structure(x1: np.ndarray, x2: np.ndarray, colors: np.ndarray, R: np.ndarray, t: np.ndarray, baseline: float,
+              K: np.ndarray, left_pose: CameraPose, adjust: bool = True, loss: str = "huber",
+              loss_scale_px: float = 1.0, max_error_px: float = 2.0,
+              rotation_prior: tuple[np.ndarray, float] | None = None) -> PairReconstruction:
+    """The structure step of Algorithm 2 for one pair: DLT triangulation of the verified normalised
+    matches (N, 2) from the metric pose ``x_right = R x_left + t``, filtering, and bundle adjustment
+    (scale held by the odometry baseline; optionally the rotation held near ``rotation_prior = (R, weight)``)."""
+    P1, P2 = projection_matrices(R, t)
+    X = triangulate(P1, P2, x1, x2)
+    keep = filter_points(X, P1, P2, x1, x2, max_error=max_error_px / K[0, 0])
     if keep.sum() < MIN_POINTS:
-        return PairReconstruction(False, f"{int(keep.sum())} points survive triangulation filtering",
-                                  matches=len(pairs), inliers=int(inl.sum()))
-    X, y1, y2 = X[keep], x1[inl][keep], x2[inl][keep]
-    colors = fa.colors[pairs[inl][keep, 0]]
-    R, tt = pose.R, t
+        return PairReconstruction(False, f"{int(keep.sum())} points survive triangulation filtering")
+    X, y1, y2, colors = X[keep], x1[keep], x2[keep], colors[keep]
     rms = float("nan")
     if adjust:
         n = len(X)
-        res = bundle_adjust([np.eye(3), R], [np.zeros(3), tt], X, np.r_[np.zeros(n, int), np.ones(n, int)],
+        prior = None if rotation_prior is None else (1, rotation_prior[0], rotation_prior[1])
+        res = bundle_adjust([np.eye(3), R], [np.zeros(3), t], X, np.r_[np.zeros(n, int), np.ones(n, int)],
                             np.r_[np.arange(n), np.arange(n)], np.vstack([y1, y2]),
-                            baseline_prior=(0, 1, baseline, 0.1), f_scale=1.0 / K[0, 0], max_nfev=30)
-        R, tt, X = res.rotations[1], res.translations[1], res.points
+                            baseline_prior=(0, 1, baseline, 0.1), f_scale=loss_scale_px / K[0, 0], max_nfev=30,
+                            loss=loss, rotation_prior=prior)
+        R, t, X = res.rotations[1], res.translations[1], res.points
         rms = res.final_rms * K[0, 0]
-        P1, P2 = projection_matrices(R, tt)
+        P1, P2 = projection_matrices(R, t)
         good = filter_points(X, P1, P2, y1, y2, max_error=2.0 / K[0, 0])
         if good.sum() < max(MIN_POINTS, len(good) // 2):
             # Most points stopped fitting once adjusted: the two-view solution was wrong.
             return PairReconstruction(False, f"bundle adjustment kept {int(good.sum())} of {len(good)} points: "
-                                      "inconsistent two-view solution", matches=len(pairs), inliers=int(inl.sum()))
-        X, colors = X[good], colors[good]
+                                      "inconsistent two-view solution")
+        X, y1, y2, colors = X[good], y1[good], y2[good], colors[good]
     world = X @ left_pose.rotation.T + left_pose.position
-    return PairReconstruction(True, None, world, colors, R, tt, len(pairs), int(inl.sum()), rms)
+    return PairReconstruction(True, None, world, colors, R, t, reprojection_rms_px=rms, observations=(y1, y2))

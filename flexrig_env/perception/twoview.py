@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 MIN_MATCHES = 8  # the 5-point solver needs 5; RANSAC with fewer than 8 is not worth trusting
 # RANSAC with local optimisation (OpenCV's USAC): on half-pixel noise it recovers the rotation to
@@ -53,10 +54,11 @@ def undistort(points: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None)
 
 
 def relative_pose(x1: np.ndarray, x2: np.ndarray, threshold: float = 1e-3, confidence: float = 0.999,
-                  rng_seed: int = 0) -> RelativePose:
+                  rng_seed: int = 0, refine: bool = True) -> RelativePose:
     """Relative pose from matched *normalised* coordinates (N, 2) in view 1 and view 2.
 
-    ``threshold`` is the RANSAC inlier distance in normalised units (1 px / f ~ 1.7e-3 here).
+    ``threshold`` is the RANSAC inlier distance in normalised units (1 px / f ~ 1.7e-3 here);
+    ``refine`` polishes the 5-point solution on all inliers (:func:`refine_pose`).
     """
     n = len(x1)
     if len(x2) != n:
@@ -88,7 +90,47 @@ def relative_pose(x1: np.ndarray, x2: np.ndarray, threshold: float = 1e-3, confi
         return _failed(f"only {count} points in front of both cameras", n)
     keep = inliers.copy()
     keep[np.flatnonzero(inliers)] = mask2.ravel() > 0
-    return RelativePose(True, None, R, t.ravel() / np.linalg.norm(t), keep, E)
+    t = t.ravel() / np.linalg.norm(t)
+    if refine:
+        R, t = refine_pose(R, t, x1[keep], x2[keep], threshold)
+    return RelativePose(True, None, R, t, keep, E)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def sampson_distances(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (N,) of normalised matches to the epipolar geometry of (R, t)."""
+    E = _skew(np.asarray(t, dtype=float).ravel()) @ R
+    h1 = np.column_stack([x1, np.ones(len(x1))])
+    h2 = np.column_stack([x2, np.ones(len(x2))])
+    Ex1, Etx2 = h1 @ E.T, h2 @ E
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
+    return (h2 * Ex1).sum(axis=1) / np.maximum(den, 1e-15)
+
+
+def refine_pose(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+                scale: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Minimise the Sampson distances of the inliers over the 5 degrees of freedom of (R, unit t),
+    Huber loss at ``scale`` (normalised units); the 5-point solution of the best minimal sample is
+    only as good as that sample. Keeps the input when the refinement does not lower the cost."""
+    if len(x1) < MIN_MATCHES:
+        return R, t
+
+    def residuals(z: np.ndarray) -> np.ndarray:
+        return sampson_distances(cv2.Rodrigues(z[:3].reshape(3, 1))[0], z[3:] / np.linalg.norm(z[3:]), x1, x2)
+
+    z0 = np.concatenate([cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel(), t])
+    sol = least_squares(residuals, z0, loss="huber", f_scale=scale, method="trf", x_scale=1.0, max_nfev=50)
+    if not np.all(np.isfinite(sol.x)) or sol.cost > 0.5 * np.sum(_huber(residuals(z0), scale)):
+        return R, t
+    return cv2.Rodrigues(sol.x[:3].reshape(3, 1))[0], sol.x[3:] / np.linalg.norm(sol.x[3:])
+
+
+def _huber(r: np.ndarray, scale: float) -> np.ndarray:
+    z = (r / scale) ** 2
+    return scale**2 * np.where(z <= 1, z, 2 * np.sqrt(z) - 1)
 
 
 def projection_matrices(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,67 @@
+"""The pipeline's rotation fusion on a flight: images measure odometry's relative-attitude bias."""
+
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.controllers import ReferenceController
+from flexrig_env.perception.bundle import rotation_matrix
+from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
+from flexrig_env.perception.pipeline import SfMPipeline
+
+BIAS = rotation_matrix(np.radians([0.3, -0.25, 0.2]))  # 0.44 degrees on the follower's odometry
+
+
+@pytest.fixture(scope="module")
+def flight():
+    """12 s in formation at 20 Hz: the frames, the true poses and the follower's biased odometry."""
+    env = flexrig_env.parallel_env(scenario="paper_in_formation", perception=None, max_cycles=1200)
+    pol = {a: ReferenceController(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    frames = []
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+        if env._steps % env.camera_period == 0:
+            im = env.camera_images()
+            frames.append((im["leader"], im["follower"], env.camera_pose("leader"), env.camera_pose("follower")))
+    return env, frames
+
+
+def run(env, frames, **kwargs):
+    pipe = SfMPipeline(env.intrinsics, env.distortion, **kwargs)
+    latest = {}  # frame -> its reconstruction as last merged (provisional ones are merged again)
+    for left, right, pl, pf in frames:
+        odometry = CameraPose(pf.rotation @ BIAS, pf.position)
+        res = pipe.process(left, right, pl, float(np.linalg.norm(pf.position - pl.position)), odometry)
+        latest.update({rec.frame: rec for rec in res.merged})
+    merged = [latest[k] for k in sorted(latest)]
+    errors = []
+    for rec in merged:
+        _, _, pl, pf = frames[rec.frame]
+        true_R, true_t = pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
+        two_view = rec.two_view_R if rec.two_view_R is not None else rec.R
+        errors.append((relative_pose_error(rec.R, rec.t, true_R, true_t)[0],
+                       relative_pose_error(two_view, rec.t, true_R, true_t)[0]))
+    return pipe, merged, np.array(errors)
+
+
+def test_fusion_beats_two_view_rotation_despite_biased_odometry(flight):
+    env, frames = flight
+    pipe, merged, errors = run(env, frames)
+    assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes  # every keyframe is in the map
+    fused, two_view = np.median(errors, axis=0)
+    # The images alone: ~0.1 degrees; odometry alone: 0.44; their fusion: well under both.
+    assert fused < 0.1 and fused < 0.7 * two_view
+    alone, _, _ = run(env, frames, rotation_window=0)
+    # ...and a better map than the images' rotation alone gives (11 cm median on this flight).
+    assert (map_accuracy(pipe.map.points, env.world)["median"]
+            < 0.6 * map_accuracy(alone.map.points, env.world)["median"])
+
+
+def test_without_fusion_the_images_alone_give_the_rotation(flight):
+    env, frames = flight
+    pipe, merged, errors = run(env, frames[:200], rotation_window=0)
+    assert len(merged) == pipe.keyframes >= 5
+    assert all(rec.two_view_R is None for rec in merged)
+    assert np.median(errors[:, 0]) < 0.3  # images only: neither odometry's bias nor its help

@@ -15,7 +15,7 @@ keyframe), completeness, relative-pose errors per keyframe pair against the true
 (between keyframes) and per keyframe. Writes the default map as PLY and a figure.
 
 Part 2: the flexible-baseline study the paper argues for: both drones hovering side by side at
-baselines 0.25, 0.5, 1, 2 and 4 m facing the cubes; one pair reconstructed per baseline; depth
+baselines 0.25, 0.5, 1, 2 and 4 m facing the cubes; five pairs (hover positions) per baseline; depth
 error binned by depth, beside the stereo model sigma_z = z^2 sigma_d / (f b) with sigma_d fitted
 to the 1 m baseline. Writes a plot.
 
@@ -137,31 +137,42 @@ def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwarg
     }
 
 
+STUDY_POSITIONS = (3.0, 3.5, 4.0, 4.5, 5.0)  # m along x: five independent pairs per baseline
+
+
 def baseline_study() -> dict:
+    """Depth error per baseline, pooled over five hover positions (one pair's error is dominated by
+    that pair's relative-rotation error, which varies from pair to pair)."""
     out = {}
     for b in BASELINES:
-        # Hover 4 m ahead of the paper's start: the cube faces are 5.5 to 7.5 m away, the floor nearer.
-        start = InitialConditions(leader=DronePose((4.0, 0.0, 2.0), 0.0), follower=DronePose((4.0, -b, 2.0), 0.0),
-                                  position_noise=0.0, yaw_noise=0.0)
-        sc = flexrig_env.builtin_scenario("hover").replace(baseline=b, path=PathSpec(speed=0.0, amplitude=0.0),
-                                                           initial=start)
-        env = flexrig_env.parallel_env(scenario=sc, perception=None)
-        env.reset(seed=0)
-        im = env.camera_images()
-        pl = env.camera_pose("leader")
-        res = reconstruct_pair(im["leader"], im["follower"], env.intrinsics, env.distortion, b, pl)
-        if not res.ok:
-            out[str(b)] = {"ok": False, "reason": res.reason}
-            continue
-        depth = (res.points - pl.position) @ pl.rotation[:, 2]
-        err = env.world.distance_to_surface(res.points)
-        bins = {}
-        for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]):
-            sel = (depth >= lo) & (depth < hi)
-            if sel.sum() >= 5:
-                bins[f"{lo:g}-{hi:g}"] = {"depth": float(np.median(depth[sel])),
-                                          "median_error": float(np.median(err[sel])), "points": int(sel.sum())}
-        out[str(b)] = {"ok": True, "points": len(res.points), "bins": bins}
+        depth_all, err_all, failures = [], [], []
+        for x in STUDY_POSITIONS:
+            # Hover facing the cubes: their faces are 4.5 to 8.5 m away, the floor nearer.
+            start = InitialConditions(leader=DronePose((x, 0.0, 2.0), 0.0), follower=DronePose((x, -b, 2.0), 0.0),
+                                      position_noise=0.0, yaw_noise=0.0)
+            sc = flexrig_env.builtin_scenario("hover").replace(baseline=b, path=PathSpec(speed=0.0, amplitude=0.0),
+                                                               initial=start)
+            env = flexrig_env.parallel_env(scenario=sc, perception=None)
+            env.reset(seed=0)
+            im = env.camera_images()
+            pl = env.camera_pose("leader")
+            res = reconstruct_pair(im["leader"], im["follower"], env.intrinsics, env.distortion, b, pl)
+            if not res.ok:
+                failures.append(f"x = {x:g} m: {res.reason}")
+                continue
+            depth_all.append((res.points - pl.position) @ pl.rotation[:, 2])
+            err_all.append(env.world.distance_to_surface(res.points))
+        entry = {"ok": bool(depth_all), "pairs": len(depth_all), "failures": failures}
+        if depth_all:
+            depth, err = np.concatenate(depth_all), np.concatenate(err_all)
+            bins = {}
+            for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]):
+                sel = (depth >= lo) & (depth < hi)
+                if sel.sum() >= 5:
+                    bins[f"{lo:g}-{hi:g}"] = {"depth": float(np.median(depth[sel])),
+                                              "median_error": float(np.median(err[sel])), "points": int(sel.sum())}
+            entry.update(points=int(len(depth)), bins=bins)
+        out[str(b)] = entry
     return out
 
 

@@ -111,6 +111,10 @@ def test_an_ambiguous_two_view_solution_restarts_from_odometry(pair):
     assert rot < start / 2  # the images refined odometry's rotation...
     assert relative_pose_error(forced.R, forced.t, agreed.R, agreed.t)[0] < 0.01  # ...to the images' own minimum
     assert map_accuracy(forced.points, env.world)["median"] < 0.1
+    # Odometry that points elsewhere: whatever the adjustment finds cannot agree with it, so no map.
+    wrong = (true_R, np.cross(true_t, [0.0, 0.0, 1.0]))
+    bad = reconstruct_pair(left, right, env.intrinsics, env.distortion, b, pl, odometry_pose=wrong)
+    assert not bad.ok and "odometry" in bad.reason and len(bad.points) == 0
 
 
 def test_bundle_adjustment_jacobian_is_the_derivative_of_its_residuals():

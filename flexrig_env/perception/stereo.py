@@ -54,7 +54,8 @@ class PairReconstruction:
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                      baseline: float, left_pose: CameraPose, n_features: int = 2000, ratio: float = 0.8,
                      adjust: bool = True, odometry_pose: tuple[np.ndarray, np.ndarray] | None = None,
-                     max_direction_error_deg: float = 20.0, subpixel: bool = True, loss: str = "huber",
+                     max_direction_error_deg: float = 20.0, adjusted_direction_error_deg: float = 20.0,
+                     subpixel: bool = True, loss: str = "huber",
                      loss_scale_px: float = 1.0) -> PairReconstruction:
     """Sparse 3D points (world frame) seen by both cameras of one synchronised pair.
 
@@ -69,7 +70,9 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
             problem's ambiguous minima (in this world a 6-15 degree rotation that trades lateral
             translation for forward motion over the cubes' narrow depth range, with as many inliers
             as the true one); the reconstruction then starts from odometry's pose and the images
-            refine it by bundle adjustment. ``reason`` stays None and ``from_odometry`` is True.
+            refine it by bundle adjustment. ``reason`` stays None and ``from_odometry`` is True. A pair
+            whose adjusted translation is still more than ``adjusted_direction_error_deg`` from
+            odometry's is rejected.
         subpixel: refine the right-image matches by Lucas-Kanade before geometry (0.25 -> 0.05 px).
         loss, loss_scale_px: the bundle adjustment's robust loss and its threshold (px).
     """
@@ -96,8 +99,7 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
     if odometry_pose is not None:
         R_odo, t_odo = (np.asarray(a, dtype=float) for a in odometry_pose)
         e = t_odo / max(np.linalg.norm(t_odo), 1e-12)
-        angle = float(np.degrees(np.arccos(np.clip(pose.t @ e, -1.0, 1.0))))
-        if angle > max_direction_error_deg:
+        if _angle_deg(pose.t, e) > max_direction_error_deg:
             # Odometry's basin; the 5-parameter epipolar refinement converges where the full bundle
             # adjustment, with its hundreds of points, would stall in the flat valley along the way.
             R, t = refine_pose(R_odo, e, x1[pose.inliers], x2[pose.inliers], 1.5 / K[0, 0])
@@ -109,7 +111,18 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
     rec.matches, rec.inliers, rec.from_odometry = len(pairs), int(inl.sum()), from_odometry
     if from_odometry and rec.reason is not None:
         rec.reason += " (started from odometry)"
+    if rec.ok and odometry_pose is not None:
+        angle = _angle_deg(rec.t, odometry_pose[1])
+        if angle > adjusted_direction_error_deg:  # the adjustment slid into another minimum
+            return PairReconstruction(False, f"adjusted translation disagrees with odometry by {angle:.0f} degrees",
+                                      matches=len(pairs), inliers=int(inl.sum()))
     return rec
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    a = np.asarray(a, dtype=float) / max(np.linalg.norm(a), 1e-12)
+    b = np.asarray(b, dtype=float) / max(np.linalg.norm(b), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
 
 
 def structure(x1: np.ndarray, x2: np.ndarray, colors: np.ndarray, R: np.ndarray, t: np.ndarray, baseline: float,

@@ -135,3 +135,16 @@ def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
         assert r["termination_reason"] is None and r["steps"] == 1500
         assert r["baseline_rmse"] <= 0.05
         assert max(r["roll_mad"], r["pitch_mad"], r["yaw_mad"]) <= 0.05
+
+
+def test_shipped_sac_follower_flies_without_crashing():
+    """The shipped SAC follower as the README reports it: it does not meet the follower targets
+    (outside the 5 cm formation tolerance for the first 27 s of each flight), but it never crashes
+    on held-out seeds, which random actions do within a second."""
+    ckpt = ROOT / "baselines" / "checkpoints" / "sac_follower.zip"
+    sc = flexrig_env.builtin_scenario("paper_in_formation").replace(duration=15.0)
+    env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
+    results = rollout(env, {"leader": ReferenceController(env, "leader"), "follower": SB3Policy.load(ckpt)},
+                      seeds=[2000, 2001])
+    for r in results:
+        assert r["termination_reason"] is None and r["steps"] == 1500

@@ -89,7 +89,7 @@ def test_rollout_needs_every_agent():
         rollout(env, {"leader": ReferenceController(env, "leader")}, seeds=[0])
 
 
-@pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml",
+@pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml", "sac_shared.toml",
                                     "ppo_follower_rgb.toml"])
 def test_training_script_smoke(tmp_path, config):
     out = tmp_path / "train"

@@ -26,6 +26,10 @@ from flexrig_env.perception.twoview import (
 )
 
 MIN_POINTS = 8
+BA_EVALUATIONS = 30  # residual evaluations of a pair's bundle adjustment
+# With the rotation held (fused with odometry) the problem is well conditioned: 10 evaluations give
+# the same map as 30 on the benchmark flight (1.56 vs 1.57 cm confirmed median) at 3/4 of the time.
+BA_EVALUATIONS_HELD = 10
 
 
 @dataclass
@@ -144,7 +148,8 @@ def structure(x1: np.ndarray, x2: np.ndarray, colors: np.ndarray, R: np.ndarray,
         prior = None if rotation_prior is None else (1, rotation_prior[0], rotation_prior[1])
         res = bundle_adjust([np.eye(3), R], [np.zeros(3), t], X, np.r_[np.zeros(n, int), np.ones(n, int)],
                             np.r_[np.arange(n), np.arange(n)], np.vstack([y1, y2]),
-                            baseline_prior=(0, 1, baseline, 0.1), f_scale=loss_scale_px / K[0, 0], max_nfev=30,
+                            baseline_prior=(0, 1, baseline, 0.1), f_scale=loss_scale_px / K[0, 0],
+                            max_nfev=BA_EVALUATIONS_HELD if rotation_prior is not None else BA_EVALUATIONS,
                             loss=loss, rotation_prior=prior)
         R, t, X = res.rotations[1], res.translations[1], res.points
         rms = res.final_rms * K[0, 0]

@@ -124,14 +124,18 @@ def test_benchmark_script_writes_table_json_and_plots(tmp_path):
     assert (tmp_path / "benchmark.png").stat().st_size > 0
 
 
-def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
-    """The issue's targets for the learned follower, on seeds it was not trained on (shortened flights)."""
-    ckpt = ROOT / "baselines" / "checkpoints" / "ppo_follower.zip"
+def fly_shipped(name: str) -> list[dict]:
+    """A shipped follower checkpoint beside the reference leader on two held-out seeds (15 s)."""
+    ckpt = ROOT / "baselines" / "checkpoints" / f"{name}.zip"
     sc = flexrig_env.builtin_scenario("paper_in_formation").replace(duration=15.0)
     env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
-    results = rollout(env, {"leader": ReferenceController(env, "leader"), "follower": SB3Policy.load(ckpt)},
-                      seeds=[2000, 2001])
-    for r in results:
+    return rollout(env, {"leader": ReferenceController(env, "leader"), "follower": SB3Policy.load(ckpt)},
+                   seeds=[2000, 2001])
+
+
+def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
+    """The issue's targets for the learned follower, on seeds it was not trained on (shortened flights)."""
+    for r in fly_shipped("ppo_follower"):
         assert r["termination_reason"] is None and r["steps"] == 1500
         assert r["baseline_rmse"] <= 0.05
         assert max(r["roll_mad"], r["pitch_mad"], r["yaw_mad"]) <= 0.05
@@ -141,10 +145,5 @@ def test_shipped_sac_follower_flies_without_crashing():
     """The shipped SAC follower as the README reports it: it does not meet the follower targets
     (outside the 5 cm formation tolerance for the first 27 s of each flight), but it never crashes
     on held-out seeds, which random actions do within a second."""
-    ckpt = ROOT / "baselines" / "checkpoints" / "sac_follower.zip"
-    sc = flexrig_env.builtin_scenario("paper_in_formation").replace(duration=15.0)
-    env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
-    results = rollout(env, {"leader": ReferenceController(env, "leader"), "follower": SB3Policy.load(ckpt)},
-                      seeds=[2000, 2001])
-    for r in results:
+    for r in fly_shipped("sac_follower"):
         assert r["termination_reason"] is None and r["steps"] == 1500

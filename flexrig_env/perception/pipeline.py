@@ -68,15 +68,17 @@ class SfMPipeline:
             their depth error grows as z^2.
         icp: align each keyframe cloud to the map with ICP before merging (the paper's step; off by
             default: clouds arrive anchored by odometry, and ICP then only fits each cloud's depth
-            errors to the map's, which measured 1.8 -> 3.8 cm median error; see docs/decisions.md).
+            errors to the map's; on the benchmark flight it turned a 1.6 cm confirmed median into
+            31 cm, see docs/decisions.md).
         rotation_window: 0 (the paper's Algorithm 1: the relative rotation from each keyframe pair's
             images alone) or the number of recent keyframes over which the images' measurements of
             odometry's relative-attitude error are averaged (needs ``right_pose``). Two-view rotation
             in this world is good to about 0.15 degrees per keyframe (the cubes span a narrow depth
-            range), and at 6 m depth over a 1 m baseline each 0.01 degree costs 6 mm of depth (z^2 dθ / b); odometry's
-            relative attitude changes are precise but its absolute relative attitude carries a slowly
-            varying bias. The average of ``R_images R_odometry^T`` over the window estimates that bias;
-            each keyframe is then re-adjusted with its rotation held near ``bias R_odometry``.
+            range), and at 6 m depth over a 1 m baseline each 0.01 degree costs 6 mm of depth
+            (z^2 dθ / b); odometry's relative attitude changes are precise but its absolute
+            relative attitude carries a slowly varying bias. The robust average of
+            ``R_images R_odometry^T`` over the window estimates that bias; each keyframe is then
+            re-adjusted with its rotation held near ``bias R_odometry``.
         rotation_weight: how hard the fused rotation is held (weight per radian, against reprojection
             residuals in normalised units).
         rotation_settle: keyframes merged before this many measurements of the bias exist (or the

@@ -7,8 +7,9 @@ loop), so that short horizons are timed on realistic problems even where they co
 join manoeuvre themselves. The closed-loop solve times of both drones during the flight are
 reported too, over the whole flight and after the formation is reached. Targets (issue
 "formation NMPC"): median <= 2 ms and p99 <= 10 ms at the default horizon (the issue says
-code-generated: with HPIPM the interpreted solver is the faster, and the default); the experiment
-without cameras >= 5x real time.
+code-generated; the generated HPIPM solver is a little faster but failed solves the interpreted one
+solved, which stays the default, so both are reported); the experiment without cameras >= 5x real
+time.
 
     python benchmarks/mpc_solve.py [--duration 20] [--out benchmarks/results/mpc_solve.json]
 """

@@ -2,7 +2,8 @@
 the README comes from a rerunnable command): ``python benchmarks/readme_tables.py``.
 
 Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
-``<!-- sfm-study -->`` / ``<!-- /sfm-study -->`` from ``benchmarks/results/reconstruction.json``.
+``<!-- sfm-study -->`` / ``<!-- /sfm-study -->`` from ``benchmarks/results/reconstruction.json``,
+and ``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json``.
 """
 
 from __future__ import annotations
@@ -45,7 +46,10 @@ def sfm_table(d: dict) -> str:
             lambda f: f"{f['map_confirmed_within_10m']['precision_5cm']:.2f} / "
                       f"{f['map_within_10m']['precision_5cm']:.2f}",
             f">= 0.9 ({met('precision_5cm_within_10m (confirmed map)')})"),
-        row("completeness: seen 25 cm cells holding a point within 5 cm",
+        row("completeness: 25 cm cells seen by a keyframe's two cameras holding a point within 5 cm",
+            lambda f: f"{f['completeness_of_stereo_seen_cells']:.2f} of {f['cells_stereo_seen']:,}",
+            f">= 0.5 ({met('completeness_of_stereo_seen_cells (every voxel)')})"),
+        row("completeness: the same of the cells seen by either camera",
             lambda f: f"{f['completeness_of_seen_cells']:.2f} of {f['cells_seen']:,}",
             f">= 0.5 ({met('completeness_of_seen_cells (every voxel)')})"),
         row("median relative rotation error per keyframe pair (images' own two-view)",
@@ -65,7 +69,19 @@ def sfm_table(d: dict) -> str:
     ]
     others = ", ".join(f"`{k}`: {cm(v['map_confirmed']['median'])} confirmed / {cm(v['map_all']['median'])} every voxel"
                        for k, v in conf.items() if k not in dict(cols))
-    return "\n".join(lines) + f"\n\nThe other two configurations: {others}."
+    text = "\n".join(lines) + f"\n\nThe other configurations: {others}."
+    worlds = d.get("worlds", {})
+    if worlds:
+        names = list(next(iter(worlds.values())))
+        text += ("\n\nThe same flight over other worlds of the same statistics (world seed; the paper world is 7), "
+                 "confirmed median / precision at 5 cm / completeness (two cameras):\n\n"
+                 "| world | " + " | ".join(f"`{n}`" for n in names) + " |\n|---|" + "---|" * len(names) + "\n")
+        for seed, v in worlds.items():
+            text += (f"| {seed} | " + " | ".join(
+                f"{cm(v[n]['confirmed_median_m'])} / {v[n]['confirmed_precision_5cm']:.2f} / "
+                f"{v[n]['completeness_stereo_seen']:.2f}" for n in names) + " |\n")
+        text = text.rstrip("\n")
+    return text
 
 
 def sfm_study(d: dict) -> str:
@@ -80,6 +96,40 @@ def sfm_study(d: dict) -> str:
                                "fitted at 1 m for the stereo-model lines in the plot.)")
 
 
+def ms(x: float) -> str:
+    return f"{x:.2g}" if x < 10 else f"{x:.0f}"
+
+
+def mpc_table(d: dict) -> str:
+    r = d["results"]
+    horizons = sorted({int(k.rsplit("_N", 1)[1]) for k in r})
+    rows = [("sqp_hpipm", "SQP (Gauss-Newton) + HPIPM, default"), ("sqp_hpipm_codegen", "same, C code generated"),
+            ("sqp_qrqp", "SQP (Gauss-Newton) + qrqp"), ("sqp_qrqp_codegen", "same, C code generated"),
+            ("ipopt", "ipopt")]
+    default = d["default"]["horizon"]
+    lines = ["| solver | " + " | ".join(f"Np = {n}" + (" (default)" if n == default else "") for n in horizons)
+             + " |", "|---|" + "---|" * len(horizons)]
+    for key, label in rows:
+        cells = []
+        for n in horizons:
+            v = r.get(f"{key}_N{n}")
+            cells.append("" if v is None else f"{ms(v['median_ms'])} / {ms(v['p99_ms'])} ms"
+                         + (f" ({v['failed']} failed)" if v["failed"] else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    c, k, t = d["closed_loop"], d["cascade"]["closed_loop"], d["targets"]
+    w, a = c["whole_flight"], c["after_formation"]
+    met = {name: "met" if v["met"] else "not met" for name, v in t.items()}
+    return "\n".join(lines) + (
+        f"\n\nIn closed loop (both drones, {w['solves']} solves in {d['duration_s']:g} s): median "
+        f"{w['median_ms']:.2f} ms, p99 {w['p99_ms']:.2f} ms, max {w['max_ms']:.1f} ms over the whole flight; "
+        f"p99 {a['p99_ms']:.2f} ms after the formation is reached. The paper's cascade: median "
+        f"{k['whole_flight']['median_ms']:.2f} ms, p99 {k['whole_flight']['p99_ms']:.2f} ms. The paper's "
+        f"experiment without cameras on MPC: {d['real_time_factor']['perception_none']:.1f}x real time "
+        f"(target 5x, {met['real_time_factor']}). Targets at the default horizon (replayed): median "
+        f"{t['median_ms_default']['measured']:.2f} ms <= 2 ms ({met['median_ms_default']}), p99 "
+        f"{t['p99_ms_default']['measured']:.2f} ms <= 10 ms ({met['p99_ms_default']}).")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -92,6 +142,7 @@ def main() -> None:
     readme = ROOT / "README.md"
     text = fill(readme.read_text(), "sfm-table", sfm_table(d))
     text = fill(text, "sfm-study", sfm_study(d))
+    text = fill(text, "mpc-table", mpc_table(json.loads((ROOT / "benchmarks/results/mpc_solve.json").read_text())))
     atomic_write_text(readme, text)
     print("updated", readme)
 

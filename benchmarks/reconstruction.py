@@ -2,17 +2,21 @@
 
 Part 1: the paper's experiment (1 m baseline, both drones on the reference controller, which
 flies the same formation as the MPC to a millimetre and is faster), the SfM pipeline on both
-camera streams at 20 Hz once in formation, recorded once and replayed through four pipeline
+camera streams at 20 Hz once in formation, recorded once and replayed through five pipeline
 configurations (the default, which fuses the images' relative rotation with odometry's; the
-paper's as written, images alone plus ICP; each change alone). Odometry: the leader's camera
-pose exact (the map's anchor, the paper's motion capture), the follower's attitude with a constant
-0.5 degree bias and 0.02 degrees of white noise per frame (``--odometry-bias-deg``,
-``--odometry-noise-deg``). Reports map accuracy (distance of every map point to the true
+paper's as written, images alone plus ICP; each change alone; plain ORB without the keypoint
+grid). Odometry: the leader's camera pose exact (the map's anchor, the paper's motion capture),
+the follower's attitude with a constant 0.5 degree bias and 0.02 degrees of white noise per frame
+(``--odometry-bias-deg``, ``--odometry-noise-deg``). Reports map accuracy (distance of every map point to the true
 surfaces: median, mean, p90), precision at 5 and 10 cm (every voxel, and the confirmed map: voxels
 seen by two or more keyframes; all points, and points within 10 m of the leader camera at some
-keyframe), completeness, relative-pose errors per keyframe pair against the true camera poses
+keyframe), completeness (of the 25 cm surface cells seen by both cameras of some keyframe, and
+of those seen by either), relative-pose errors per keyframe pair against the true camera poses
 (and the images' own two-view rotation beside the fused one), and timing per frame pair
-(between keyframes) and per keyframe. Writes the default map as PLY and a figure.
+(between keyframes) and per keyframe. Writes the default map as PLY and a figure. The default,
+the paper's configuration and plain ORB then fly two other worlds of the same statistics
+(``--worlds 8 9``): the accuracy
+figures depend on the world more than on most pipeline choices.
 
 Part 2: the flexible-baseline study the paper argues for: both drones hovering side by side at
 baselines 0.25, 0.5, 1, 2 and 4 m facing the cubes; five pairs (hover positions) per baseline; depth
@@ -20,8 +24,9 @@ error binned by depth, beside the stereo model sigma_z = z^2 sigma_d / (f b) wit
 to the 1 m baseline. Writes a plot.
 
 Targets (issue "structure from motion"): median point error <= 2 cm, precision at 5 cm >= 0.9
-within 10 m, median relative rotation error <= 0.2 degrees and translation direction <= 1 degree,
-<= 25 ms per frame pair between keyframes and <= 150 ms per keyframe.
+within 10 m, completeness >= 0.5 of the seen cells, median relative rotation error <= 0.2 degrees
+and translation direction <= 1 degree, <= 25 ms per frame pair between keyframes and <= 150 ms
+per keyframe.
 
     python benchmarks/reconstruction.py [--duration 40] [--out benchmarks/results/reconstruction.json]
 """
@@ -29,6 +34,7 @@ within 10 m, median relative rotation error <= 0.2 degrees and translation direc
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
@@ -39,7 +45,14 @@ from _common import machine, pin_to_one_core, write_json
 
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
-from flexrig_env.perception.evaluation import completeness, map_accuracy, relative_pose_error, seen_cells, surface_cells
+from flexrig_env.perception.evaluation import (
+    completeness,
+    map_accuracy,
+    relative_pose_error,
+    seen_cells,
+    stereo_seen_cells,
+    surface_cells,
+)
 from flexrig_env.perception.bundle import rotation_matrix
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.pipeline import SfMPipeline
@@ -50,9 +63,12 @@ BASELINES = (0.25, 0.5, 1.0, 2.0, 4.0)
 DEPTH_BINS = (2.0, 4.0, 6.0, 8.0, 10.0, 14.0)
 
 
-def record_flight(duration: float) -> tuple:
-    """The paper's experiment at 20 Hz once in formation: frames and true camera poses."""
+def record_flight(duration: float, world_seed: int | None = None) -> tuple:
+    """The paper's experiment at 20 Hz once in formation: frames and true camera poses
+    (``world_seed``: another world of the same layout statistics: column heights and textures)."""
     scenario = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=duration)
+    if world_seed is not None:
+        scenario = scenario.replace(world=dataclasses.replace(scenario.world, seed=world_seed))
     env = flexrig_env.parallel_env(scenario=scenario, perception=None)
     pol = {a: ReferenceController(env, a) for a in env.possible_agents}
     obs, infos = env.reset(seed=0)
@@ -93,7 +109,7 @@ def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwarg
         else:
             key_s.append(res.seconds)
             failures.append(res.reason)
-    rot_err, dir_err, two_view_err, centres, kf_poses = [], [], [], [], []
+    rot_err, dir_err, two_view_err, centres, kf_pairs = [], [], [], [], []
     for k in sorted(latest):
         rec = latest[k]
         _, _, pl, pf = frames[k]
@@ -104,12 +120,15 @@ def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwarg
         two_view = rec.two_view_R if rec.two_view_R is not None else rec.R
         two_view_err.append(relative_pose_error(two_view, rec.t, true_R, true_t)[0])
         centres.append(pl.position)
-        kf_poses += [pl, pf]
+        kf_pairs.append((pl, pf))
     points = pipe.map.points
     confirmed = pipe.map.confirmed(2)
     cells = surface_cells(env.world)
     cam = env.scenario.camera
-    seen = seen_cells(env.model, env.data, cells, kf_poses, env.intrinsics, cam.width, cam.height)
+    view = (env.intrinsics, cam.width, cam.height)
+    seen = seen_cells(env.model, env.data, cells, [p for pair in kf_pairs for p in pair], *view)
+    # Seen by both cameras of a keyframe: what two-view triangulation can place at all.
+    stereo_seen = stereo_seen_cells(env.model, env.data, cells, kf_pairs, *view)
     near = np.zeros(len(points), dtype=bool)
     for c in centres:
         near |= np.linalg.norm(points - c, axis=1) <= 10.0
@@ -127,6 +146,9 @@ def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwarg
         "completeness_of_seen_cells": completeness(points, env.world, cells, seen),
         "completeness_of_seen_cells_confirmed": completeness(points[confirmed], env.world, cells, seen),
         "cells_seen": int(seen.sum()),
+        "completeness_of_stereo_seen_cells": completeness(points, env.world, cells, stereo_seen),
+        "completeness_of_stereo_seen_cells_confirmed": completeness(points[confirmed], env.world, cells, stereo_seen),
+        "cells_stereo_seen": int(stereo_seen.sum()),
         "relative_rotation_error_deg": stats(rot_err),
         "two_view_rotation_error_deg": stats(two_view_err),
         "translation_direction_error_deg": stats(dir_err),
@@ -211,14 +233,31 @@ def plot(study: dict, f: float, path: str) -> float | None:
 
 
 CONFIGS = {
-    # The default pipeline: the images' rotation fused with odometry's over 20 keyframes, no ICP.
+    # The default pipeline: the images' rotation fused with odometry's over 40 keyframes, no ICP,
+    # ORB keypoints spread over a 16 x 12 grid of the image.
     "default": {},
     # The paper's Algorithm 1-2 as written: each pair's rotation from its images alone, ICP merge.
     "paper": {"rotation_window": 0, "icp": True},
     # Each ingredient alone.
     "images_only_no_icp": {"rotation_window": 0},
     "fused_with_icp": {"icp": True},
+    "plain_orb": {"feature_grid": None},  # ORB's strongest 2,000 corners, wherever they crowd
 }
+
+WORLD_CONFIGS = ("default", "paper", "plain_orb")  # flown on the other worlds too
+
+
+def summary(flight: dict) -> dict:
+    """The headline figures of one flight (for the other worlds)."""
+    return {"confirmed_median_m": flight["map_confirmed"]["median"],
+            "confirmed_precision_5cm": flight["map_confirmed_within_10m"]["precision_5cm"],
+            "all_median_m": flight["map_all"]["median"],
+            "all_precision_5cm": flight["map_within_10m"]["precision_5cm"],
+            "completeness_stereo_seen": flight["completeness_of_stereo_seen_cells"],
+            "completeness_seen": flight["completeness_of_seen_cells"],
+            "rotation_error_deg": flight["relative_rotation_error_deg"].get("median"),
+            "translation_direction_error_deg": flight["translation_direction_error_deg"].get("median"),
+            "keyframes": flight["keyframes"]}
 
 
 def main() -> None:
@@ -228,6 +267,8 @@ def main() -> None:
                         help="constant attitude bias of the follower's odometry (degrees)")
     parser.add_argument("--odometry-noise-deg", type=float, default=0.02,
                         help="white attitude noise of the follower's odometry per frame (degrees)")
+    parser.add_argument("--worlds", type=int, nargs="*", default=[8, 9],
+                        help="seeds of other worlds on which the default and plain ORB also fly")
     parser.add_argument("--out", default="benchmarks/results/reconstruction.json")
     args = parser.parse_args()
     core = pin_to_one_core()
@@ -248,6 +289,13 @@ def main() -> None:
     from flexrig_env.viz import save_reconstruction_figure
 
     save_reconstruction_figure(os.path.join(results, "reconstruction.png"), best.points[best.confirmed(2)], env.world)
+    worlds = {str(env.scenario.world.seed): {k: summary(flights[k]) for k in WORLD_CONFIGS}}
+    for seed in args.worlds:
+        w_env, w_frames = record_flight(args.duration, seed)
+        w_odometry = follower_odometry(w_frames, args.odometry_bias_deg, args.odometry_noise_deg)
+        worlds[str(seed)] = {k: summary(paper_flight(w_env, w_frames, w_odometry, **CONFIGS[k])) for k in WORLD_CONFIGS}
+        print(f"world {seed}: " + ", ".join(f"{k} confirmed median {v['confirmed_median_m']:.4f} m"
+                                            for k, v in worlds[str(seed)].items()), flush=True)
     study = baseline_study()
     fx = float(env.intrinsics[0, 0])
     sigma_d = plot(study, fx, os.path.join(results, "depth_error_vs_baseline.png"))
@@ -266,6 +314,8 @@ def main() -> None:
                                            "measured": flight["ms_per_frame_between_keyframes"]["mean"]},
         "ms_per_keyframe": {"target": 150.0, "measured": flight["ms_per_keyframe"]["mean"]},
         "completeness_of_seen_cells (every voxel)": {"target": 0.5, "measured": flight["completeness_of_seen_cells"]},
+        "completeness_of_stereo_seen_cells (every voxel)": {"target": 0.5,
+                                                            "measured": flight["completeness_of_stereo_seen_cells"]},
     }
     for name, t in targets.items():
         higher_is_better = name.startswith(("precision", "completeness"))
@@ -276,7 +326,7 @@ def main() -> None:
                "odometry": {"follower_attitude_bias_deg": args.odometry_bias_deg,
                             "follower_attitude_noise_deg": args.odometry_noise_deg,
                             "leader": "exact (the map's anchor: the paper's external reference)"},
-               "flight": flight, "configurations": flights, "baseline_study": study,
+               "flight": flight, "configurations": flights, "worlds": worlds, "baseline_study": study,
                "sigma_d_px_fitted_at_1m": sigma_d, "targets": targets}
     print("wrote", write_json(args.out, payload))
 

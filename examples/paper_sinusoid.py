@@ -46,6 +46,8 @@ def main() -> None:
     parser.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp", help="MPC solver")
     parser.add_argument("--horizon", type=int, default=MPCConfig.horizon, help="MPC horizon Np (stages)")
     parser.add_argument("--dt", type=float, default=MPCConfig.dt, help="MPC stage length (s)")
+    parser.add_argument("--min-step", type=float, default=MPCConfig.min_step,
+                        help="SQP ends when its step's largest component is below this (0: off)")
     parser.add_argument("--snapshot-time", type=float, default=12.0,
                         help="time (s) of the chase view and onboard images saved in figures/")
     args = parser.parse_args()
@@ -57,7 +59,7 @@ def main() -> None:
         scenario = scenario.replace(baseline=args.baseline)
     env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array")
     if args.controller == "mpc":
-        config = MPCConfig(horizon=args.horizon, dt=args.dt, solver=args.solver)
+        config = MPCConfig(horizon=args.horizon, dt=args.dt, solver=args.solver, min_step=args.min_step)
         policies = {a: MPCPolicy(env, a, config) for a in env.possible_agents}
         controller = f"MPC ({args.solver}, Np = {args.horizon}, dt = {args.dt} s)"
     elif args.controller == "cascade":

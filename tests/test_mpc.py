@@ -165,7 +165,7 @@ def test_ipopt_and_sqp_agree():
     x0 = np.array([0, 0, 2.0, 0.2, 0, 0, 1, 0, 0, 0, 0, 0, 0])
     sols = []
     for solver in ("ipopt", "sqp"):
-        cfg = MPCConfig(horizon=10, solver=solver, max_iter=100)
+        cfg = MPCConfig(horizon=10, solver=solver, max_iter=100, min_step=0.0)  # both converged to tolerance
         prob = MPCProblem(p, cfg)
         ref = np.tile([0.5, -0.3, 2.2], (cfg.horizon, 1))
         params = prob.pack(x0, ref, np.zeros((cfg.horizon, 3)), np.tile([1.0, 0, 0, 0], (cfg.horizon, 1)),
@@ -175,6 +175,34 @@ def test_ipopt_and_sqp_agree():
         sols.append(res)
     assert sols[0].cost == pytest.approx(sols[1].cost, rel=1e-4)
     np.testing.assert_allclose(sols[0].thrusts, sols[1].thrusts, atol=2e-3)
+
+
+def test_sqp_ends_early_when_its_step_is_small():
+    # A join-like problem (1.5 m away, yaw-only attitude weight): Gauss-Newton SQP converges linearly
+    # on its large residuals. The default ends once the step is under 0.1 (and solves its QPs with
+    # HPIPM's "speed_abs"); full convergence (HPIPM "speed", no step criterion) puts the cost and
+    # the plan in the same place.
+    p = QuadrotorParams()
+    x0 = np.array([0, 0, 2.0, 0.2, 0, 0, 1, 0, 0, 0, 0, 0, 0])
+    out = {}
+    for name, cfg in (("full", MPCConfig(max_iter=100, min_step=0.0, hpipm_mode="speed")),
+                      ("default", MPCConfig(max_iter=100))):
+        prob = MPCProblem(p, cfg)
+        params = prob.pack(x0, np.tile([1.2, -0.8, 2.5], (cfg.horizon, 1)), np.zeros((cfg.horizon, 3)),
+                           np.tile([1.0, 0, 0, 0], (cfg.horizon, 1)), np.full(4, p.hover_thrust / 4), 2.0,
+                           np.array([0.0, 0.0, 1.0]))
+        out[name] = prob.solve(params, prob.initial_guess(x0))
+        assert out[name].success, out[name].status
+    full, early = out["full"], out["default"]
+    assert full.status == "Solve_Succeeded" and early.status == "Search_Direction_Becomes_Too_Small"
+    assert early.iterations <= full.iterations // 2
+    assert early.cost == pytest.approx(full.cost, rel=1e-5)
+    np.testing.assert_allclose(early.thrusts, full.thrusts, atol=0.05)  # N, of 1.25 N at hover
+    np.testing.assert_allclose(early.states, full.states, atol=0.03)
+    with pytest.raises(ValueError, match="min_step"):
+        MPCConfig(min_step=-1.0)
+    with pytest.raises(ValueError, match="hpipm_mode"):
+        MPCConfig(hpipm_mode="fast")
 
 
 def test_varying_baseline_schedule_is_followed():

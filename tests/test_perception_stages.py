@@ -149,6 +149,21 @@ def test_too_few_matches_and_pure_rotation_are_reported():
     assert not mismatched.ok and "points in view 1" in mismatched.reason
 
 
+def test_grid_detection_spreads_keypoints_over_the_image():
+    from flexrig_env.assets.textures import noise_texture
+
+    tex = noise_texture(np.random.default_rng(1), 512, levels=6, octaves=6)
+    img = np.ascontiguousarray(np.tile(tex, (1, 2, 1))[:480, :640])
+    img[:, 320:] = 64 + img[:, 320:] // 3  # the right half: the same texture at a third of the contrast
+    plain, spread = detect(img, 1000, grid=None), detect(img, 1000, grid=(16, 12))
+    right_share = [float((f.points[:, 0] >= 320).mean()) for f in (plain, spread)]
+    assert right_share[0] < 0.1  # plain ORB keeps the strongest corners: nearly all on the contrasted half
+    assert right_share[1] > 0.3
+    assert 900 <= len(spread) <= 1000 + 12 * 16  # about n_features: one common cap per cell
+    again = detect(img, 1000, grid=(16, 12))
+    assert np.array_equal(again.points, spread.points) and np.array_equal(again.descriptors, spread.descriptors)
+
+
 def test_matching_real_texture_with_ratio_test():
     from flexrig_env.assets.textures import noise_texture
 

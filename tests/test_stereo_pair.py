@@ -93,6 +93,27 @@ def test_completeness_counts_seen_cells_that_hold_points():
     assert completeness(np.zeros((0, 3)), env.world, cells, seen) == 0.0
 
 
+def test_stereo_seen_cells_need_both_cameras_of_a_pair():
+    from flexrig_env.perception.camera import CameraPose
+    from flexrig_env.perception.evaluation import seen_cells, stereo_seen_cells, surface_cells
+    from flexrig_env.scenario import Scenario, WorldSpec
+
+    env = flexrig_env.parallel_env(scenario=Scenario(world=WorldSpec(columns=((5.0, 0.0, 1),))))
+    env.reset(seed=0)
+    cells = surface_cells(env.world, floor_extent=3.0)
+    cam = env.scenario.camera
+    look_x = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # OpenCV axes looking along +x
+    left = CameraPose(look_x, np.array([1.5, 0.0, 0.5]))
+    right = CameraPose(look_x, np.array([1.5, -1.0, 0.5]))
+    away = CameraPose(np.diag([-1.0, -1.0, 1.0]) @ look_x, np.array([1.5, -1.0, 0.5]))  # turned round
+    args = (env.intrinsics, cam.width, cam.height)
+    l_only = seen_cells(env.model, env.data, cells, [left], *args)
+    r_only = seen_cells(env.model, env.data, cells, [right], *args)
+    both = stereo_seen_cells(env.model, env.data, cells, [(left, right)], *args)
+    assert np.array_equal(both, l_only & r_only) and both.sum() < l_only.sum()
+    assert not stereo_seen_cells(env.model, env.data, cells, [(left, away)], *args)[np.isclose(cells[:, 0], 4.5)].any()
+
+
 def test_an_ambiguous_two_view_solution_restarts_from_odometry(pair):
     from flexrig_env.perception.bundle import rotation_matrix
 

@@ -50,6 +50,9 @@ from flexrig_env.params import QuadrotorParams
 
 
 MAX_DYNAMICS_GAP = 1e-3  # largest multiple-shooting defect of a plan that may be flown
+# SQP statuses that end a real-time solve without convergence: the iterate is used when it is
+# dynamically consistent (the iteration cap; a step smaller than ``MPCConfig.min_step``).
+STOPPED_EARLY = ("Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small")
 
 
 @dataclass(frozen=True)
@@ -62,8 +65,16 @@ class MPCConfig:
         solver: ``"sqp"`` (Gauss-Newton SQP) or ``"ipopt"``.
         qp_solver: the SQP's QP solver: ``"qrqp"`` (CasADi's active set on the sparse KKT system)
             or ``"hpipm"`` (interior point with a Riccati recursion over the stages).
+        hpipm_mode: HPIPM's preset: ``"speed_abs"`` (absolute tolerances only, no safeguards:
+            the fastest), ``"speed"``, ``"balance"`` or ``"robust"``. In the take-off, where thrust
+            bounds are active, "speed_abs" solved the same SQP steps in half the time of "speed".
         max_iter: iteration cap per solve. Warm-started SQP needs one or two iterations in steady
             flight; hitting the cap is not a failure when the plan is dynamically consistent.
+        min_step: an SQP solve also ends when its step's largest component is below this (the
+            variables' units: m, m/s, quaternion, rad/s, N). Far from the reference the
+            Gauss-Newton residuals are large and SQP converges linearly: in the take-off it used
+            all 8 iterations while the cost had settled to 1e-4 after three or four. Ending there
+            is the real-time scheme's choice (the next solve continues from the iterate).
         codegen: compile the SQP solver to C (cached on disk).
         position_weight: Qx, Qy, Qz (1/m²).
         velocity_weight: on the velocity error (s²/m²).
@@ -79,7 +90,9 @@ class MPCConfig:
     dt: float = 0.07
     solver: Literal["sqp", "ipopt"] = "sqp"
     qp_solver: Literal["qrqp", "hpipm"] = "hpipm"
+    hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = "speed_abs"
     max_iter: int = 8
+    min_step: float = 0.1
     codegen: bool = False
     position_weight: tuple[float, float, float] = (20.0, 20.0, 30.0)
     velocity_weight: float = 1.0
@@ -99,8 +112,13 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.solver must be 'sqp' or 'ipopt', got {self.solver!r}")
         if self.qp_solver not in ("qrqp", "hpipm"):
             raise ValueError(f"MPCConfig.qp_solver must be 'qrqp' or 'hpipm', got {self.qp_solver!r}")
+        if self.hpipm_mode not in ("speed_abs", "speed", "balance", "robust"):
+            raise ValueError("MPCConfig.hpipm_mode must be 'speed_abs', 'speed', 'balance' or 'robust', "
+                             f"got {self.hpipm_mode!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 0):
             raise ValueError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
+        if not (np.isfinite(self.min_step) and self.min_step >= 0):
+            raise ValueError(f"MPCConfig.min_step must be a finite number >= 0, got {self.min_step!r}")
         if len(self.position_weight) != 3 or not all(np.isfinite(w) and w >= 0 for w in self.position_weight):
             raise ValueError(f"MPCConfig.position_weight must be 3 finite numbers >= 0, got {self.position_weight!r}")
         for name in ("velocity_weight", "attitude_weight", "join_attitude_weight", "rate_weight", "input_rate_weight"):
@@ -200,10 +218,12 @@ class MPCProblem:
                                ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
             if config.qp_solver == "hpipm":
                 qp_opts = {"N": n, "nx": [nx] * (n + 1), "nu": [nu] * n + [0], "ng": [0] * (n + 1),
-                           "error_on_fail": False, "hpipm": {"iter_max": 50, "warm_start": 0, "mode": "speed"}}
+                           "error_on_fail": False,
+                           "hpipm": {"iter_max": 50, "warm_start": 0, "mode": config.hpipm_mode}}
             else:
                 qp_opts = {"print_iter": False, "print_header": False, "error_on_fail": False}
             opts = {"hess_lag": hess, "qpsol": config.qp_solver, "max_iter": config.max_iter, "error_on_fail": False,
+                    "min_step_size": max(config.min_step, 1e-10),
                     "qpsol_options": qp_opts,
                     "print_header": False, "print_iteration": False, "print_time": False, "print_status": False,
                     "show_eval_warnings": False}
@@ -272,7 +292,7 @@ class MPCProblem:
         finite = bool(np.isfinite(w).all())
         gap = float(np.abs(np.asarray(sol["g"])).max()) if finite else float("inf")
         # Stopping at the iteration cap is fine when the iterate is dynamically consistent.
-        converged = bool(stats.get("success", True)) or status == "Maximum_Iterations_Exceeded"
+        converged = bool(stats.get("success", True)) or status in STOPPED_EARLY
         success = finite and gap < MAX_DYNAMICS_GAP and converged
         if not finite:
             status = f"{status} (non-finite iterate)"
@@ -398,5 +418,5 @@ class CentralizedMPCProblem(MPCProblem):
         finite = bool(np.isfinite(w).all())
         gap = float(np.abs(np.asarray(sol["g"])).max()) if finite else float("inf")
         ok = finite and gap < MAX_DYNAMICS_GAP and (bool(stats.get("success", True))
-                                                    or status == "Maximum_Iterations_Exceeded")
+                                                    or status in STOPPED_EARLY)
         return ok, status, int(stats.get("iter_count", -1)), time.perf_counter() - start, w

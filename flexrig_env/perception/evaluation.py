@@ -77,31 +77,50 @@ def seen_cells(model, data, centres: np.ndarray, poses, K: np.ndarray, width: in
                max_range: float = 12.0) -> np.ndarray:
     """Mask of cell centres that some camera pose saw: in front, inside the image, within
     ``max_range`` and not occluded (a ray from the camera reaches the cell)."""
-    import mujoco
-
-    group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
-    group[0] = 1
     seen = np.zeros(len(centres), dtype=bool)
     for pose in poses:
-        delta = centres - pose.position
-        pc = delta @ pose.rotation
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = pc[:, 0] / z * K[0, 0] + K[0, 2]
-            v = pc[:, 1] / z * K[1, 1] + K[1, 2]
-        rng = np.linalg.norm(delta, axis=1)
-        cand = np.flatnonzero((z > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height) & (rng <= max_range)
-                              & ~seen)
-        if len(cand) == 0:
-            continue
-        dirs = np.ascontiguousarray(delta[cand] / rng[cand, None])
-        geomid = np.zeros(len(cand), dtype=np.int32)
-        dist = np.zeros(len(cand))
-        mujoco.mj_multiRay(model, data, pose.position, dirs.ravel(), group, 1, -1, geomid, dist, None, len(cand),
-                           mujoco.mjMAXVAL)
-        hit = np.where(geomid >= 0, dist, np.inf)
-        seen[cand[hit >= rng[cand] - 0.02]] = True
+        seen |= _visible(model, data, centres, pose, K, width, height, max_range, ~seen)
     return seen
+
+
+def stereo_seen_cells(model, data, centres: np.ndarray, pairs, K: np.ndarray, width: int, height: int,
+                      max_range: float = 12.0) -> np.ndarray:
+    """Mask of cell centres that both cameras of some keyframe pair ``(left_pose, right_pose)`` saw
+    (as :func:`seen_cells` counts a view): what a two-view reconstruction can place at all."""
+    seen = np.zeros(len(centres), dtype=bool)
+    for left, right in pairs:
+        in_left = _visible(model, data, centres, left, K, width, height, max_range, ~seen)
+        seen |= _visible(model, data, centres, right, K, width, height, max_range, in_left)
+    return seen
+
+
+def _visible(model, data, centres: np.ndarray, pose, K: np.ndarray, width: int, height: int, max_range: float,
+             among: np.ndarray) -> np.ndarray:
+    """Mask of the cells in ``among`` that camera ``pose`` sees (unoccluded by the world's geoms)."""
+    import mujoco
+
+    visible = np.zeros(len(centres), dtype=bool)
+    delta = centres - pose.position
+    pc = delta @ pose.rotation
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = pc[:, 0] / z * K[0, 0] + K[0, 2]
+        v = pc[:, 1] / z * K[1, 1] + K[1, 2]
+    rng = np.linalg.norm(delta, axis=1)
+    cand = np.flatnonzero((z > 0.1) & (u >= 0) & (u < width) & (v >= 0) & (v < height) & (rng <= max_range)
+                          & among)
+    if len(cand) == 0:
+        return visible
+    group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+    group[0] = 1
+    dirs = np.ascontiguousarray(delta[cand] / rng[cand, None])
+    geomid = np.zeros(len(cand), dtype=np.int32)
+    dist = np.zeros(len(cand))
+    mujoco.mj_multiRay(model, data, pose.position, dirs.ravel(), group, 1, -1, geomid, dist, None, len(cand),
+                       mujoco.mjMAXVAL)
+    hit = np.where(geomid >= 0, dist, np.inf)
+    visible[cand[hit >= rng[cand] - 0.02]] = True
+    return visible
 
 
 def completeness(points: np.ndarray, world: WorldGeometry, centres: np.ndarray, seen: np.ndarray,

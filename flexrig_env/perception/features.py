@@ -45,22 +45,59 @@ def check_image(image: object) -> str | None:
     return None
 
 
-def detect(image: np.ndarray, n_features: int = 2000, orb: cv2.ORB | None = None) -> Features:
-    """ORB keypoints and descriptors of an RGB image."""
+def detect(image: np.ndarray, n_features: int = 2000, orb: cv2.ORB | None = None,
+           grid: tuple[int, int] | None = (16, 12), fast_threshold: int = 10) -> Features:
+    """ORB keypoints and descriptors of an RGB image.
+
+    ``grid = (columns, rows)`` spreads the keypoints over the image: ORB alone keeps the
+    ``n_features`` strongest corners, which crowd onto the few most contrasted faces (in the paper's
+    world 95 of 192 image cells held any of 2,000). With a grid, ORB detects up to five times as many
+    candidates (FAST threshold ``fast_threshold``) and each cell keeps its strongest, up to a common
+    cap chosen so that about ``n_features`` remain (cells with fewer keep all theirs). ``grid=None``
+    is plain ORB. A caller's ``orb`` is used as given (its own count and threshold).
+    """
     reason = check_image(image)
     if reason is not None:
         return _empty(reason)
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    orb = orb if orb is not None else cv2.ORB_create(nfeatures=n_features)
+    if orb is None:
+        orb = (cv2.ORB_create(nfeatures=n_features) if grid is None
+               else cv2.ORB_create(nfeatures=5 * n_features, fastThreshold=fast_threshold))
     try:
-        keypoints, descriptors = orb.detectAndCompute(gray, None)
+        if grid is None:
+            keypoints, descriptors = orb.detectAndCompute(gray, None)
+        else:
+            keypoints = _bucket(orb.detect(gray, None), gray.shape, grid, n_features)
+            keypoints, descriptors = orb.compute(gray, keypoints)
     except cv2.error as exc:  # pragma: no cover - defensive: OpenCV rejected the input
         return _empty(f"ORB failed: {exc}")
     if descriptors is None or len(keypoints) == 0:
         return _empty("no features found")
-    points = np.array([k.pt for k in keypoints], dtype=np.float64)
+    points = cv2.KeyPoint_convert(keypoints).astype(np.float64)
     ij = np.clip(np.round(points).astype(int), 0, [image.shape[1] - 1, image.shape[0] - 1])
     return Features(points, descriptors, image[ij[:, 1], ij[:, 0]].copy())
+
+
+def _bucket(keypoints, shape: tuple[int, int], grid: tuple[int, int], n: int) -> list:
+    """The strongest keypoints of every grid cell, one cap for all cells, about ``n`` in all."""
+    if len(keypoints) <= n:
+        return list(keypoints)
+    cols, rows = grid
+    pts = cv2.KeyPoint_convert(keypoints)
+    response = np.fromiter((k.response for k in keypoints), dtype=np.float64, count=len(keypoints))
+    cell = (np.minimum(pts[:, 1] * rows // shape[0], rows - 1) * cols
+            + np.minimum(pts[:, 0] * cols // shape[1], cols - 1)).astype(np.int64)
+    order = np.lexsort((-response, cell))  # by cell, strongest first
+    sorted_cells = cell[order]
+    first = np.r_[0, np.flatnonzero(np.diff(sorted_cells)) + 1]
+    counts = np.diff(np.r_[first, len(order)])
+    rank = np.arange(len(order)) - np.repeat(first, counts)
+    # Smallest cap c with sum(min(count, c)) >= n: "water filling" over the cells.
+    caps = np.arange(1, counts.max() + 1)
+    kept = np.minimum(counts[None, :], caps[:, None]).sum(axis=1)
+    cap = int(caps[np.searchsorted(kept, n)]) if kept[-1] >= n else int(counts.max())
+    chosen = np.sort(order[rank < cap])  # detection order: deterministic and independent of the grid
+    return [keypoints[i] for i in chosen]
 
 
 def match(a: Features, b: Features, ratio: float = 0.8, cross_check: bool = False) -> np.ndarray:

@@ -89,7 +89,7 @@ class SfMPipeline:
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
                  keyframe_ratio: float = 0.6, max_interval: int = 20, max_depth: float = 12.0, n_features: int = 2000,
                  icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
-                 rotation_settle: int = 10) -> None:
+                 rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12)) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -101,6 +101,7 @@ class SfMPipeline:
         self.max_interval = max_interval
         self.max_depth = max_depth
         self.n_features = n_features
+        self.feature_grid = feature_grid
         self.icp = icp
         self.rotation_window = rotation_window
         self.rotation_weight = float(rotation_weight)
@@ -137,7 +138,7 @@ class SfMPipeline:
         fusing = bool(self.rotation_window and odometry is not None)
         # When fusing, the one bundle adjustment runs in _fuse(), with the fused rotation.
         rec = reconstruct_pair(left, right, self.K, self.dist, baseline, left_pose, n_features=self.n_features,
-                               odometry_pose=odometry, adjust=not fusing)
+                               odometry_pose=odometry, adjust=not fusing, feature_grid=self.feature_grid)
         self._start_tracking(gray)
         self._since = 0
         if not rec.ok:

@@ -59,8 +59,8 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
                      baseline: float, left_pose: CameraPose, n_features: int = 2000, ratio: float = 0.8,
                      adjust: bool = True, odometry_pose: tuple[np.ndarray, np.ndarray] | None = None,
                      max_direction_error_deg: float = 20.0, adjusted_direction_error_deg: float = 20.0,
-                     subpixel: bool = True, loss: str = "huber",
-                     loss_scale_px: float = 1.0) -> PairReconstruction:
+                     subpixel: bool = True, loss: str = "huber", loss_scale_px: float = 1.0,
+                     feature_grid: tuple[int, int] | None = (16, 12)) -> PairReconstruction:
     """Sparse 3D points (world frame) seen by both cameras of one synchronised pair.
 
     Args:
@@ -79,12 +79,14 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
             odometry's is rejected.
         subpixel: refine the right-image matches by Lucas-Kanade before geometry (0.25 -> 0.05 px).
         loss, loss_scale_px: the bundle adjustment's robust loss and its threshold (px).
+        feature_grid: ``(columns, rows)`` over which the ORB keypoints are spread (see
+            :func:`.features.detect`); None is plain ORB.
     """
     if isinstance(left, np.ndarray) and isinstance(right, np.ndarray) and left.shape != right.shape:
         return PairReconstruction(False, f"image sizes differ: {left.shape} and {right.shape}")
     if not (np.isfinite(baseline) and baseline > 0):
         return PairReconstruction(False, f"baseline {baseline!r} m from odometry is not positive")
-    fa, fb = detect(left, n_features), detect(right, n_features)
+    fa, fb = detect(left, n_features, grid=feature_grid), detect(right, n_features, grid=feature_grid)
     for name, f in (("left", fa), ("right", fb)):
         if f.reason is not None:
             return PairReconstruction(False, f"{name} frame: {f.reason}")

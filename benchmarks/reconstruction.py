@@ -2,21 +2,22 @@
 
 Part 1: the paper's experiment (1 m baseline, both drones on the reference controller, which
 flies the same formation as the MPC to a millimetre and is faster), the SfM pipeline on both
-camera streams at 20 Hz once in formation, recorded once and replayed through five pipeline
-configurations (the default, which fuses the images' relative rotation with odometry's; the
-paper's as written, images alone plus ICP; each change alone; plain ORB without the keypoint
-grid). Odometry: the leader's camera pose exact (the map's anchor, the paper's motion capture),
-the follower's attitude with a constant 0.5 degree bias and 0.02 degrees of white noise per frame
-(``--odometry-bias-deg``, ``--odometry-noise-deg``). Reports map accuracy (distance of every map point to the true
-surfaces: median, mean, p90), precision at 5 and 10 cm (every voxel, and the confirmed map: voxels
+camera streams at 20 Hz once in formation, recorded once and replayed through six pipeline
+configurations (the default, which fuses the images' relative rotation with odometry's, whose
+bias the leader camera's own motion between keyframes measures; the paper's as written, images
+alone plus ICP; each change alone; plain ORB without the keypoint grid; the bias measured by the
+images' two-view rotation instead). Odometry: the leader's camera pose exact (the map's anchor,
+the paper's motion capture), the follower's attitude with a constant 0.5 degree bias and 0.02
+degrees of white noise per frame (``--odometry-bias-deg``, ``--odometry-noise-deg``), both
+positions exact. Reports map accuracy (distance of every map point to the true surfaces:
+median, mean, p90), precision at 5 and 10 cm (every voxel, and the confirmed map: voxels
 seen by two or more keyframes; all points, and points within 10 m of the leader camera at some
 keyframe), completeness (of the 25 cm surface cells seen by both cameras of some keyframe, and
 of those seen by either), relative-pose errors per keyframe pair against the true camera poses
 (and the images' own two-view rotation beside the fused one), and timing per frame pair
 (between keyframes) and per keyframe. Writes the default map as PLY and a figure. The default,
-the paper's configuration and plain ORB then fly two other worlds of the same statistics
-(``--worlds 8 9``): the accuracy
-figures depend on the world more than on most pipeline choices.
+the bias from the images, the paper's configuration and plain ORB then fly two other worlds of
+the same statistics (``--worlds 8 9``): one world's figures can flatter or wrong a choice.
 
 Part 2: the flexible-baseline study the paper argues for: both drones hovering side by side at
 baselines 0.25, 0.5, 1, 2 and 4 m facing the cubes; five pairs (hover positions) per baseline; depth
@@ -242,9 +243,10 @@ CONFIGS = {
     "images_only_no_icp": {"rotation_window": 0},
     "fused_with_icp": {"icp": True},
     "plain_orb": {"feature_grid": None},  # ORB's strongest 2,000 corners, wherever they crowd
+    "bias_from_images": {"bias_from_motion": False},  # the bias measured by the images' two-view rotation
 }
 
-WORLD_CONFIGS = ("default", "paper", "plain_orb")  # flown on the other worlds too
+WORLD_CONFIGS = ("default", "bias_from_images", "paper", "plain_orb")  # flown on the other worlds too
 
 
 def summary(flight: dict) -> dict:

@@ -84,7 +84,9 @@ def test_scenarios_lists_the_builtins(capsys):
 def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     out = tmp_path / "run"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--duration", "60", "--out", str(out),
+    # 10 simulated minutes: far longer than the test waits, so the signal always lands mid-flight
+    # (a 60 s flight at 20x real time was over within the old fixed wait on a fast run).
+    proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--duration", "600", "--out", str(out),
                              *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 60
     while not (out / "scene.xml").exists() and time.time() < deadline:
@@ -96,7 +98,7 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["complete"] is False
     rows = (out / "trajectory.csv").read_text().splitlines()
-    assert 10 < len(rows) - 1 < 6001
+    assert 10 < len(rows) - 1 < 60001
     times = np.array([float(r.split(",")[0]) for r in rows[1:]])
     assert np.all(np.diff(times) > 0)
     assert not list(out.rglob("*.tmp*"))

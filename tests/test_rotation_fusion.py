@@ -65,3 +65,17 @@ def test_without_fusion_the_images_alone_give_the_rotation(flight):
     assert len(merged) == pipe.keyframes >= 5
     assert all(rec.two_view_R is None for rec in merged)
     assert np.median(errors[:, 0]) < 0.3  # images only: neither odometry's bias nor its help
+
+
+def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
+    from flexrig_env.perception.bundle import rotation_vector
+
+    env, frames = flight
+    true_bias = rotation_vector(BIAS)  # R_true R_odometry^T, with R_odometry = BIAS^T R_true
+    motion, _, errors = run(env, frames)
+    images, _, images_errors = run(env, frames, bias_from_motion=False)
+    assert len(motion._motion_bias) >= motion.keyframes - 2  # every keyframe after the first measures it
+    motion_error = np.degrees(np.abs(motion._bias_estimate() - true_bias))
+    assert np.all(motion_error < 0.015), motion_error  # of 0.44 degrees
+    # The fused relative rotation: 0.012 against the images' window's 0.021 degrees on this flight.
+    assert np.median(errors[:, 0]) < 0.8 * np.median(images_errors[:, 0])

@@ -162,8 +162,9 @@ class FlexRigParallelEnv(ParallelEnv):
       onboard images once the drones fly in formation, as in the paper: follower within 0.1 m of its
       slot and 0.05 rad of the leader's attitude; map terms in the reward, ``infos[agent]["map"]``,
       the map in ``env.sfm.map``). Odometry for the pipeline is the true camera poses: the scale,
-      the map's anchor, and the relative attitude whose fusion with the images' two-view rotation
-      the pipeline does by default (``SfMPipeline``). The first 10 keyframes are merged
+      the map's anchor, and the relative attitude that the pipeline fuses with the images'
+      two-view rotation by default, its bias measured by the leader camera's motion between
+      keyframes (``SfMPipeline``). The first 10 keyframes are merged
       provisionally and re-merged once that estimate settles, so ``coverage`` can be 0 at the
       keyframe that triggers the re-merge.
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the

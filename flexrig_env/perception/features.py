@@ -119,6 +119,22 @@ def match(a: Features, b: Features, ratio: float = 0.8, cross_check: bool = Fals
     return out
 
 
+TRACK_LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+FB_TOLERANCE = 0.5  # px: a track that does not lead back to within this of its start is lost
+
+
+def track(gray0: np.ndarray, gray1: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 2) of grey image ``gray0`` followed into ``gray1`` by pyramidal Lucas-Kanade,
+    with a forward-backward check: the moved points (N, 2) and the mask of those kept."""
+    start = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
+    if len(start) == 0:
+        return np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(gray0, gray1, start, None, **TRACK_LK)
+    back, status_b, _ = cv2.calcOpticalFlowPyrLK(gray1, gray0, moved, None, **TRACK_LK)
+    fb = np.linalg.norm((back - start).reshape(-1, 2), axis=1)
+    return moved.reshape(-1, 2), (status.ravel() == 1) & (status_b.ravel() == 1) & (fb < FB_TOLERANCE)
+
+
 SUBPIXEL_LK = dict(winSize=(11, 11), maxLevel=1, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3),
                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
 

@@ -20,12 +20,11 @@ import numpy as np
 
 from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
 from flexrig_env.perception.camera import CameraPose
-from flexrig_env.perception.features import check_image
+from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap
+from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
 from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
 
-FB_TOLERANCE = 0.5  # px
-LK_PARAMS = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
 
 @dataclass
@@ -42,6 +41,7 @@ class FrameResult:
     seconds: float = 0.0
     reconstruction: PairReconstruction | None = None  # this pair's (before any rotation fusion)
     merged: list[PairReconstruction] = field(default_factory=list)  # merged into the map by this call
+    bias: BiasMeasurement | None = None  # the leader-motion measurement of odometry's bias made here
 
 
 def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0.05)) -> np.ndarray:
@@ -84,12 +84,21 @@ class SfMPipeline:
         rotation_settle: keyframes merged before this many measurements of the bias exist (or the
             window's size, if smaller) are provisional: once the estimate has settled they are taken
             out of the map and merged again with it.
+        bias_from_motion: measure that bias instead from the leader camera's own motion between
+            keyframes (:mod:`.motion_bias`: the previous pair's points, triangulated under the
+            bias, must reproject where they are tracked in this keyframe's left image, whose pose
+            odometry knows), and average these measurements over the same window. One pair then
+            measures the bias to about 0.01 degrees, where the images' two-view rotation gives
+            0.1-0.15; the images' window is the fallback until the first motion measurement and
+            whenever the leader does not move enough to measure with.
+        feature_grid: ``(columns, rows)`` over which each image's ORB keypoints are spread.
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
                  keyframe_ratio: float = 0.6, max_interval: int = 20, max_depth: float = 12.0, n_features: int = 2000,
                  icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
-                 rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12)) -> None:
+                 rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
+                 bias_from_motion: bool = True) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -106,7 +115,10 @@ class SfMPipeline:
         self.rotation_window = rotation_window
         self.rotation_weight = float(rotation_weight)
         self.rotation_settle = rotation_settle
-        self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))
+        self.bias_from_motion = bias_from_motion
+        self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the images' measurements
+        self._motion_bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the leader motion's
+        self._previous: tuple | None = None  # the last keyframe pair, for the next motion measurement
         self._provisional: list[tuple[PairReconstruction, np.ndarray, float, CameraPose, PairReconstruction]] = []
         self.frames = 0
         self.keyframes = 0
@@ -151,13 +163,34 @@ class SfMPipeline:
             return self._result(start, tracked, rec, [self._integrate(rec, left_pose)], before)
         if not rec.from_odometry:  # an ambiguous two-view solution measures nothing
             self._bias.append(rotation_vector(rec.R @ odometry[0].T))
-        settling = len(self._bias) < self._settle
+        bias_measurement = None
+        if self.bias_from_motion:
+            b_left = left_pose.rotation.T @ (left_pose.position - right_pose.position)
+            if self._previous is not None:
+                g0, pose0, (x1, x2), R0, b0 = self._previous
+                start_bias = self._bias_estimate()
+                bias_measurement = measure_bias(g0, gray, pose0, left_pose, self.K, self.dist, x1, x2, R0, b0,
+                                                np.zeros(3) if start_bias is None else start_bias)
+                if bias_measurement.ok:
+                    self._motion_bias.append(bias_measurement.bias)
+            self._previous = (gray, left_pose, rec.observations, odometry[0], b_left)
+        # Settled once either estimator has enough measurements (a hovering leader measures nothing
+        # by its motion, and the provisional keyframes must not wait for it forever).
+        settling = max(len(self._motion_bias), len(self._bias)) < self._settle
         merged = [self._integrate(self._fuse(rec, odometry[0], baseline, left_pose), left_pose)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
             self._provisional.append((rec, odometry[0], baseline, left_pose, merged[0]))
         elif self._provisional:
             merged += self._refit_provisional()
-        return self._result(start, tracked, rec, merged, before)
+        result = self._result(start, tracked, rec, merged, before)
+        result.bias = bias_measurement
+        return result
+
+    def _bias_estimate(self) -> np.ndarray | None:
+        """The current estimate of odometry's relative-attitude bias (rotation vector), or None."""
+        if self._motion_bias:
+            return robust_mean(np.array(self._motion_bias))
+        return robust_mean(np.array(self._bias)) if self._bias else None
 
     @property
     def _settle(self) -> int:
@@ -167,7 +200,8 @@ class SfMPipeline:
               left_pose: CameraPose) -> PairReconstruction:
         """Re-adjust a keyframe with its rotation held near ``bias R_odometry`` (the bias: the robust
         mean of the window's measurements, as rotation vectors: the angles are small)."""
-        R_fused = rotation_matrix(robust_mean(np.array(self._bias))) @ R_odo if self._bias else R_odo
+        bias = self._bias_estimate()
+        R_fused = R_odo if bias is None else rotation_matrix(bias) @ R_odo
         y1, y2 = rec.observations
         fused = structure(y1, y2, rec.colors, R_fused, rec.t, baseline, self.K, left_pose,
                           rotation_prior=(R_fused, self.rotation_weight))
@@ -215,14 +249,9 @@ class SfMPipeline:
     def _track_features(self, gray: np.ndarray) -> int:
         if self._track is None or self._gray is None or len(self._track) == 0 or self._gray.shape != gray.shape:
             return 0
-        nxt, status, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, self._track, None, **LK_PARAMS)
-        back, status_b, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, nxt, None, **LK_PARAMS)
-        # Forward-backward check: a track that does not lead back to where it started is lost.
-        fb = np.linalg.norm((back - self._track).reshape(-1, 2), axis=1)
+        p, ok = track(self._gray, gray, self._track)
         h, w = gray.shape
-        p = nxt.reshape(-1, 2)
-        inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
-        ok = (status.ravel() == 1) & (status_b.ravel() == 1) & (fb < FB_TOLERANCE) & inside
-        self._track = nxt[ok].reshape(-1, 1, 2)
+        ok &= (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        self._track = p[ok].reshape(-1, 1, 2)
         self._gray = gray
         return int(ok.sum())

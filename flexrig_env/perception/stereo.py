@@ -27,9 +27,10 @@ from flexrig_env.perception.twoview import (
 
 MIN_POINTS = 8
 BA_EVALUATIONS = 30  # residual evaluations of a pair's bundle adjustment
-# With the rotation held (fused with odometry) the problem is well conditioned: 10 evaluations give
-# the same map as 30 on the benchmark flight (1.56 vs 1.57 cm confirmed median) at 3/4 of the time.
-BA_EVALUATIONS_HELD = 10
+# With the rotation held (fused with odometry) the problem is well conditioned: 10 evaluations gave
+# the same map as 30 on the benchmark flight (1.56 vs 1.57 cm confirmed median) at 3/4 of the time,
+# and with the bias measured by the leader's motion 5 give the same maps as 10 on three worlds.
+BA_EVALUATIONS_HELD = 5
 
 
 @dataclass

@@ -63,6 +63,7 @@ class WorldSpec:
     cube_size: float = 1.0
     floor_half_size: float = 30.0
     texture_size: int = 256
+    floor_texture_tile: float = 2.0
 
     def __post_init__(self) -> None:
         _check(self.rows >= 0 and self.cols >= 0, "world.rows/cols", (self.rows, self.cols), ">= 0")
@@ -73,6 +74,7 @@ class WorldSpec:
         _check(self.cube_size > 0, "world.cube_size", self.cube_size, "> 0")
         _check(self.floor_half_size > 0, "world.floor_half_size", self.floor_half_size, "> 0")
         _check(16 <= self.texture_size <= 2048, "world.texture_size", self.texture_size, "in [16, 2048]")
+        _check(self.floor_texture_tile > 0, "world.floor_texture_tile", self.floor_texture_tile, "> 0")
         for c in self.columns:
             _check(len(c) == 3 and int(c[2]) >= 1, "world.columns", c, "(x, y, height >= 1)")
 

@@ -86,8 +86,11 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     # 10 simulated minutes: far longer than the test waits, so the signal always lands mid-flight
     # (a 60 s flight at 20x real time was over within the old fixed wait on a fast run).
+    # SIGINT back to its default in the child: a shell that starts pytest in the background hands
+    # its children SIGINT ignored, and Python then never raises KeyboardInterrupt.
     proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--duration", "600", "--out", str(out),
-                             *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while not (out / "scene.xml").exists() and time.time() < deadline:
         time.sleep(0.1)

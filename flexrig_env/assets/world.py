@@ -66,7 +66,8 @@ def _add_world(spec: mujoco.MjSpec, scenario: Scenario) -> None:
     floor_tex_size = 1024
     _add_buffer_texture(spec, "floor_tex", mujoco.mjtTexture.mjTEXTURE_2D,
                         noise_texture(rng, floor_tex_size, levels=6, octaves=6, tileable=True))
-    floor_mat = spec.add_material(name="floor_mat", texuniform=True, texrepeat=[0.125, 0.125])
+    repeat = 1.0 / world.floor_texture_tile  # texture repeats per metre
+    floor_mat = spec.add_material(name="floor_mat", texuniform=True, texrepeat=[repeat, repeat])
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_tex"
     spec.worldbody.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE,
                             size=[world.floor_half_size, world.floor_half_size, 0.1],

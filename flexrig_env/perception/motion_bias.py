@@ -25,7 +25,8 @@ from flexrig_env.perception.features import track
 from flexrig_env.perception.twoview import undistort
 
 ROBUST_SCALE_PX = 1.0  # Huber threshold of the reprojection residuals
-STEP = 1e-6  # rad: finite-difference step of the Jacobian (three columns)
+STEP = 1e-6  # rad: finite-difference step of the Jacobian (three columns), applied to the matrix:
+# OpenCV rounds matrix -> vector to zero below about 1e-5 rad, so B stays a matrix throughout
 
 
 @dataclass
@@ -128,12 +129,12 @@ def estimate_bias(x1: np.ndarray, x2: np.ndarray, seen: np.ndarray, R_rel: np.nd
         r = residuals(B)
         if not np.isfinite(r).all():
             return BiasMeasurement(False, "points behind a camera under the current estimate", points=len(x1))
-        J = np.column_stack([(residuals(_exp(e) @ B) - r) / STEP for e in np.eye(3) * STEP])
+        J = np.column_stack([(residuals(rotation_matrix(e) @ B) - r) / STEP for e in np.eye(3) * STEP])
         w = np.sqrt(np.minimum(1.0, scale / np.maximum(np.abs(r), 1e-15)))  # Huber as reweighting
         Jw = J * w[:, None]
         if iteration == iterations:  # the last pass only weighs the final residuals
             break
-        B = _exp(np.linalg.lstsq(Jw, -r * w, rcond=None)[0]) @ B
+        B = rotation_matrix(np.linalg.lstsq(Jw, -r * w, rcond=None)[0]) @ B
     bias = rotation_vector(B)
     try:
         cov = np.linalg.inv(Jw.T @ Jw) * float(((r * w) ** 2).sum() / max(len(r) - 3, 1))
@@ -146,12 +147,3 @@ def estimate_bias(x1: np.ndarray, x2: np.ndarray, seen: np.ndarray, R_rel: np.nd
                                len(x1), rms)
     return BiasMeasurement(True, None, bias, sigma, len(x1), rms)
 
-
-def _exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the rotation vector ``w`` (Rodrigues' formula; exact for tiny angles too,
-    where OpenCV's inverse, ``cv2.Rodrigues`` of a matrix, rounds to zero below about 1e-5 rad)."""
-    theta = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-8:
-        return np.eye(3) + k
-    return np.eye(3) + np.sin(theta) / theta * k + (1.0 - np.cos(theta)) / theta**2 * (k @ k)

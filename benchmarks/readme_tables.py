@@ -25,7 +25,8 @@ def cm(x: float | None) -> str:
 
 def sfm_table(d: dict) -> str:
     conf = d["configurations"]
-    cols = [("default", "default (fused rotation, no ICP)"), ("paper", "paper's Algorithms 1-2 (images, ICP)")]
+    cols = [("default", "default (fused rotation, features + block matching)"),
+            ("sparse", "features only"), ("paper", "paper's Algorithms 1-2 (images, ICP, features)")]
     t = d["targets"]
 
     def row(name: str, fn, target: str) -> str:
@@ -46,11 +47,15 @@ def sfm_table(d: dict) -> str:
             lambda f: f"{f['map_confirmed_within_10m']['precision_5cm']:.2f} / "
                       f"{f['map_within_10m']['precision_5cm']:.2f}",
             f">= 0.9 ({met('precision_5cm_within_10m (confirmed map)')})"),
-        row("completeness: 25 cm cells seen by a keyframe's two cameras holding a point within 5 cm",
-            lambda f: f"{f['completeness_of_stereo_seen_cells']:.2f} of {f['cells_stereo_seen']:,}",
-            f">= 0.5 ({met('completeness_of_stereo_seen_cells (every voxel)')})"),
-        row("completeness: the same of the cells seen by either camera",
-            lambda f: f"{f['completeness_of_seen_cells']:.2f} of {f['cells_seen']:,}",
+        row("completeness: 25 cm cells seen by a keyframe's two cameras holding a point within 5 cm, "
+            "confirmed / every voxel",
+            lambda f: f"{f['completeness_of_stereo_seen_cells_confirmed']:.2f} / "
+                      f"{f['completeness_of_stereo_seen_cells']:.2f} of {f['cells_stereo_seen']:,}",
+            f">= 0.5 ({met('completeness_of_stereo_seen_cells (confirmed map)')} / "
+            f"{met('completeness_of_stereo_seen_cells (every voxel)')})"),
+        row("completeness: the same of the cells seen by either camera, confirmed / every voxel",
+            lambda f: f"{f['completeness_of_seen_cells_confirmed']:.2f} / "
+                      f"{f['completeness_of_seen_cells']:.2f} of {f['cells_seen']:,}",
             f">= 0.5 ({met('completeness_of_seen_cells (every voxel)')})"),
         row("median relative rotation error per keyframe pair (images' own two-view)",
             lambda f: f"{f['relative_rotation_error_deg']['median']:.3f}° "
@@ -74,12 +79,12 @@ def sfm_table(d: dict) -> str:
     if worlds:
         names = list(next(iter(worlds.values())))
         text += ("\n\nThe same flight over other worlds of the same statistics (world seed; the paper world is 7), "
-                 "confirmed median / precision at 5 cm / completeness (two cameras):\n\n"
+                 "confirmed map: median / precision at 5 cm / completeness (two cameras):\n\n"
                  "| world | " + " | ".join(f"`{n}`" for n in names) + " |\n|---|" + "---|" * len(names) + "\n")
         for seed, v in worlds.items():
             text += (f"| {seed} | " + " | ".join(
                 f"{cm(v[n]['confirmed_median_m'])} / {v[n]['confirmed_precision_5cm']:.2f} / "
-                f"{v[n]['completeness_stereo_seen']:.2f}" for n in names) + " |\n")
+                f"{v[n]['confirmed_completeness_stereo_seen']:.2f}" for n in names) + " |\n")
         text = text.rstrip("\n")
     return text
 

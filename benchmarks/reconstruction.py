@@ -2,11 +2,12 @@
 
 Part 1: the paper's experiment (1 m baseline, both drones on the reference controller, which
 flies the same formation as the MPC to a millimetre and is faster), the SfM pipeline on both
-camera streams at 20 Hz once in formation, recorded once and replayed through six pipeline
+camera streams at 20 Hz once in formation, recorded once and replayed through seven pipeline
 configurations (the default, which fuses the images' relative rotation with odometry's, whose
-bias the leader camera's own motion between keyframes measures; the paper's as written, images
-alone plus ICP; each change alone; plain ORB without the keypoint grid; the bias measured by the
-images' two-view rotation instead). Odometry: the leader's camera pose exact (the map's anchor,
+bias the leader camera's own motion between keyframes measures, and adds each keyframe pair's
+block-matched points; features only; the paper's as written, images alone plus ICP; each change
+alone; plain ORB without the keypoint grid; the bias measured by the images' two-view rotation
+instead). Odometry: the leader's camera pose exact (the map's anchor,
 the paper's motion capture), the follower's attitude with a constant 0.5 degree bias and 0.02
 degrees of white noise per frame (``--odometry-bias-deg``, ``--odometry-noise-deg``), both
 positions exact. Reports map accuracy (distance of every map point to the true surfaces:
@@ -16,7 +17,7 @@ keyframe), completeness (of the 25 cm surface cells seen by both cameras of some
 of those seen by either), relative-pose errors per keyframe pair against the true camera poses
 (and the images' own two-view rotation beside the fused one), and timing per frame pair
 (between keyframes) and per keyframe. Writes the default map as PLY and a figure. The default,
-the bias from the images, the paper's configuration and plain ORB then fly two other worlds of
+features only, the bias from the images, the paper's configuration and plain ORB then fly two other worlds of
 the same statistics (``--worlds 8 9``): one world's figures can flatter or wrong a choice.
 
 Part 2: the flexible-baseline study the paper argues for: both drones hovering side by side at
@@ -235,10 +236,14 @@ def plot(study: dict, f: float, path: str) -> float | None:
 
 CONFIGS = {
     # The default pipeline: the images' rotation fused with odometry's over 40 keyframes, no ICP,
-    # ORB keypoints spread over a 16 x 12 grid of the image.
+    # ORB keypoints spread over a 16 x 12 grid of the image, block-matched points of each keyframe
+    # pair beside the features' (within 8 m).
     "default": {},
-    # The paper's Algorithm 1-2 as written: each pair's rotation from its images alone, ICP merge.
-    "paper": {"rotation_window": 0, "icp": True},
+    # Features only: the sparse map (the default until block matching was added).
+    "sparse": {"dense": None},
+    # The paper's Algorithm 1-2 as written: each pair's rotation from its images alone, ICP merge,
+    # features only.
+    "paper": {"rotation_window": 0, "icp": True, "dense": None},
     # Each ingredient alone.
     "images_only_no_icp": {"rotation_window": 0},
     "fused_with_icp": {"icp": True},
@@ -246,7 +251,7 @@ CONFIGS = {
     "bias_from_images": {"bias_from_motion": False},  # the bias measured by the images' two-view rotation
 }
 
-WORLD_CONFIGS = ("default", "bias_from_images", "paper", "plain_orb")  # flown on the other worlds too
+WORLD_CONFIGS = ("default", "sparse", "bias_from_images", "paper", "plain_orb")  # flown on the other worlds too
 
 
 def summary(flight: dict) -> dict:
@@ -256,6 +261,7 @@ def summary(flight: dict) -> dict:
             "all_median_m": flight["map_all"]["median"],
             "all_precision_5cm": flight["map_within_10m"]["precision_5cm"],
             "completeness_stereo_seen": flight["completeness_of_stereo_seen_cells"],
+            "confirmed_completeness_stereo_seen": flight["completeness_of_stereo_seen_cells_confirmed"],
             "completeness_seen": flight["completeness_of_seen_cells"],
             "rotation_error_deg": flight["relative_rotation_error_deg"].get("median"),
             "translation_direction_error_deg": flight["translation_direction_error_deg"].get("median"),
@@ -318,6 +324,8 @@ def main() -> None:
         "completeness_of_seen_cells (every voxel)": {"target": 0.5, "measured": flight["completeness_of_seen_cells"]},
         "completeness_of_stereo_seen_cells (every voxel)": {"target": 0.5,
                                                             "measured": flight["completeness_of_stereo_seen_cells"]},
+        "completeness_of_stereo_seen_cells (confirmed map)": {
+            "target": 0.5, "measured": flight["completeness_of_stereo_seen_cells_confirmed"]},
     }
     for name, t in targets.items():
         higher_is_better = name.startswith(("precision", "completeness"))

@@ -79,3 +79,24 @@ def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
     assert np.all(motion_error < 0.015), motion_error  # of 0.44 degrees
     # The fused relative rotation: 0.012 against the images' window's 0.021 degrees on this flight.
     assert np.median(errors[:, 0]) < 0.8 * np.median(images_errors[:, 0])
+
+
+def test_block_matching_fills_the_cells_the_features_leave_empty(flight):
+    from flexrig_env.perception.evaluation import completeness, stereo_seen_cells, surface_cells
+
+    env, frames = flight
+    dense, merged, _ = run(env, frames)
+    sparse, _, _ = run(env, frames, dense=None)
+    assert all(rec.dense_points > 0 for rec in merged)
+    cells = surface_cells(env.world)
+    cam = env.scenario.camera
+    pairs = [(frames[rec.frame][2], frames[rec.frame][3]) for rec in merged]
+    seen = stereo_seen_cells(env.model, env.data, cells, pairs, env.intrinsics, cam.width, cam.height)
+
+    def confirmed(pipe):
+        return pipe.map.points[pipe.map.confirmed(2)]
+
+    filled = completeness(confirmed(dense), env.world, cells, seen)
+    assert filled > 1.5 * completeness(confirmed(sparse), env.world, cells, seen), filled
+    acc = map_accuracy(confirmed(dense), env.world)
+    assert acc["median"] < 0.02 and acc["precision_5cm"] > 0.85, acc

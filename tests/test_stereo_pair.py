@@ -5,7 +5,10 @@ import pytest
 
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
+from flexrig_env.perception.bundle import rotation_matrix
+from flexrig_env.perception.dense import DenseConfig, dense_points
 from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
+from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import reconstruct_pair
 
 
@@ -152,3 +155,65 @@ def test_bundle_adjustment_jacobian_is_the_derivative_of_its_residuals():
                              rotation_prior=(1, np.eye(3), 10.0))
     numeric = approx_derivative(problem.residuals, problem.z0, method="3-point")
     np.testing.assert_allclose(problem.jacobian(problem.z0).toarray(), numeric, atol=1e-6)
+
+
+def _true_relative_pose(pl, pf):
+    return pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
+
+
+def test_block_matching_with_the_true_pose_lies_on_the_true_surfaces(pair):
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    cloud = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
+    assert cloud.reason is None
+    assert len(cloud) > 2000 and cloud.colors.shape == (len(cloud), 3) and cloud.colors.dtype == np.uint8
+    acc = map_accuracy(cloud.points, env.world)
+    assert acc["median"] < 0.01 and acc["precision_5cm"] > 0.9
+    depth = (cloud.points - pl.position) @ pl.rotation[:, 2]
+    assert depth.min() >= 2.9 and depth.max() <= 8.1  # the range asked for (rectified axis ~ the camera's)
+    lo, span = cloud.disparity_range
+    assert span % 16 == 0 and lo > 0
+
+
+def test_block_matching_follows_the_pose_it_is_given(pair):
+    # A 0.2 degree turn of the right camera about the vertical axis scales the depths: the same
+    # images then give points off the true surfaces (what the pipeline's rotation fusion prevents).
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    good = map_accuracy(dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0).points,
+                        env.world)
+    turned = rotation_matrix(np.radians(0.2) * np.array([0.0, 1.0, 0.0])) @ R
+    bad = map_accuracy(dense_points(left, right, env.intrinsics, env.distortion, turned, t, pl, 3.0, 8.0).points,
+                       env.world)
+    assert bad["median"] > 3 * good["median"] and bad["precision_5cm"] < good["precision_5cm"] - 0.2
+
+
+def test_block_matching_reports_pairs_it_cannot_use(pair):
+    env, left, right, pl, pf = pair
+    K, d = env.intrinsics, env.distortion
+    R, t = _true_relative_pose(pl, pf)
+    cases = {
+        "baseline": (left, right, R, np.zeros(3)),
+        "not to the right": (left, right, R, -t),
+        "not to the right ": (left, right, R, np.array([0.0, -1.0, 0.0])),  # a vertical baseline
+        "shapes differ": (left, right[:240], R, t),
+        "no disparity": (np.full_like(left, 128), np.full_like(right, 128), R, t),
+    }
+    for expected, (a, b, R_, t_) in cases.items():
+        cloud = dense_points(a, b, K, d, R_, t_, pl, 3.0, 8.0)
+        assert len(cloud) == 0 and expected.strip() in cloud.reason
+    assert "depth range" in dense_points(left, right, K, d, R, t, pl, 8.0, 3.0).reason
+
+
+def test_dense_configuration_is_checked():
+    with pytest.raises(ValueError, match="block_size"):
+        DenseConfig(block_size=8)
+    with pytest.raises(ValueError, match="step"):
+        DenseConfig(step=0)
+    with pytest.raises(ValueError, match="uniqueness"):
+        DenseConfig(uniqueness=-1)
+    K = np.eye(3)
+    with pytest.raises(ValueError, match="dense must be"):
+        SfMPipeline(K, dense="yes")
+    with pytest.raises(ValueError, match="dense_min_depth"):
+        SfMPipeline(K, dense_min_depth=20.0)

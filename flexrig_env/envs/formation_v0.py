@@ -25,7 +25,9 @@ ObsType = Literal["state", "rgb", "state_rgb"]
 OBS_TYPES = ("state", "rgb", "state_rgb")
 PERCEPTION_MODES = (None, "geometric", "sfm")
 REFERENCE_HORIZONS = (0.0, 0.5, 1.0)
-COVERAGE_VOXELS = 200  # new map voxels in one keyframe that earn the full coverage term
+# New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
+# adds about 750 (features and block matching), the first ones several thousand.
+COVERAGE_VOXELS = 1000
 SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
 SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's  # s: reference positions given ahead in the observation
 
@@ -118,7 +120,7 @@ class FlexRigParallelEnv(ParallelEnv):
       camera rate); 0 with ``perception=None``.
     - ``safety``: -1 on failure, minus ``1 - d / safe_distance`` when the drones are closer than
       ``safe_distance``.
-    - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 200, at most 1;
+    - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 1000, at most 1;
       0 between keyframes) and ``match_overlap`` (RANSAC-verified matches between the two images at
       the last keyframe / detected features, in [0, 1]).
 

@@ -1,4 +1,4 @@
-"""The global sparse map: a voxel structure in the world frame, ICP alignment, binary PLY export.
+"""The global map (feature and block-matched points): voxels in the world frame, ICP, binary PLY export.
 
 Each keyframe's cloud is aligned to the map with kiss-icp's point-to-point registration
 (``Registration.align_points_to_map`` on a ``VoxelHashMap``, coarse to fine, starting from the
@@ -18,6 +18,7 @@ from flexrig_env.runs import atomic_write_bytes
 
 ICP_STAGES = ((0.5, 1.0), (0.2, 0.4), (0.08, 0.16))  # (voxel size, max correspondence distance), m
 ICP_GATE = 0.2  # m: points this close to the map count as its overlap when judging an ICP correction
+KEY_OFFSET = 1 << 20  # voxel indices within +-2^20 of the origin pack into 21 bits each
 
 
 @dataclass
@@ -36,7 +37,8 @@ class VoxelMap:
         if not voxel_size > 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size!r}")
         self.voxel_size = float(voxel_size)
-        self._index: dict[tuple[int, int, int], int] = {}
+        self._keys = np.zeros(0, dtype=np.int64)  # packed voxel indices, sorted
+        self._slots = np.zeros(0, dtype=np.int64)  # the row of each key in the arrays below
         self._sum = np.zeros((0, 3))
         self._color_sum = np.zeros((0, 3))
         self._count = np.zeros(0, dtype=np.int64)  # points merged into each voxel
@@ -63,28 +65,42 @@ class VoxelMap:
         triangulates consistently in its own pair but rarely lands in the same voxel twice."""
         return self._seen >= min_seen
 
+    def _codes(self, points: np.ndarray) -> np.ndarray:
+        """One int64 per point: its voxel's three indices packed (21 bits each)."""
+        keys = np.floor(points / self.voxel_size).astype(np.int64) + KEY_OFFSET
+        if len(keys) and (keys.min() < 0 or keys.max() >= 2 * KEY_OFFSET):
+            raise ValueError(f"points lie beyond the map's reach of +-{KEY_OFFSET * self.voxel_size:.0f} m "
+                             f"(voxel {self.voxel_size} m)")
+        return (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+
+    def _accumulate(self, slots: np.ndarray, points: np.ndarray, colors: np.ndarray, sign: int) -> None:
+        n = len(self)
+        for k in range(3):
+            self._sum[:, k] += sign * np.bincount(slots, weights=points[:, k], minlength=n)
+            self._color_sum[:, k] += sign * np.bincount(slots, weights=colors[:, k], minlength=n)
+        self._count += sign * np.bincount(slots, minlength=n)
+
     def add(self, points: np.ndarray, colors: np.ndarray) -> int:
         """Merge points (N, 3) with colours (N, 3); returns how many voxels were new."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
-        keys = np.floor(points / self.voxel_size).astype(np.int64)
-        slots = np.empty(len(points), dtype=np.int64)
-        new = 0
-        for i, key in enumerate(map(tuple, keys)):
-            slot = self._index.get(key)
-            if slot is None:
-                slot = self._index[key] = len(self._index)
-                new += 1
-            slots[i] = slot
+        codes, inverse = np.unique(self._codes(points), return_inverse=True)
+        pos = np.searchsorted(self._keys, codes)
+        found = pos < len(self._keys)
+        found[found] = self._keys[pos[found]] == codes[found]
+        slot = np.empty(len(codes), dtype=np.int64)
+        slot[found] = self._slots[pos[found]]
+        new = int(len(codes) - found.sum())
+        slot[~found] = len(self) + np.arange(new)
+        self._keys = np.insert(self._keys, pos[~found], codes[~found])  # stays sorted
+        self._slots = np.insert(self._slots, pos[~found], slot[~found])
         if new:
             self._sum = np.vstack([self._sum, np.zeros((new, 3))])
             self._color_sum = np.vstack([self._color_sum, np.zeros((new, 3))])
             self._count = np.concatenate([self._count, np.zeros(new, dtype=np.int64)])
             self._seen = np.concatenate([self._seen, np.zeros(new, dtype=np.int64)])
-        np.add.at(self._sum, slots, points)
-        np.add.at(self._color_sum, slots, colors)
-        np.add.at(self._count, slots, 1)
-        self._seen[np.unique(slots)] += 1
+        self._accumulate(slot[inverse.ravel()], points, colors, 1)
+        self._seen[slot] += 1
         return new
 
     def remove(self, points: np.ndarray, colors: np.ndarray) -> int:
@@ -92,21 +108,19 @@ class VoxelMap:
         re-estimated); voxels left empty are dropped. Returns how many voxels were dropped."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
-        keys = map(tuple, np.floor(points / self.voxel_size).astype(np.int64))
-        try:
-            slots = np.fromiter((self._index[k] for k in keys), dtype=np.int64, count=len(points))
-        except KeyError as exc:
-            raise ValueError(f"remove(): voxel {exc.args[0]} holds none of these points; "
-                             "only a cloud that was added can be removed") from None
-        np.subtract.at(self._sum, slots, points)
-        np.subtract.at(self._color_sum, slots, colors)
-        np.subtract.at(self._count, slots, 1)
-        self._seen[np.unique(slots)] -= 1
+        codes, inverse = np.unique(self._codes(points), return_inverse=True)
+        pos = np.minimum(np.searchsorted(self._keys, codes), max(len(self._keys) - 1, 0))
+        if len(codes) and (not len(self._keys) or (self._keys[pos] != codes).any()):
+            raise ValueError("remove(): a voxel holds none of these points; only a cloud that was added can be removed")
+        slot = self._slots[pos]
+        self._accumulate(slot[inverse.ravel()], points, colors, -1)
+        self._seen[slot] -= 1
         keep = self._count > 0
         dropped = int((~keep).sum())
         if dropped:
-            order = sorted(self._index, key=self._index.__getitem__)  # keys by slot
-            self._index = {k: i for i, k in enumerate(k for k, kept in zip(order, keep) if kept)}
+            renumber = np.cumsum(keep) - 1
+            kept_keys = keep[self._slots]
+            self._keys, self._slots = self._keys[kept_keys], renumber[self._slots[kept_keys]]
             self._sum, self._color_sum = self._sum[keep], self._color_sum[keep]
             self._count, self._seen = self._count[keep], self._seen[keep]
         return dropped

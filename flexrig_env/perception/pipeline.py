@@ -4,8 +4,10 @@ Frames arrive synchronised from the two cameras with odometry (the left camera's
 baseline length). Features of the last keyframe's left image are tracked through the following
 left frames with pyramidal Lucas-Kanade optical flow; when fewer than ``keyframe_ratio`` of them
 survive, the pair becomes a new keyframe: features are detected and matched across the pair, the
-relative pose, triangulation and bundle adjustment give a cloud (:mod:`.stereo`), which is aligned
-to the global map with ICP and merged (:mod:`.map`). Perception consumes frames, intrinsics and
+relative pose, triangulation and bundle adjustment give a cloud (:mod:`.stereo`), the block
+matcher on the pair rectified with that pose adds the textured surfaces between the features
+(:mod:`.dense`), and the cloud is aligned to the global map with ICP (optional) and merged
+(:mod:`.map`). Perception consumes frames, intrinsics and
 odometry only, so it runs on recorded images as well as inside the env.
 """
 
@@ -20,6 +22,7 @@ import numpy as np
 
 from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
 from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.dense import DenseConfig, dense_points
 from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
@@ -92,13 +95,19 @@ class SfMPipeline:
             0.1-0.15; the images' window is the fallback until the first motion measurement and
             whenever the leader does not move enough to measure with.
         feature_grid: ``(columns, rows)`` over which each image's ORB keypoints are spread.
+        dense: a :class:`~.dense.DenseConfig` (or True for the default one) to add the block
+            matcher's points of each keyframe pair, rectified with its fused relative pose
+            (:mod:`.dense`), to the map beside the features' points; None or False: features only
+            (the paper's sparse map). Its depth range: from ``dense_min_depth`` (m; the nearest
+            feature point's depth, if nearer) to ``max_depth``.
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
                  keyframe_ratio: float = 0.6, max_interval: int = 20, max_depth: float = 12.0, n_features: int = 2000,
                  icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
-                 bias_from_motion: bool = True) -> None:
+                 bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
+                 dense_min_depth: float = 3.0) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -116,10 +125,18 @@ class SfMPipeline:
         self.rotation_weight = float(rotation_weight)
         self.rotation_settle = rotation_settle
         self.bias_from_motion = bias_from_motion
+        if dense is True:
+            dense = DenseConfig()
+        if not (dense is None or dense is False or isinstance(dense, DenseConfig)):
+            raise ValueError(f"dense must be a DenseConfig, True, False or None, got {dense!r}")
+        if not (isinstance(dense_min_depth, (int, float)) and 0 < dense_min_depth < max_depth):
+            raise ValueError(f"dense_min_depth must lie in (0, max_depth={max_depth}) m, got {dense_min_depth!r}")
+        self.dense: DenseConfig | None = dense or None
+        self.dense_min_depth = float(dense_min_depth)
         self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the images' measurements
         self._motion_bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the leader motion's
         self._previous: tuple | None = None  # the last keyframe pair, for the next motion measurement
-        self._provisional: list[tuple[PairReconstruction, np.ndarray, float, CameraPose, PairReconstruction]] = []
+        self._provisional: list[tuple] = []  # (rec, odometry (R, t), baseline, left_pose, merged, images)
         self.frames = 0
         self.keyframes = 0
         self._gray: np.ndarray | None = None
@@ -159,8 +176,9 @@ class SfMPipeline:
         rec.frame = self.frames - 1
         self.keyframes += 1
         before = len(self.map)
+        images = (left, right)
         if not fusing:
-            return self._result(start, tracked, rec, [self._integrate(rec, left_pose)], before)
+            return self._result(start, tracked, rec, [self._integrate(rec, left_pose, images)], before)
         if not rec.from_odometry:  # an ambiguous two-view solution measures nothing
             self._bias.append(rotation_vector(rec.R @ odometry[0].T))
         bias_measurement = None
@@ -177,9 +195,9 @@ class SfMPipeline:
         # Settled once either estimator has enough measurements (a hovering leader measures nothing
         # by its motion, and the provisional keyframes must not wait for it forever).
         settling = max(len(self._motion_bias), len(self._bias)) < self._settle
-        merged = [self._integrate(self._fuse(rec, odometry[0], baseline, left_pose), left_pose)]
+        merged = [self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
-            self._provisional.append((rec, odometry[0], baseline, left_pose, merged[0]))
+            self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images))
         elif self._provisional:
             merged += self._refit_provisional()
         result = self._result(start, tracked, rec, merged, before)
@@ -196,21 +214,29 @@ class SfMPipeline:
     def _settle(self) -> int:
         return min(self.rotation_settle, self.rotation_window)
 
-    def _fuse(self, rec: PairReconstruction, R_odo: np.ndarray, baseline: float,
+    def _fuse(self, rec: PairReconstruction, odometry: tuple[np.ndarray, np.ndarray], baseline: float,
               left_pose: CameraPose) -> PairReconstruction:
         """Re-adjust a keyframe with its rotation held near ``bias R_odometry`` (the bias: the robust
-        mean of the window's measurements, as rotation vectors: the angles are small)."""
-        bias = self._bias_estimate()
-        R_fused = R_odo if bias is None else rotation_matrix(bias) @ R_odo
+        mean of the window's measurements, as rotation vectors: the angles are small), starting from
+        the images' translation or, when that fails (the images' solution can sit degrees off and
+        then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
+        on the result when neither fits and the images' own adjustment is kept."""
+        R_odo, t_odo = odometry
+        correction = np.eye(3) if (bias := self._bias_estimate()) is None else rotation_matrix(bias)
+        R_fused = correction @ R_odo
+        t_fused = correction @ t_odo
+        t_fused *= baseline / max(float(np.linalg.norm(t_fused)), 1e-12)
         y1, y2 = rec.observations
-        fused = structure(y1, y2, rec.colors, R_fused, rec.t, baseline, self.K, left_pose,
-                          rotation_prior=(R_fused, self.rotation_weight))
-        if not fused.ok:  # keep the images' own adjustment
+        for t_start in (rec.t, t_fused):
+            fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
+                              rotation_prior=(R_fused, self.rotation_weight))
+            if fused.ok:
+                fused.two_view_R, fused.fused = rec.R, True
+                break
+        else:  # keep the images' own adjustment
             fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
             if not fused.ok:
                 return rec
-        else:
-            fused.two_view_R = rec.R
         fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
                                                                           rec.from_odometry, rec.frame)
         return fused
@@ -219,19 +245,30 @@ class SfMPipeline:
         """The keyframes merged while the bias estimate was young, taken out of the map and merged
         again with the settled estimate (each was off by its young estimate's error)."""
         refits = []
-        for rec, R_odo, baseline, left_pose, merged in self._provisional:
+        for rec, odometry, baseline, left_pose, merged, images in self._provisional:
             if merged.merged_points is not None:
                 self.map.remove(merged.merged_points, merged.merged_colors)
-            refits.append(self._integrate(self._fuse(rec, R_odo, baseline, left_pose), left_pose))
+            refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images))
         self._provisional.clear()
         return refits
 
-    def _integrate(self, rec: PairReconstruction, left_pose: CameraPose) -> PairReconstruction:
+    def _integrate(self, rec: PairReconstruction, left_pose: CameraPose,
+                   images: tuple[np.ndarray, np.ndarray]) -> PairReconstruction:
         depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
-        stats = self.map.integrate(rec.points[near], rec.colors[near], icp=self.icp)
+        points, colors = rec.points[near], rec.colors[near]
+        if self.dense is not None and (rec.fused or not self.rotation_window):
+            # the search reaches the nearest features (a low percentile: one bad point must not
+            # widen it to the matcher's limit)
+            nearest = float(np.percentile(depth, 2)) if len(depth) else self.dense_min_depth
+            cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose,
+                                 max(0.5, min(self.dense_min_depth, 0.9 * nearest)),
+                                 self.dense.max_depth or self.max_depth, self.dense)
+            rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
+            points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
+        stats = self.map.integrate(points, colors, icp=self.icp)
         rec.voxels_added, rec.icp_accepted = stats.voxels_added, stats.icp_accepted
-        rec.merged_points, rec.merged_colors = stats.merged, rec.colors[near]
+        rec.merged_points, rec.merged_colors = stats.merged, colors
         return rec
 
     def _result(self, start: float, tracked: int, rec: PairReconstruction, merged: list[PairReconstruction],

@@ -49,11 +49,14 @@ class PairReconstruction:
     from_odometry: bool = False  # the images' two-view solution was ambiguous; BA started from odometry
     observations: tuple[np.ndarray, np.ndarray] | None = None  # normalised (x_left, x_right) of the points
     two_view_R: np.ndarray | None = None  # the images' own rotation when R was fused with odometry
+    fused: bool = False  # R was held near odometry's (bias-corrected) rotation by the pipeline
     frame: int = -1  # index of the frame pair in the pipeline's sequence
     voxels_added: int = 0  # new map voxels when merged
     icp_accepted: bool = False  # whether ICP's correction was applied when merged
     merged_points: np.ndarray | None = None  # what went into the map (after ICP), to take it out again
     merged_colors: np.ndarray | None = None
+    dense_points: int = 0  # how many block-matched points the pipeline added beside the features'
+    dense_reason: str | None = None  # why the pipeline's dense stage added none
 
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,

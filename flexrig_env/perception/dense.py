@@ -1,0 +1,135 @@
+"""Dense disparity on a keyframe pair once its relative pose is known: the map between the features.
+
+A keyframe pair whose relative pose has been estimated (and fused with odometry) is a calibrated
+stereo rig for that instant. Rectified (``cv2.stereoRectify`` with the pair's ``R`` and metric
+``t``), its epipolar lines are image rows, and OpenCV's block matcher (``cv2.StereoBM``) finds a
+disparity for every textured pixel. Sparse ORB features fill about a third of the surface cells
+that both cameras see (corners crowd on texture edges); the block matcher fills the rest of what
+has texture. Why BM and not semi-global matching: on this world's rendered pairs with the true
+pose, BM (9 px blocks) put 95% of its points within 5 cm in 22 ms, SGBM 82% in 96 ms.
+
+Checks, each reported as a reason and never raised: a right camera that is not to the right of the
+left one (a vertical or reversed baseline rectifies to columns, not rows), a zero baseline, images
+of different sizes, and OpenCV errors. The disparity range searched is set by the depth range
+(``min_depth``..``max_depth``): a surface nearer than ``min_depth`` has a disparity outside the
+search and is left out rather than matched wrongly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from flexrig_env.perception.camera import CameraPose
+
+MAX_DISPARITIES = 256  # the block matcher's widest search (a multiple of 16)
+MIN_HORIZONTAL = 0.8  # the baseline's x component (left camera frame) over its length
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Block matching on the rectified pair.
+
+    Args:
+        block_size: odd matching window (px).
+        uniqueness: percent by which the best match must beat the second best.
+        texture_threshold: windows with less texture than this are left without disparity.
+        step: keep one pixel in ``step`` along each image axis (the map's voxels are 5 cm: at 6 m a
+            pixel spans 1 cm, so denser samples only repeat one another).
+        max_consistency_px: left-right consistency tolerance (OpenCV's ``disp12MaxDiff``).
+        max_depth: farthest dense point (m; None: the pipeline's ``max_depth``). Over a 1 m baseline
+            a block-matched point's depth error grows as z^2 with the keyframe's rotation error about
+            the vertical axis (0.016 degrees per keyframe from odometry's noise: 2 cm at 9 m); on the
+            benchmark flight points beyond 8 m took the confirmed map's precision at 5 cm from 0.94
+            to 0.87.
+    """
+
+    block_size: int = 9
+    uniqueness: int = 15
+    texture_threshold: int = 10
+    step: int = 3
+    max_consistency_px: int = 1
+    max_depth: float | None = 8.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.block_size, int) and self.block_size >= 5 and self.block_size % 2 == 1):
+            raise ValueError(f"block_size must be an odd int >= 5, got {self.block_size!r}")
+        if not (isinstance(self.step, int) and self.step >= 1):
+            raise ValueError(f"step must be an int >= 1, got {self.step!r}")
+        for name in ("uniqueness", "texture_threshold", "max_consistency_px"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 0):
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+
+
+@dataclass
+class DenseCloud:
+    """World points (N, 3) with colours (N, 3) uint8 from one pair; ``reason`` when there are none."""
+
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    reason: str | None = None
+    disparity_range: tuple[int, int] = (0, 0)  # (min, number) searched, px in the rectified image
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None, R: np.ndarray,
+                 t: np.ndarray, left_pose: CameraPose, min_depth: float, max_depth: float,
+                 config: DenseConfig | None = None) -> DenseCloud:
+    """Points of the pair's textured surfaces between ``min_depth`` and ``max_depth`` (m, along the
+    left camera's axis), in the world, from RGB images, intrinsics, the relative pose
+    ``x_right = R x_left + t`` (``t`` metric) and the left camera's pose."""
+    config = config or DenseConfig()
+    if left.shape != right.shape or left.ndim != 3:
+        return DenseCloud(reason=f"image shapes differ or are not (H, W, 3): {left.shape} vs {right.shape}")
+    t = np.asarray(t, dtype=float).reshape(3)
+    baseline = float(np.linalg.norm(t))
+    if baseline < 1e-3:
+        return DenseCloud(reason=f"baseline {baseline:.2g} m: no disparity to measure")
+    centre = -np.asarray(R, dtype=float).T @ t  # the right camera's centre in the left camera's frame
+    if centre[0] < MIN_HORIZONTAL * baseline:
+        return DenseCloud(reason=f"the right camera is not to the right of the left one (t = {t.round(3).tolist()})")
+    if not (0 < min_depth < max_depth):
+        return DenseCloud(reason=f"empty depth range {min_depth:.2f}..{max_depth:.2f} m")
+    h, w = left.shape[:2]
+    d = np.zeros((1, 5)) if dist is None else np.asarray(dist, dtype=float).reshape(1, -1)
+    try:
+        R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(K, d, K, d, (w, h), np.asarray(R, dtype=float),
+                                                    t.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        f, cx, cy = P1[0, 0], P1[0, 2], P1[1, 2]
+        fb = -P2[0, 3]  # f times the rectified baseline
+        lo = max(0, int(math.floor(fb / max_depth)))
+        span = min(MAX_DISPARITIES, 16 * int(math.ceil((fb / min_depth - lo + 1) / 16.0)))
+        maps_l = cv2.initUndistortRectifyMap(K, d, R1, P1, (w, h), cv2.CV_16SC2)
+        maps_r = cv2.initUndistortRectifyMap(K, d, R2, P2, (w, h), cv2.CV_16SC2)
+        color_l = cv2.remap(left, *maps_l, cv2.INTER_LINEAR)
+        gray_l = cv2.cvtColor(color_l, cv2.COLOR_RGB2GRAY)
+        gray_r = cv2.cvtColor(cv2.remap(right, *maps_r, cv2.INTER_LINEAR), cv2.COLOR_RGB2GRAY)
+        matcher = cv2.StereoBM_create(numDisparities=span, blockSize=config.block_size)
+        matcher.setMinDisparity(lo)
+        matcher.setUniquenessRatio(config.uniqueness)
+        matcher.setTextureThreshold(config.texture_threshold)
+        matcher.setSpeckleWindowSize(100)
+        matcher.setSpeckleRange(2)
+        matcher.setDisp12MaxDiff(config.max_consistency_px)
+        disparity = matcher.compute(gray_l, gray_r)
+    except cv2.error as exc:
+        return DenseCloud(reason=f"OpenCV failed on the pair: {str(exc).strip().splitlines()[-1]}")
+    s = config.step
+    v, u = np.mgrid[s // 2:h:s, s // 2:w:s]
+    disp = disparity[v, u].astype(np.float64) / 16.0  # fixed point, 4 fractional bits
+    # Invalid pixels are lo - 1; a disparity at either end of the search is a clipped match.
+    ok = (disp > lo + 0.5) & (disp < lo + span - 1.5)
+    u, v, disp = u[ok], v[ok], disp[ok]
+    z = fb / disp
+    keep = (z >= min_depth) & (z <= max_depth)
+    u, v, z = u[keep], v[keep], z[keep]
+    rect = np.stack([(u - cx) * z / f, (v - cy) * z / f, z], axis=1)
+    cam = rect @ R1  # x_rect = R1 x_cam
+    world = cam @ left_pose.rotation.T + left_pose.position
+    return DenseCloud(world, color_l[v, u], None if len(world) else "no disparity found", (lo, span))

@@ -111,7 +111,7 @@ def save_reconstruction_figure(path: str | Path, points: np.ndarray, world: Worl
         sc = ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=np.minimum(err, 0.2) * 100, cmap="viridis",
                         s=2, vmin=0, vmax=20)
         fig.colorbar(sc, ax=ax, shrink=0.6, label="distance to the true surface (cm, clipped at 20)")
-        ax.set_title(f"Sparse map: {len(points)} voxels, median error {100 * np.median(err):.1f} cm")
+        ax.set_title(f"Map: {len(points)} voxels, median error {100 * np.median(err):.1f} cm")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")

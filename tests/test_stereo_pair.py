@@ -197,7 +197,8 @@ def test_block_matching_reports_pairs_it_cannot_use(pair):
         "not to the right": (left, right, R, -t),
         "not to the right ": (left, right, R, np.array([0.0, -1.0, 0.0])),  # a vertical baseline
         "shapes differ": (left, right[:240], R, t),
-        "no disparity": (np.full_like(left, 128), np.full_like(right, 128), R, t),
+        "uniform": (np.full_like(left, 128), np.full_like(right, 128), R, t),
+        "dtype": (left.astype(np.float32), right, R, t),
     }
     for expected, (a, b, R_, t_) in cases.items():
         cloud = dense_points(a, b, K, d, R_, t_, pl, 3.0, 8.0)

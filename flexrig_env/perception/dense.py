@@ -8,9 +8,9 @@ that both cameras see (corners crowd on texture edges); the block matcher fills 
 has texture. Why BM and not semi-global matching: on this world's rendered pairs with the true
 pose, BM (9 px blocks) put 95% of its points within 5 cm in 22 ms, SGBM 82% in 96 ms.
 
-Checks, each reported as a reason and never raised: a right camera that is not to the right of the
-left one (a vertical or reversed baseline rectifies to columns, not rows), a zero baseline, images
-of different sizes, and OpenCV errors. The disparity range searched is set by the depth range
+Checks, each reported as a reason and never raised: unusable images (:func:`.features.check_image`),
+a right camera that is not to the right of the left one (a vertical or reversed baseline
+rectifies to columns, not rows), a zero baseline, images of different sizes, and OpenCV errors. The disparity range searched is set by the depth range
 (``min_depth``..``max_depth``): a surface nearer than ``min_depth`` has a disparity outside the
 search and is left out rather than matched wrongly.
 """
@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.features import check_image
 
 MAX_DISPARITIES = 256  # the block matcher's widest search (a multiple of 16)
 MIN_HORIZONTAL = 0.8  # the baseline's x component (left camera frame) over its length
@@ -85,8 +86,11 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
     left camera's axis), in the world, from RGB images, intrinsics, the relative pose
     ``x_right = R x_left + t`` (``t`` metric) and the left camera's pose."""
     config = config or DenseConfig()
-    if left.shape != right.shape or left.ndim != 3:
-        return DenseCloud(reason=f"image shapes differ or are not (H, W, 3): {left.shape} vs {right.shape}")
+    bad = check_image(left) or check_image(right)
+    if bad is not None:
+        return DenseCloud(reason=f"frame skipped: {bad}")
+    if left.shape != right.shape:
+        return DenseCloud(reason=f"image shapes differ: {left.shape} vs {right.shape}")
     t = np.asarray(t, dtype=float).reshape(3)
     baseline = float(np.linalg.norm(t))
     if baseline < 1e-3:

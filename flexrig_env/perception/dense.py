@@ -10,9 +10,10 @@ pose, BM (9 px blocks) put 95% of its points within 5 cm in 22 ms, SGBM 82% in 9
 
 Checks, each reported as a reason and never raised: unusable images (:func:`.features.check_image`),
 a right camera that is not to the right of the left one (a vertical or reversed baseline
-rectifies to columns, not rows), a zero baseline, images of different sizes, and OpenCV errors. The disparity range searched is set by the depth range
-(``min_depth``..``max_depth``): a surface nearer than ``min_depth`` has a disparity outside the
-search and is left out rather than matched wrongly.
+rectifies to columns, not rows), a zero baseline, images of different sizes, and OpenCV errors.
+The disparity range searched is set by the depth range (``min_depth``..``max_depth``): a surface
+nearer than ``min_depth`` has a disparity outside the search and is left out rather than matched
+wrongly.
 """
 
 from __future__ import annotations

@@ -188,6 +188,20 @@ def test_block_matching_follows_the_pose_it_is_given(pair):
     assert bad["median"] > 3 * good["median"] and bad["precision_5cm"] < good["precision_5cm"] - 0.2
 
 
+def test_block_matching_covers_the_left_margin(pair):
+    # OpenCV's matcher gives the left (min + number of disparities) columns no disparity; padded,
+    # the pair is matched there too, and as accurately.
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    cloud = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
+    lo, span = cloud.disparity_range
+    cam = (cloud.points - pl.position) @ pl.rotation
+    u = env.intrinsics[0, 0] * cam[:, 0] / cam[:, 2] + env.intrinsics[0, 2]
+    margin = u < lo + span - 10
+    assert margin.sum() > 0.1 * len(cloud)
+    assert map_accuracy(cloud.points[margin], env.world)["precision_5cm"] > 0.85
+
+
 def test_block_matching_reports_pairs_it_cannot_use(pair):
     env, left, right, pl, pf = pair
     K, d = env.intrinsics, env.distortion

@@ -13,7 +13,9 @@ a right camera that is not to the right of the left one (a vertical or reversed 
 rectifies to columns, not rows), a zero baseline, images of different sizes, and OpenCV errors.
 The disparity range searched is set by the depth range (``min_depth``..``max_depth``): a surface
 nearer than ``min_depth`` has a disparity outside the search and is left out rather than matched
-wrongly.
+wrongly. Both images are padded on the left before matching: OpenCV's matcher leaves the left
+``min + number of disparities`` columns (a third of the image here) without disparity, and on the
+benchmark flight that margin held a fifth of the cells both cameras see.
 """
 
 from __future__ import annotations
@@ -122,7 +124,11 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
         matcher.setSpeckleWindowSize(100)
         matcher.setSpeckleRange(2)
         matcher.setDisp12MaxDiff(config.max_consistency_px)
-        disparity = matcher.compute(gray_l, gray_r)
+        # The matcher leaves the left (min + number of disparities) columns without disparity
+        # (their search would leave the right image): padded, both images are matched there too.
+        pad = lo + span
+        disparity = matcher.compute(cv2.copyMakeBorder(gray_l, 0, 0, pad, 0, cv2.BORDER_REPLICATE),
+                                    cv2.copyMakeBorder(gray_r, 0, 0, pad, 0, cv2.BORDER_REPLICATE))[:, pad:]
     except cv2.error as exc:
         return DenseCloud(reason=f"OpenCV failed on the pair: {str(exc).strip().splitlines()[-1]}")
     s = config.step

@@ -125,8 +125,9 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
         matcher.setSpeckleRange(2)
         matcher.setDisp12MaxDiff(config.max_consistency_px)
         # The matcher leaves the left (min + number of disparities) columns without disparity
-        # (their search would leave the right image): padded, both images are matched there too.
-        pad = lo + span
+        # (their search would leave the right image): padded, both images are matched there too
+        # (by the number of disparities: a pixel left of the smallest disparity has no match).
+        pad = span
         disparity = matcher.compute(cv2.copyMakeBorder(gray_l, 0, 0, pad, 0, cv2.BORDER_REPLICATE),
                                     cv2.copyMakeBorder(gray_r, 0, 0, pad, 0, cv2.BORDER_REPLICATE))[:, pad:]
     except cv2.error as exc:

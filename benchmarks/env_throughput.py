@@ -48,6 +48,39 @@ def env_steps_per_second(steps: int, seed: int, **kwargs) -> float:
     return done / elapsed
 
 
+def step_floor(steps: int) -> dict:
+    """What part of a state-only step no env code can avoid, in microseconds per control step: the
+    physics alone (``mj_step`` over the substeps, both drones hovering in the air) and rebuilding
+    the step's return values (the five per-agent dicts and infos of the same structure as a real
+    step's: fresh arrays, nested dicts) with nothing computed."""
+    env = flexrig_env.parallel_env(perception=None)
+    obs, infos = env.reset(seed=0)
+    hover = env.actuation.action_from_inputs([env.scenario.quadrotor.hover_thrust, 0, 0, 0])
+    actions = {a: hover.astype(np.float32) for a in env.possible_agents}
+    obs, rewards, terms, truncs, infos = env.step(actions)
+    model, data = env.model, mujoco.MjData(env.model)
+    data.qpos[:] = env.data.qpos
+    for a in env.possible_agents:
+        data.qpos[env.sim.handles[a].qpos.start + 2] = 2.0  # in the air: no floor contact
+    data.ctrl[:] = env.scenario.quadrotor.hover_thrust / 4
+    mujoco.mj_forward(model, data)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, data, nstep=env.substeps)
+    physics = (time.perf_counter() - t0) / steps
+
+    def rebuild(d: dict) -> dict:  # leaves inline: a call per dict, not per value
+        return {k: v.copy() if type(v) is np.ndarray else rebuild(v) if type(v) is dict else v for k, v in d.items()}
+
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        (rebuild(obs), {a: float(r) for a, r in rewards.items()}, {a: bool(x) for a, x in terms.items()},
+         {a: bool(x) for a, x in truncs.items()}, rebuild(infos))
+    returns = (time.perf_counter() - t0) / steps
+    env.close()
+    return {"physics_us": 1e6 * physics, "return_values_us": 1e6 * returns}
+
+
 def bare_renderer_fps(frames: int) -> float:
     """Frames/s of a plain mujoco.Renderer rendering the two onboard cameras of the same scene."""
     env = flexrig_env.parallel_env()
@@ -87,6 +120,12 @@ def main() -> None:
         results[name] = {"steps_per_s_median": statistics.median(runs), "runs": runs, "steps": steps}
         print(f"{name:28s} {statistics.median(runs):10.0f} steps/s")
 
+    floors = [step_floor(args.steps) for _ in range(args.repeats)]
+    floor = {k: statistics.median(f[k] for f in floors) for k in floors[0]}
+    state_us = 1e6 / results["state_no_perception"]["steps_per_s_median"]
+    floor["state_no_perception_us"] = state_us
+    floor["env_computation_us"] = state_us - floor["physics_us"] - floor["return_values_us"]
+    print("per step (us): " + ", ".join(f"{k} {v:.1f}" for k, v in floor.items()))
     period = round(100.0 / flexrig_env.parallel_env().scenario.camera.rate)
     env_fps = results["rgb_both_cameras"]["steps_per_s_median"] * 2 / period
     bare = [bare_renderer_fps(2 * args.camera_steps // period) for _ in range(args.repeats)]
@@ -100,6 +139,9 @@ def main() -> None:
         "pinned_core": core,
         "control_rate_hz": 100.0,
         "results": results,
+        # Of a state-only step without perception: the physics, rebuilding the return values, and
+        # the rest (actions, thrusts, observations, rewards, failure checks).
+        "step_floor": floor,
         "camera": {"env_frames_per_s": env_fps, "bare_renderer_frames_per_s": bare_fps,
                    "bare_runs": bare, "ratio": ratio},
         "targets": {

@@ -3,7 +3,8 @@ the README comes from a rerunnable command): ``python benchmarks/readme_tables.p
 
 Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``<!-- sfm-study -->`` / ``<!-- /sfm-study -->`` from ``benchmarks/results/reconstruction.json``,
-and ``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json``.
+``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json`` and ``<!-- env-table -->`` from
+``benchmarks/results/env_throughput.json``.
 """
 
 from __future__ import annotations
@@ -135,6 +136,31 @@ def mpc_table(d: dict) -> str:
         f"{t['p99_ms_default']['measured']:.2f} ms <= 10 ms ({met['p99_ms_default']}).")
 
 
+def env_table(d: dict) -> str:
+    r, c, t, f = d["results"], d["camera"], d["targets"], d["step_floor"]
+
+    def rate(key: str) -> str:
+        return f"{r[key]['steps_per_s_median']:,.0f} steps/s"
+
+    met = {name: "met" if v["met"] else "not met" for name, v in t.items()}
+    state = r["state_geometric_overlap"]["steps_per_s_median"]
+    lines = ["| configuration | measured | target |", "|---|---|---|",
+             f"| state obs, random actions, 100 Hz control, geometric overlap | {rate('state_geometric_overlap')} "
+             f"({state / d['control_rate_hz']:.0f}x real time) | 20,000 steps/s ({met['state_steps_per_s']}) |",
+             f"| state obs, `perception=None` | {rate('state_no_perception')} | |",
+             f"| state obs, `thrust_rates` (inner loop in Python) | {rate('state_thrust_rates')} | |",
+             f"| both 640x480 cameras at 20 Hz: frames/s in the env vs a bare `mujoco.Renderer` | "
+             f"{c['env_frames_per_s']:.1f} vs {c['bare_renderer_frames_per_s']:.1f} (ratio {c['ratio']:.2f}) | "
+             f">= 0.9 ({met['camera_ratio']}) |"]
+    return "\n".join(lines) + (
+        f"\n\nOf a state-only step without perception ({f['state_no_perception_us']:.0f} µs): "
+        f"{f['physics_us']:.0f} µs in `mj_step` (two 5 ms physics steps, both drones in the air), "
+        f"{f['return_values_us']:.0f} µs to rebuild the step's return values (the five per-agent dicts, "
+        f"infos of the same structure, fresh arrays) with nothing computed, and "
+        f"{f['env_computation_us']:.0f} µs for the rest (action checks, thrusts, observations, rewards, "
+        "failure checks).")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -147,6 +173,7 @@ def main() -> None:
     readme = ROOT / "README.md"
     text = fill(readme.read_text(), "sfm-table", sfm_table(d))
     text = fill(text, "sfm-study", sfm_study(d))
+    text = fill(text, "env-table", env_table(json.loads((ROOT / "benchmarks/results/env_throughput.json").read_text())))
     text = fill(text, "mpc-table", mpc_table(json.loads((ROOT / "benchmarks/results/mpc_solve.json").read_text())))
     atomic_write_text(readme, text)
     print("updated", readme)

@@ -167,8 +167,8 @@ class FlexRigParallelEnv(ParallelEnv):
       the map's anchor, and the relative attitude that the pipeline fuses with the images'
       two-view rotation by default, its bias measured by the leader camera's motion between
       keyframes (``SfMPipeline``). The first 10 keyframes are merged
-      provisionally (features only) and re-merged, with their block-matched points, once that
-      estimate settles: ``coverage`` at the keyframe that triggers the re-merge counts theirs too.
+      provisionally and re-merged once that estimate settles, so ``coverage`` can be 0 at the
+      keyframe that triggers the re-merge.
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).

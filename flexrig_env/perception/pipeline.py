@@ -85,9 +85,8 @@ class SfMPipeline:
         rotation_weight: how hard the fused rotation is held (weight per radian, against reprojection
             residuals in normalised units).
         rotation_settle: keyframes merged before this many measurements of the bias exist (or the
-            window's size, if smaller) are provisional: merged with their features only, and once
-            the estimate has settled taken out of the map and merged again with it (and their
-            block-matched points).
+            window's size, if smaller) are provisional: once the estimate has settled they are taken
+            out of the map and merged again with it.
         bias_from_motion: measure that bias instead from the leader camera's own motion between
             keyframes (:mod:`.motion_bias`: the previous pair's points, triangulated under the
             bias, must reproject where they are tracked in this keyframe's left image, whose pose
@@ -196,10 +195,7 @@ class SfMPipeline:
         # Settled once either estimator has enough measurements (a hovering leader measures nothing
         # by its motion, and the provisional keyframes must not wait for it forever).
         settling = max(len(self._motion_bias), len(self._bias)) < self._settle
-        # A provisional keyframe is merged with its features only: its block matching would be
-        # redone under the settled estimate anyway.
-        merged = [self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images,
-                                  dense=not settling)]
+        merged = [self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
             self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images))
         elif self._provisional:
@@ -257,11 +253,11 @@ class SfMPipeline:
         return refits
 
     def _integrate(self, rec: PairReconstruction, left_pose: CameraPose,
-                   images: tuple[np.ndarray, np.ndarray], dense: bool = True) -> PairReconstruction:
+                   images: tuple[np.ndarray, np.ndarray]) -> PairReconstruction:
         depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
         points, colors = rec.points[near], rec.colors[near]
-        if dense and self.dense is not None and (rec.fused or not self.rotation_window):
+        if self.dense is not None and (rec.fused or not self.rotation_window):
             # the search reaches the nearest features (a low percentile: one bad point must not
             # widen it to the matcher's limit)
             nearest = float(np.percentile(depth, 2)) if len(depth) else self.dense_min_depth

@@ -202,6 +202,22 @@ def test_block_matching_covers_the_left_margin(pair):
     assert map_accuracy(cloud.points[margin], env.world)["precision_5cm"] > 0.85
 
 
+def test_block_matching_searches_beyond_the_depth_it_keeps(pair):
+    # Surfaces just beyond max_depth, searched only within it, match at wrong, nearer disparities
+    # along their silhouettes; searched further and then dropped, they leave no such points.
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+
+    def gross(config):
+        cloud = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 2.5, 7.0, config)
+        return float(np.mean(env.world.distance_to_surface(cloud.points) > 0.3)), len(cloud)
+
+    clipped, n_clipped = gross(DenseConfig(search_beyond=1.0))
+    wider, n_wider = gross(DenseConfig())
+    # On this pair: 21% of the points more than 30 cm off when searched to 7 m, 1% when to 10.5 m.
+    assert clipped > 0.1 and wider < 0.3 * clipped and n_wider > 500, (clipped, wider)
+
+
 def test_block_matching_reports_pairs_it_cannot_use(pair):
     env, left, right, pl, pf = pair
     K, d = env.intrinsics, env.distortion
@@ -227,6 +243,8 @@ def test_dense_configuration_is_checked():
         DenseConfig(step=0)
     with pytest.raises(ValueError, match="uniqueness"):
         DenseConfig(uniqueness=-1)
+    with pytest.raises(ValueError, match="search_beyond"):
+        DenseConfig(search_beyond=0.5)
     K = np.eye(3)
     with pytest.raises(ValueError, match="dense must be"):
         SfMPipeline(K, dense="yes")

@@ -47,8 +47,15 @@ class DenseConfig:
         max_depth: farthest dense point (m; None: the pipeline's ``max_depth``). Over a 1 m baseline
             a block-matched point's depth error grows as z^2 with the keyframe's rotation error about
             the vertical axis (0.016 degrees per keyframe from odometry's noise: 2 cm at 9 m); on the
-            benchmark flight points beyond 8 m took the confirmed map's precision at 5 cm from 0.94
-            to 0.87.
+            benchmark flight points out to 10 m took the confirmed map's precision at 5 cm from 0.94
+            to 0.86.
+        search_beyond: the disparity search reaches this many times ``max_depth`` (points beyond
+            ``max_depth`` are then dropped): a surface just beyond the kept range, searched only
+            within it, matches at a wrong, nearer disparity where its silhouette meets the sky.
+            On the benchmark flight with the true pose, 1.0 left 1.1% of the points more than 30
+            cm off (stripes along the far cubes' edges in the first seconds), 1.5 left 0.06%.
+            Surfaces beyond the search can still do it; searching to infinity would cost half
+            as much matching again.
     """
 
     block_size: int = 9
@@ -57,12 +64,15 @@ class DenseConfig:
     step: int = 3
     max_consistency_px: int = 1
     max_depth: float | None = 8.0
+    search_beyond: float = 1.5
 
     def __post_init__(self) -> None:
         if not (isinstance(self.block_size, int) and self.block_size >= 5 and self.block_size % 2 == 1):
             raise ValueError(f"block_size must be an odd int >= 5, got {self.block_size!r}")
         if not (isinstance(self.step, int) and self.step >= 1):
             raise ValueError(f"step must be an int >= 1, got {self.step!r}")
+        if not (isinstance(self.search_beyond, (int, float)) and self.search_beyond >= 1.0):
+            raise ValueError(f"search_beyond must be a number >= 1, got {self.search_beyond!r}")
         for name in ("uniqueness", "texture_threshold", "max_consistency_px"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0):
@@ -110,7 +120,7 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
                                                     t.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
         f, cx, cy = P1[0, 0], P1[0, 2], P1[1, 2]
         fb = -P2[0, 3]  # f times the rectified baseline
-        lo = max(0, int(math.floor(fb / max_depth)))
+        lo = max(0, int(math.floor(fb / (config.search_beyond * max_depth))))
         span = min(MAX_DISPARITIES, 16 * int(math.ceil((fb / min_depth - lo + 1) / 16.0)))
         maps_l = cv2.initUndistortRectifyMap(K, d, R1, P1, (w, h), cv2.CV_16SC2)
         maps_r = cv2.initUndistortRectifyMap(K, d, R2, P2, (w, h), cv2.CV_16SC2)

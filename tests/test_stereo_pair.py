@@ -212,7 +212,7 @@ def test_block_matching_searches_beyond_the_depth_it_keeps(pair):
         cloud = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 2.5, 7.0, config)
         return float(np.mean(env.world.distance_to_surface(cloud.points) > 0.3)), len(cloud)
 
-    clipped, n_clipped = gross(DenseConfig(search_beyond=1.0))
+    clipped, _ = gross(DenseConfig(search_beyond=1.0))
     wider, n_wider = gross(DenseConfig())
     # On this pair: 21% of the points more than 30 cm off when searched to 7 m, 1% when to 10.5 m.
     assert clipped > 0.1 and wider < 0.3 * clipped and n_wider > 500, (clipped, wider)

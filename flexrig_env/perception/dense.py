@@ -14,8 +14,9 @@ rectifies to columns, not rows), a zero baseline, images of different sizes, and
 The disparity range searched is set by the depth range (``min_depth``..``max_depth``): a surface
 nearer than ``min_depth`` has a disparity outside the search and is left out rather than matched
 wrongly. Both images are padded on the left before matching: OpenCV's matcher leaves the left
-``min + number of disparities`` columns (a third of the image here) without disparity, and on the
-benchmark flight that margin held a fifth of the cells both cameras see.
+``min + number of disparities`` columns (a third of the image here) without disparity; matching
+that margin took the benchmark flight's confirmed completeness of the two-camera cells from 0.47
+to 0.56.
 """
 
 from __future__ import annotations

@@ -35,6 +35,8 @@ class GeometricOverlap:
         self._dirs_cam = pix @ np.linalg.inv(camera.K).T
         self._dirs_cam /= np.linalg.norm(self._dirs_cam, axis=1, keepdims=True)
         self.nray = len(self._dirs_cam)
+        K = camera.K
+        self._half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])  # image half-extent / focal
         self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
         self._group[geomgroup] = 1
         self._geomid = np.zeros(self.nray, dtype=np.int32)
@@ -58,15 +60,11 @@ class GeometricOverlap:
         points = self.visible_points(data, pose_a)
         if len(points) == 0:
             return 0.0
-        # Project into B (ideal pinhole, inlined: this runs at the camera rate inside env.step).
+        # Inside B's image, in front of it: |x| < z cx / fx and |y| < z cy / fy in B's camera frame
+        # (no division, so no NaN for points in B's plane; this runs inside env.step).
         delta = points - pose_b.position
         pc = delta @ pose_b.rotation
-        z = pc[:, 2]
-        k = self.camera.K
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.abs(pc[:, 0] / z * k[0, 0])
-            v = np.abs(pc[:, 1] / z * k[1, 1])
-        candidate = (z > 1e-9) & (u < k[0, 2]) & (v < k[1, 2])
+        candidate = (np.abs(pc[:, :2]) < pc[:, 2:3] * self._half_tan).all(axis=1)
         if not candidate.any():
             return 0.0
         delta = delta[candidate]

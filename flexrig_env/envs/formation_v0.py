@@ -24,12 +24,12 @@ from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 ObsType = Literal["state", "rgb", "state_rgb"]
 OBS_TYPES = ("state", "rgb", "state_rgb")
 PERCEPTION_MODES = (None, "geometric", "sfm")
-REFERENCE_HORIZONS = (0.0, 0.5, 1.0)
+REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
 # adds about 750 (features and block matching), the first ones several thousand.
 COVERAGE_VOXELS = 1000
 SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
-SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's  # s: reference positions given ahead in the observation
+SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's
 
 OBS_LAYOUT: dict[str, slice] = {
     "position": slice(0, 3),

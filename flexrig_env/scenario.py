@@ -225,6 +225,15 @@ class Scenario:
                 dy = dy_k
         return float(dy)
 
+    def baselines_at(self, times: np.ndarray) -> np.ndarray:
+        """:meth:`baseline_at` of every entry of ``times`` (an array of any shape)."""
+        times = np.asarray(times, dtype=float)
+        if not self.baseline_schedule:
+            return np.full(times.shape, float(self.baseline))
+        starts = np.array([t_k for t_k, _ in self.baseline_schedule])
+        values = np.array([float(self.baseline)] + [float(dy) for _, dy in self.baseline_schedule])
+        return values[np.searchsorted(starts, times, side="right")]
+
     @property
     def lateral_direction(self) -> np.ndarray:
         """Unit vector from the leader to the follower's slot: the heading turned by -90 degrees

@@ -34,8 +34,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import subprocess
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -46,6 +44,7 @@ import casadi as ca
 import numpy as np
 
 from flexrig_env.controllers.dynamics import NU, NX, QUAT, RATE, VEL, rk4_step
+from flexrig_env.native import cache_dir, compile_shared, find_compiler
 from flexrig_env.params import QuadrotorParams
 
 
@@ -313,19 +312,14 @@ def _stage_residuals(config: MPCConfig, mixer, span, xi, fi, prev, ref_p, ref_v,
             np.sqrt(config.rate_weight) * xi[RATE]]
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("FLEXRIG_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "flexrig_env")
-    return Path(root) / "mpc"
-
-
 def _compiled(solver: ca.Function, signature: str) -> tuple[ca.Function, str]:
     """Generate C for ``solver``, compile it (cached by ``signature``), load it back.
 
     Returns the interpreted solver and a reason when that is not possible."""
-    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    compiler = find_compiler()
     if compiler is None:
         return solver, "unavailable: no C compiler found (set CC); using the interpreted solver"
-    folder = _cache_dir()
+    folder = cache_dir("mpc")
     lib = folder / f"mpc_{signature}.so"
     if not lib.exists():
         folder.mkdir(parents=True, exist_ok=True)
@@ -337,16 +331,14 @@ def _compiled(solver: ca.Function, signature: str) -> tuple[ca.Function, str]:
                 solver.generate("mpc.c", {})
             finally:
                 os.chdir(cwd)
-            out = Path(tmp) / "mpc.so"
             # CasADi's wheel ships HPIPM/BLASFEO headers and libraries; generated HPIPM code needs them.
             home = os.path.dirname(ca.__file__)
-            extra = ([f"-I{home}/include", f"-L{home}", f"-Wl,-rpath,{home}", "-lhpipm", "-lblasfeo"]
-                     if "hpipm" in src.read_text() else [])
-            proc = subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(src), "-o", str(out), *extra, "-lm"],
-                                  capture_output=True, text=True)
-            if proc.returncode != 0:
-                return solver, f"unavailable: compiling failed ({proc.stderr.strip()[:200]})"
-            os.replace(out, lib)  # atomic: a half-written library is never loaded
+            hpipm = "hpipm" in src.read_text()
+            flags = ["-O1", f"-I{home}/include"] if hpipm else ["-O1"]
+            libs = [f"-L{home}", f"-Wl,-rpath,{home}", "-lhpipm", "-lblasfeo"] if hpipm else []
+            failure = compile_shared(compiler, src, lib, flags, libs)
+            if failure is not None:
+                return solver, f"unavailable: {failure}"
     try:
         return ca.external("mpc", str(lib)), f"compiled ({lib})"
     except RuntimeError as exc:

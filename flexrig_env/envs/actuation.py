@@ -41,6 +41,11 @@ class Actuation:
         self._W = self._mixer_inv * half
         self._c = self._mixer_inv @ (self._lo + half)
 
+    @property
+    def thrust_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(W, c)`` with rotor thrusts ``W a + c`` (before clipping) for a ``thrust_torque`` action ``a``."""
+        return self._W, self._c
+
     def inputs_from_action(self, action: np.ndarray) -> np.ndarray:
         """(u1, u2, u3, u4) from a ``thrust_torque`` action; also the inverse of :meth:`action_from_inputs`."""
         return self._lo + 0.5 * (action + 1.0) * (self._hi - self._lo)

@@ -78,9 +78,9 @@ class FlexRigSim:
         self.qpos_index = np.array([np.r_[self.handles[a].qpos] for a in AGENTS])
         self.qvel_index = np.array([np.r_[self.handles[a].qvel] for a in AGENTS])
         self.ctrl_index = np.concatenate([self.handles[a].actuators for a in AGENTS])
-        self._warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
+        self.warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
         self._warnings = [0] * len(DIVERGENCE_WARNINGS)
-        self._volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
+        self.flight_volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
 
     def _lookup(self, agent: str) -> DroneHandle:
         m = self.model
@@ -177,7 +177,7 @@ class FlexRigSim:
 
     # -- termination ------------------------------------------------------------------------------
     def _warning_counts(self) -> list[int]:
-        return self.data.warning.number[self._warning_index].tolist()
+        return self.data.warning.number[self.warning_index].tolist()
 
     def failures(self, qpos: np.ndarray | None = None, qvel: np.ndarray | None = None) -> dict[str, str | None]:
         """Why each drone must stop now (``"diverged"``, ``"collision_with_partner"``,
@@ -187,14 +187,30 @@ class FlexRigSim:
         """
         if qpos is None or qvel is None:
             qpos, qvel = self.states()
+        return self.classify(self.failure_flags(qpos, qvel), qpos, qvel)
+
+    def failure_flags(self, qpos: np.ndarray, qvel: np.ndarray) -> int:
+        """The checks that need no contacts, as bits: 1 diverged (a MuJoCo warning counter rose since
+        the last call, or the state is not finite), ``2 << k`` drone ``k`` outside the flight volume.
+        (The compiled step kernel computes the same bits.)"""
         counts = self._warning_counts()
         diverged = counts != self._warnings  # counters only grow: any change is a new warning
         self._warnings = counts
         q, v = qpos.tolist(), qvel.tolist()
         # A sum is non-finite when any entry is (or when entries are so large that it overflows).
-        if diverged or not math.isfinite(sum(q[0]) + sum(q[1]) + sum(v[0]) + sum(v[1])):
-            return {a: "diverged" for a in AGENTS}
+        flags = 1 if diverged or not math.isfinite(sum(q[0]) + sum(q[1]) + sum(v[0]) + sum(v[1])) else 0
+        lo, hi = self.flight_volume
+        for k in range(len(AGENTS)):
+            x, y, z = q[k][:3]
+            if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+                flags |= 2 << k
+        return flags
 
+    def classify(self, flags: int, qpos: np.ndarray, qvel: np.ndarray) -> dict[str, str | None]:
+        """The failure of each drone (see :meth:`failures`) from :meth:`failure_flags`' bits and the
+        contacts now; a drone's own contact outranks leaving the volume."""
+        if flags & 1:
+            return {a: "diverged" for a in AGENTS}
         reasons: list[str | None] = [None] * len(AGENTS)
         ncon = self.data.ncon
         if ncon:  # a handful of contacts: plain Python is cheaper than array operations
@@ -214,13 +230,12 @@ class FlexRigSim:
                     reasons[k] = "collision_with_world"
                 else:
                     on_floor[k] = True
+            q, v = qpos.tolist(), qvel.tolist()
             for k in range(len(AGENTS)):
                 if reasons[k] is None and on_floor[k] and not _gentle(q[k][3:], v[k][:3]):
                     reasons[k] = "crash_on_floor"
-        lo, hi = self._volume
         for k in range(len(AGENTS)):
-            x, y, z = q[k][:3]
-            if reasons[k] is None and not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+            if reasons[k] is None and flags & (2 << k):
                 reasons[k] = "out_of_bounds"
         return dict(zip(AGENTS, reasons))
 

@@ -6,6 +6,7 @@ import math
 from typing import Any, Literal
 
 import gymnasium
+import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -15,7 +16,9 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
 from flexrig_env.envs.core import FlexRigSim
-from flexrig_env.envs.rewards import RewardWeights, attitude_term, formation_term, safety_term
+from flexrig_env.envs.kernel import EULER, REFS, TERMS, ReferenceTable, StepKernel, load_library
+from flexrig_env.envs.rewards import (ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights, attitude_term, formation_term,
+                                      safety_term)
 from flexrig_env.perception.overlap import GeometricOverlap
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
@@ -24,6 +27,7 @@ from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 ObsType = Literal["state", "rgb", "state_rgb"]
 OBS_TYPES = ("state", "rgb", "state_rgb")
 PERCEPTION_MODES = (None, "geometric", "sfm")
+STEP_KERNELS = ("auto", "c", "python")
 REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
 # adds about 750 (features and block matching), the first ones several thousand.
@@ -196,6 +200,7 @@ class FlexRigParallelEnv(ParallelEnv):
         perception: Literal["geometric", "sfm"] | None = "geometric",
         odometry_noise: float | None = None,
         overlap_grid: tuple[int, int] = (12, 9),
+        step_kernel: Literal["auto", "c", "python"] = "auto",
     ) -> None:
         self.scenario = resolve_scenario(scenario)
         if obs_type not in OBS_TYPES:
@@ -206,6 +211,8 @@ class FlexRigParallelEnv(ParallelEnv):
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
         if perception not in PERCEPTION_MODES:
             raise ValueError(f"perception {perception!r} is not one of {list(PERCEPTION_MODES)}")
+        if step_kernel not in STEP_KERNELS:
+            raise ValueError(f"step_kernel {step_kernel!r} is not one of {list(STEP_KERNELS)}")
         if not (isinstance(control_rate, (int, float)) and math.isfinite(control_rate) and control_rate > 0):
             raise ValueError(f"control_rate must be a positive number of Hz, got {control_rate!r}")
         if not (isinstance(physics_dt, (int, float)) and 0 < physics_dt <= 0.02):
@@ -271,12 +278,46 @@ class FlexRigParallelEnv(ParallelEnv):
         self._overlap_value = 0.0
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
-        self._actions = np.zeros((len(AGENTS), 4))
         self._path = PathEvaluator(self.scenario)
         self._lateral = self.scenario.lateral_direction
         self._heading_quat = yaw_quat(self._path.heading)
         self._obs_low2 = np.tile(self._obs_low, (len(AGENTS), 1))
         self._obs_high2 = np.tile(self._obs_high, (len(AGENTS), 1))
+        self._step_kernel_request = step_kernel
+        self._bind_kernel()
+
+    def _bind_kernel(self) -> None:
+        """Use the compiled step kernel when asked for (``"c"``) or available (``"auto"``)."""
+        self._kernel: StepKernel | None = None
+        self._reference_table: ReferenceTable | None = None
+        if self._step_kernel_request == "python":
+            self.step_kernel, self.step_kernel_status = "python", "python (requested)"
+            return
+        lib, status = load_library()
+        if lib is None:
+            if self._step_kernel_request == "c":
+                raise RuntimeError(f"step_kernel='c' but the compiled step kernel is {status}")
+            self.step_kernel, self.step_kernel_status = "python", f"python (the compiled kernel is {status})"
+            return
+        self._kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
+                                  self._lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
+        self._reference_table = ReferenceTable(self._path, self.scenario, REFERENCE_HORIZONS, self.sim.physics_dt,
+                                               self.substeps)
+        self.step_kernel, self.step_kernel_status = "c", status
+
+    # -- pickling: the kernel holds pointers into this process's MjData ---------------------------
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_kernel"] = state["_reference_table"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.step_kernel == "c":
+            self._step_kernel_request = "auto"  # a machine without a compiler falls back to Python
+            self._bind_kernel()
+            if self._kernel is not None and self._started:
+                self._configure_kernel()
 
     # -- spaces -----------------------------------------------------------------------------------
     def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -357,48 +398,86 @@ class FlexRigParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._steps = 0
         self._started = True
-        self._actions[:] = 0.0
+        if self._kernel is not None:
+            self._configure_kernel()
         if self.perception == "sfm":
             self.sfm = SfMPipeline(self.sim.camera_model.K, self.sim.camera_model.dist)
             self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
             self._map_info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
         self._camera_tick()
-        reasons = {a: None for a in self.possible_agents}
-        obs, _, infos = self._observe(reasons)
+        obs_array, info, _ = self._compute()
+        obs, _, infos = self._package(obs_array, info, {a: None for a in self.possible_agents})
         return obs, infos
+
+    def _configure_kernel(self) -> None:
+        w = self.reward_weights  # read at every reset: a user may have replaced the weights
+        self._kernel.configure((w.formation, w.attitude, w.overlap, w.safety), self.safe_distance)
+        self._kernel.sync_warnings()
 
     def step(self, actions: dict[str, Any]):
         if not self._started:
             raise RuntimeError("step() called before reset(); call env.reset() first")
         if not self.agents:
             raise RuntimeError("step() called after the episode ended (every agent is done); call env.reset()")
-        actions_array = self._validate(actions)  # raises before anything changes
-        self._actions = actions_array
-
         sim = self.sim
-        if self.actuation.needs_rate_loop:
-            for _ in range(self.substeps):
-                rates = sim.data.qvel[sim.qvel_index[:, 3:]]
-                sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, rates))
-                sim.step(1)
+        kernel = self._kernel
+        if kernel is not None:
+            self._stage(actions, kernel)  # raises before anything changes; writes the thrusts
+            if self.actuation.needs_rate_loop:  # the rate loop reads the body rates every substep
+                mujoco.mj_step(sim.model, sim.data)
+                for _ in range(self.substeps - 1):
+                    kernel.actuate()
+                    mujoco.mj_step(sim.model, sim.data)
+            else:
+                mujoco.mj_step(sim.model, sim.data, nstep=self.substeps)
         else:
-            sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, None))
-            sim.step(self.substeps)
+            actions_array = self._validate(actions)  # raises before anything changes
+            if self.actuation.needs_rate_loop:
+                for _ in range(self.substeps):
+                    rates = sim.data.qvel[sim.qvel_index[:, 3:]]
+                    sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, rates))
+                    sim.step(1)
+            else:
+                sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, None))
+                sim.step(self.substeps)
         self._steps += 1
         if self._steps % self.camera_period == 0:
             self._camera_tick()
 
-        qpos, qvel = sim.states()
-        failures = sim.failures(qpos, qvel)
-        failed = any(r is not None for r in failures.values())
-        reasons = {a: (failures[a] or "partner_terminated") if failed else None for a in self.possible_agents}
-        obs, rewards, infos = self._observe(reasons, qpos, qvel)
+        obs_array, info, flags = self._compute()
+        failed = False
+        if flags or sim.data.ncon:
+            rows = info[:26].reshape(2, 13)
+            failures = sim.classify(flags, rows[:, :7], rows[:, 7:])
+            failed = any(r is not None for r in failures.values())
+        if failed:
+            reasons = {a: failures[a] or "partner_terminated" for a in self.possible_agents}
+        else:
+            reasons = {a: None for a in self.possible_agents}
+        obs, rewards, infos = self._package(obs_array, info, reasons)
         terminations = {a: failed for a in self.possible_agents}
         truncated = (not failed) and self._steps >= self.max_cycles
         truncations = {a: truncated for a in self.possible_agents}
         if failed or truncated:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
+
+    def _stage(self, actions: dict[str, Any], kernel: StepKernel) -> None:
+        """Put both actions into the kernel and write the rotor thrusts; raises on bad input (as
+        :meth:`_validate`) with nothing written."""
+        lead, follow = AGENTS
+        if type(actions) is dict and len(actions) == 2:  # fast path: two real-valued (4,) arrays
+            a0, a1 = actions.get(lead), actions.get(follow)
+            if (type(a0) is np.ndarray and type(a1) is np.ndarray and a0.shape == (4,) and a1.shape == (4,)
+                    and a0.dtype.kind in "fiu" and a1.dtype.kind in "fiu"):
+                staged = kernel.actions
+                staged[0] = a0
+                staged[1] = a1
+                if kernel.actuate():
+                    return
+        kernel.actions[:] = self._validate(actions)  # raises with the reason
+        if not kernel.actuate():
+            raise RuntimeError("the step kernel refused actions that passed validation")
 
     def _validate(self, actions: dict[str, Any]) -> np.ndarray:
         """The actions as a (2, 4) float64 array in agent order, clipped to [-1, 1]; raises on bad input."""
@@ -512,15 +591,22 @@ class FlexRigParallelEnv(ParallelEnv):
         return np.concatenate(parts).astype(np.float32)
 
     # -- observations, rewards, infos -------------------------------------------------------------
-    def _observe(self, reasons: dict[str, str | None], qpos: np.ndarray | None = None,
-                 qvel: np.ndarray | None = None):
-        """Observations, rewards and infos of both agents.
+    def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """The state observations (2, 34) float32, the info vector (the kernel's layout, see
+        ``envs/kernel.py``) and the failure flags of :meth:`FlexRigSim.failure_flags`, all fresh,
+        by the compiled kernel or by the same arithmetic in Python."""
+        kernel = self._kernel
+        if kernel is None:
+            return self._compute_python()
+        flags = kernel.observe(self._reference_table.address(self.sim.data.time), self._overlap_value)
+        return kernel.obs.copy(), kernel.info.copy(), flags
 
-        The hot path of ``step``: both drones at once, small vectors as Python floats (cheaper than
-        NumPy calls on 3-vectors), one array for both observations.
-        """
-        if qpos is None or qvel is None:
-            qpos, qvel = self.sim.states()
+    def _compute_python(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """:meth:`_compute` in Python: the reference the compiled kernel is tested against.
+
+        Small vectors as Python floats (cheaper than NumPy calls on 3-vectors)."""
+        qpos, qvel = self.sim.states()
+        flags = self.sim.failure_flags(qpos, qvel)
         t = self.sim.time
         sc = self.scenario
         (lx, ly, lz, *ql), (fx, fy, fz, *qf) = qpos.tolist()
@@ -554,13 +640,30 @@ class FlexRigParallelEnv(ParallelEnv):
                     abs(qf[0] * ql[0] + qf[1] * ql[1] + qf[2] * ql[2] + qf[3] * ql[3]))
         errors = (math.dist((lx, ly, lz), ref_l[0]), math.dist((fx, fy, fz), ref_f[0]))
         distance = math.dist((lx, ly, lz), (fx, fy, fz))
-        # one array for every small vector of the infos; the infos hold views of it
-        block = np.array([ref_l[0], path_vel, ref_f[0], [lvx, lvy, lvz], path_acc, euler[0], euler[1]])
-        refs = ((block[0], block[1], heading), (block[2], block[3], leader_yaw))
-        dy = dys[0]
-        weights = self.reward_weights
-        overlap = self._overlap_value
+        safety = safety_term(False, distance, self.safe_distance)
+        scalars = []
+        for k in range(len(AGENTS)):
+            scalars += [formation_term(errors[k]), attitude_term(2.0 * math.acos(min(1.0, cos_half[k]))), safety]
+        weights, overlap = self.reward_weights, self._overlap_value
+        rewards = [weights.total({"formation": scalars[3 * k], "attitude": scalars[3 * k + 1], "overlap": overlap,
+                                  "safety": safety}) for k in range(len(AGENTS))]
+        info = np.array([*qpos[0].tolist(), *qvel[0].tolist(), *qpos[1].tolist(), *qvel[1].tolist(),
+                         *euler[0], *euler[1], *ref_l[0], *path_vel, *ref_f[0], lvx, lvy, lvz, *path_acc,
+                         *scalars, *rewards, distance, leader_yaw, dys[0]])
+        return state_obs, info, flags
 
+    def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
+        """The observation, reward and info dicts of both agents from :meth:`_compute`'s arrays.
+
+        The infos hold views of ``info`` (fresh every step, so safe to keep)."""
+        f0, a0, s0, f1, a1, s1, r0, r1, distance, leader_yaw, dy = info[TERMS:].tolist()
+        base = ((f0, a0, s0, r0), (f1, a1, s1, r1))
+        heading = self._path.heading
+        overlap = self._overlap_value
+        weights = self.reward_weights
+        sfm_terms = self._sfm_terms if self.sfm is not None else None
+        t = self.sim.time
+        accel = info[44:47]
         obs, rewards, infos = {}, {}, {}
         for k, agent in enumerate(AGENTS):
             if self.obs_type == "state":
@@ -570,28 +673,27 @@ class FlexRigParallelEnv(ParallelEnv):
             else:
                 obs[agent] = {"state": state_obs[k], "rgb": self._images[agent].copy()}
             reason = reasons[agent]
-            terms = {
-                "formation": formation_term(errors[k]),
-                "attitude": attitude_term(2.0 * math.acos(min(1.0, cos_half[k]))),
-                "overlap": overlap,
-                "safety": safety_term(reason is not None and reason != "partner_terminated", distance,
-                                      self.safe_distance),
-            }
-            if self.sfm is not None:
-                terms.update(self._sfm_terms)
-            rewards[agent] = weights.total(terms)
-            ref_pos, ref_vel, ref_yaw = refs[k]
-            # qpos and qvel are fresh arrays every step (sim.states): views of them are safe to keep
+            formation, attitude, safety, reward = base[k]
+            terms = {"formation": formation, "attitude": attitude, "overlap": overlap, "safety": safety}
+            if reason is not None and reason != "partner_terminated":
+                terms["safety"] = safety - 1.0  # safety_term(True, ...)
+                reward = None
+            if sfm_terms is not None:
+                terms.update(sfm_terms)
+                reward = None
+            rewards[agent] = weights.total(terms) if reward is None else reward
+            s, o, r = 13 * k, 13 * (1 - k), REFS + 6 * k
             infos[agent] = {
-                "position": qpos[k, :3], "quaternion": qpos[k, 3:], "velocity": qvel[k, :3],
-                "angular_velocity": qvel[k, 3:], "euler": block[5 + k],
-                "reference": {"position": ref_pos, "velocity": ref_vel, "acceleration": block[4], "yaw": ref_yaw},
-                "partner": {"position": qpos[1 - k, :3], "quaternion": qpos[1 - k, 3:],
-                            "velocity": qvel[1 - k, :3], "angular_velocity": qvel[1 - k, 3:]},
+                "position": info[s:s + 3], "quaternion": info[s + 3:s + 7], "velocity": info[s + 7:s + 10],
+                "angular_velocity": info[s + 10:s + 13], "euler": info[EULER + 3 * k:EULER + 3 * k + 3],
+                "reference": {"position": info[r:r + 3], "velocity": info[r + 3:r + 6], "acceleration": accel,
+                              "yaw": heading if k == 0 else leader_yaw},
+                "partner": {"position": info[o:o + 3], "quaternion": info[o + 3:o + 7],
+                            "velocity": info[o + 7:o + 10], "angular_velocity": info[o + 10:o + 13]},
                 "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
                 "baseline": distance, "baseline_reference": dy, "time": t,
             }
-            if self.sfm is not None:
+            if sfm_terms is not None:
                 infos[agent]["map"] = dict(self._map_info)
         return obs, rewards, infos
 

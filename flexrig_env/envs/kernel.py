@@ -1,0 +1,236 @@
+"""The env step's arithmetic compiled to C (``step_kernel.c``), loaded with ctypes.
+
+A state-only step spends most of its time in Python arithmetic on a few dozen numbers (thrusts,
+observations, rewards, failure checks), not in MuJoCo. The kernel does that arithmetic in one call
+before and one after the physics; the pure-Python path in ``formation_v0`` stays, as the reference
+that tests compare against and as the fallback where no C compiler exists.
+
+The library is built on first use with the system compiler and cached (``$FLEXRIG_CACHE/kernel``,
+keyed by a hash of the source), like the MPC's generated solver.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from flexrig_env.native import cache_dir, compile_shared, find_compiler
+
+SOURCE = Path(__file__).with_name("step_kernel.c")
+AGENTS_N = 2
+OBS_N = 34
+HORIZONS_N = 3
+REF_COLS = 19  # time, path positions (3 horizons x 3), path velocity, path acceleration, baselines (3)
+INFO_N = 58
+MAX_WARNINGS = 8
+ACTION_CODES = {"thrust_torque": 0, "rotor_speeds": 1, "thrust_rates": 2}
+# Offsets in the info vector (step_kernel.c's header says the same).
+STATE = 13  # per drone: position 3, quaternion 4, velocity 3, body rates 3
+EULER, REFS, ACCEL, TERMS = 26, 32, 44, 47  # TERMS: the 11 scalars, see the C header
+
+
+class FrConfig(ctypes.Structure):
+    """Mirror of ``FrConfig`` in step_kernel.c (the size is checked against the library's)."""
+
+    _fields_ = [
+        ("qpos", ctypes.c_void_p), ("qvel", ctypes.c_void_p), ("ctrl", ctypes.c_void_p),
+        ("warnings", ctypes.c_void_p), ("warning_stride", ctypes.c_long), ("nwarn", ctypes.c_int),
+        ("warning_index", ctypes.c_int * MAX_WARNINGS), ("warning_last", ctypes.c_int * MAX_WARNINGS),
+        ("qadr", ctypes.c_int * AGENTS_N), ("vadr", ctypes.c_int * AGENTS_N), ("cadr", ctypes.c_int * (AGENTS_N * 4)),
+        ("action_type", ctypes.c_int), ("actions", ctypes.c_double * (AGENTS_N * 4)),
+        ("W", ctypes.c_double * 16), ("c", ctypes.c_double * 4), ("fmax", ctypes.c_double),
+        ("omega_max", ctypes.c_double), ("thrust_coefficient", ctypes.c_double),
+        ("u_lo", ctypes.c_double), ("u_hi", ctypes.c_double), ("inertia", ctypes.c_double * 3),
+        ("rate_gain", ctypes.c_double), ("max_rate", ctypes.c_double), ("mixer_inv", ctypes.c_double * 16),
+        ("obs_lo", ctypes.c_float * OBS_N), ("obs_hi", ctypes.c_float * OBS_N),
+        ("heading", ctypes.c_double), ("heading_quat", ctypes.c_double * 4), ("lateral", ctypes.c_double * 3),
+        ("vol_lo", ctypes.c_double * 3), ("vol_hi", ctypes.c_double * 3),
+        ("formation_scale", ctypes.c_double), ("attitude_scale", ctypes.c_double),
+        ("safe_distance", ctypes.c_double), ("weights", ctypes.c_double * 4),
+        ("obs", ctypes.c_float * (AGENTS_N * OBS_N)), ("info", ctypes.c_double * INFO_N),
+    ]
+
+
+_LIBRARY: tuple[ctypes.PyDLL | None, str] | None = None
+
+
+def load_library() -> tuple[ctypes.PyDLL | None, str]:
+    """The compiled kernel (built and cached on first use) and a status line; (None, reason) when
+    it cannot be built or loaded. Once per process."""
+    global _LIBRARY
+    if _LIBRARY is None:
+        _LIBRARY = _build()
+    return _LIBRARY
+
+
+def _build() -> tuple[ctypes.PyDLL | None, str]:
+    source = SOURCE.read_bytes()
+    flags = ["-O2", "-fno-fast-math"]  # IEEE arithmetic, as Python's floats
+    signature = hashlib.sha256(source + " ".join(flags).encode()).hexdigest()[:16]
+    folder = cache_dir("kernel")
+    lib_path = folder / f"step_kernel_{signature}.so"
+    if not lib_path.exists():
+        compiler = find_compiler()
+        if compiler is None:
+            return None, "unavailable: no C compiler found (set CC)"
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            src = Path(tmp) / "step_kernel.c"
+            src.write_bytes(source)
+            failure = compile_shared(compiler, src, lib_path, flags)
+            if failure is not None:
+                return None, f"unavailable: {failure}"
+    try:
+        # PyDLL: the calls are short and keep the GIL (no release and re-acquire per call).
+        lib = ctypes.PyDLL(str(lib_path))
+    except OSError as exc:
+        return None, f"unavailable: loading {lib_path} failed ({exc})"
+    lib.fr_config_size.restype = ctypes.c_long
+    if lib.fr_config_size() != ctypes.sizeof(FrConfig):
+        return None, f"unavailable: {lib_path} does not match FrConfig (stale build?)"
+    ptr = ctypes.POINTER(FrConfig)
+    lib.fr_actuate.argtypes, lib.fr_actuate.restype = [ptr], ctypes.c_int
+    lib.fr_sync_warnings.argtypes, lib.fr_sync_warnings.restype = [ptr], None
+    lib.fr_observe.argtypes, lib.fr_observe.restype = [ptr, ctypes.c_void_p, ctypes.c_double], ctypes.c_int
+    return lib, f"compiled ({lib_path})"
+
+
+def _address(array: np.ndarray) -> int:
+    return array.__array_interface__["data"][0]
+
+
+class StepKernel:
+    """The kernel bound to one simulation: pointers into its MjData, the actuation's and the
+    observation's constants. It does not pickle (the env rebinds one after unpickling).
+
+    ``actions`` (2, 4) is where the env stages the raw actions; :meth:`actuate` clips them in place
+    and writes the rotor thrusts. ``obs`` (2, 34) float32 and ``info`` (57,) are the outputs of
+    :meth:`observe` (overwritten by the next call: copy what is kept).
+    """
+
+    def __init__(self, lib: ctypes.PyDLL, sim, actuation, obs_low: np.ndarray, obs_high: np.ndarray,
+                 heading: float, lateral: np.ndarray, scales: tuple[float, float]) -> None:
+        """``sim``: the FlexRigSim; ``actuation``: its Actuation; ``obs_low``/``obs_high``: the state
+        observation's bounds; ``heading``: the path's yaw; ``lateral``: the unit vector to the
+        follower's slot; ``scales``: the formation and attitude terms' scales (m, rad)."""
+        self.lib = lib
+        cf = self.config = FrConfig()
+        data = sim.data
+        self._data = data  # keeps the buffers the pointers point into alive
+        for name in ("qpos", "qvel", "ctrl"):
+            setattr(cf, name, _address(getattr(data, name)))
+        counts = data.warning.number
+        cf.warnings = _address(counts)
+        cf.warning_stride = counts.strides[0] // counts.itemsize
+        idx = [int(w) for w in sim.warning_index]
+        cf.nwarn = len(idx)
+        cf.warning_index[:len(idx)] = idx
+        model = sim.model
+        for k in range(AGENTS_N):
+            cf.qadr[k], cf.vadr[k] = sim.qpos_index[k][0], sim.qvel_index[k][0]
+            if list(sim.qpos_index[k]) != list(range(cf.qadr[k], cf.qadr[k] + 7)) or \
+                    list(sim.qvel_index[k]) != list(range(cf.vadr[k], cf.vadr[k] + 6)):
+                raise ValueError("the step kernel needs each drone's qpos and qvel contiguous")
+        if not (sim.qpos_index.max() < model.nq and sim.qvel_index.max() < model.nv
+                and sim.ctrl_index.max() < model.nu and max(idx) < len(counts)):
+            raise ValueError("state or control index outside the model")
+        cf.cadr[:] = [int(i) for i in sim.ctrl_index]
+        cf.action_type = ACTION_CODES[actuation.action_type]
+        p = actuation.params
+        cf.W[:] = actuation.thrust_map[0].ravel().tolist()
+        cf.c[:] = actuation.thrust_map[1].tolist()
+        cf.fmax = p.max_rotor_thrust
+        cf.omega_max, cf.thrust_coefficient = p.max_rotor_speed, p.thrust_coefficient
+        lo, hi = p.input_bounds
+        cf.u_lo, cf.u_hi = float(lo[0]), float(hi[0])
+        cf.inertia[:] = [p.ixx, p.iyy, p.izz]
+        cf.rate_gain, cf.max_rate = p.rate_gain, p.max_body_rate
+        cf.mixer_inv[:] = np.linalg.inv(p.mixer).ravel().tolist()
+        cf.obs_lo[:], cf.obs_hi[:] = obs_low.tolist(), obs_high.tolist()
+        cf.heading = heading
+        cf.heading_quat[:] = [math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2)]
+        cf.lateral[:] = [float(x) for x in lateral]
+        (cf.vol_lo[:], cf.vol_hi[:]) = [list(v) for v in sim.flight_volume]
+        cf.formation_scale, cf.attitude_scale = scales
+        self._ptr = ctypes.pointer(cf)
+        self.actions = np.frombuffer(cf.actions, dtype=np.float64).reshape(AGENTS_N, 4)
+        self.obs = np.frombuffer(cf.obs, dtype=np.float32).reshape(AGENTS_N, OBS_N)
+        self.info = np.frombuffer(cf.info, dtype=np.float64)
+        self._actuate = lib.fr_actuate
+        self._observe = lib.fr_observe
+
+    def configure(self, weights: tuple[float, float, float, float], safe_distance: float) -> None:
+        """The reward weights (formation, attitude, overlap, safety) and the safe distance."""
+        self.config.weights[:] = [float(w) for w in weights]
+        self.config.safe_distance = float(safe_distance)
+
+    def sync_warnings(self) -> None:
+        self.lib.fr_sync_warnings(self._ptr)
+
+    def actuate(self) -> bool:
+        """Clip the staged actions and write the thrusts; False (nothing written) when one is not finite."""
+        return self._actuate(self._ptr) == 0
+
+    def observe(self, ref_address: int, overlap: float) -> int:
+        """Fill ``obs`` and ``info`` from the state now; failure flags (1 diverged, 2 / 4 the leader /
+        follower out of the flight volume)."""
+        return self._observe(self._ptr, ref_address, overlap)
+
+    def __reduce__(self):
+        raise TypeError("a StepKernel holds pointers into one MjData and does not pickle; bind a new one")
+
+
+class ReferenceTable:
+    """The reference rows (the kernel's layout) of the control steps ahead, computed in blocks.
+
+    Row ``k`` holds the leader path at ``t_k + h`` for each horizon, its velocity and acceleration
+    at ``t_k`` and the baseline at ``t_k + h``, where ``t_k`` is the time MuJoCo's clock shows after
+    ``k`` more steps (accumulated substep by substep, as MuJoCo does). A clock that shows anything
+    else (someone set ``data.time``) rebuilds the table from it.
+    """
+
+    def __init__(self, path, scenario, horizons: tuple[float, ...], physics_dt: float, substeps: int,
+                 block: int = 512) -> None:
+        if len(horizons) != HORIZONS_N:
+            raise ValueError(f"the step kernel takes {HORIZONS_N} reference horizons, got {len(horizons)}")
+        self.path, self.scenario, self.horizons = path, scenario, np.asarray(horizons, dtype=float)
+        self.physics_dt, self.substeps, self.block = physics_dt, substeps, block
+        self._rows = np.zeros((0, REF_COLS))
+        self._base = 0
+        self._next = 0
+
+    def address(self, time: float) -> int:
+        """The address of the row for the clock reading ``time`` (a step after the last, or a new start)."""
+        k = self._next
+        if k >= len(self._rows) or self._rows[k, 0] != time:
+            self._fill(time)
+            k = 0
+        self._next = k + 1
+        return self._base + k * REF_COLS * 8
+
+    def _fill(self, t0: float) -> None:
+        steps = np.full(self.block * self.substeps, self.physics_dt)
+        steps[0] = t0
+        times = np.add.accumulate(steps)[:: self.substeps]  # the clock after 0, 1, 2, ... steps
+        th = times[:, None] + self.horizons[None, :]
+        pos, _, _, _ = self.path(th)
+        _, vel, acc, _ = self.path(times)
+        rows = np.empty((len(times), REF_COLS))
+        rows[:, 0] = times
+        rows[:, 1:10] = pos.reshape(len(times), 9)
+        rows[:, 10:13], rows[:, 13:16] = vel, acc
+        rows[:, 16:19] = self.scenario.baselines_at(th)
+        self._rows = np.ascontiguousarray(rows)
+        self._base = _address(self._rows)
+        self._next = 0
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_rows"], state["_next"], state["_base"] = np.zeros((0, REF_COLS)), 0, 0
+        return state
+

@@ -1,0 +1,201 @@
+/* The arithmetic of one env step, compiled: actions to rotor thrusts, and the state after the
+ * physics to observations, reward terms, info vectors and failure flags.
+ *
+ * It mirrors the pure-Python path of flexrig_env.envs.formation_v0 (which stays the reference and
+ * the fallback; tests check that both agree). Every constant comes from Python through FrConfig:
+ * this file holds no physical numbers. It reads and writes MjData's qpos, qvel, ctrl and warning
+ * arrays through pointers that Python takes from the bound MjData, and calls no MuJoCo function.
+ *
+ * Layouts (kept in step with flexrig_env/envs/kernel.py):
+ *   reference row: time, path position at the three horizons (9), path velocity (3), path
+ *                  acceleration (3), baseline at the three horizons (3)
+ *   info:          per drone k at 13 k: position (3), quaternion (4), velocity (3), body rates (3);
+ *                  26: euler of both (6); 32: leader reference position, path velocity; 38: follower
+ *                  reference position, leader velocity; 44: path acceleration; 47: formation,
+ *                  attitude and proximity terms of both (6); 53: rewards (2); 55: distance; 56: yaw
+ *                  of the leader; 57: the baseline now
+ */
+#include <math.h>
+
+#define FR_AGENTS 2
+#define FR_OBS 34
+#define FR_HORIZONS 3
+#define FR_REF_COLS 19
+#define FR_INFO 58
+#define FR_MAX_WARNINGS 8
+
+typedef struct {
+    double *qpos, *qvel, *ctrl;
+    const int *warnings;
+    long warning_stride; /* in ints */
+    int nwarn;
+    int warning_index[FR_MAX_WARNINGS];
+    int warning_last[FR_MAX_WARNINGS];
+    int qadr[FR_AGENTS], vadr[FR_AGENTS], cadr[FR_AGENTS * 4];
+    int action_type; /* 0 thrust_torque, 1 rotor_speeds, 2 thrust_rates */
+    double actions[FR_AGENTS * 4];
+    double W[16], c[4], fmax;
+    double omega_max, thrust_coefficient;
+    double u_lo, u_hi, inertia[3], rate_gain, max_rate, mixer_inv[16];
+    float obs_lo[FR_OBS], obs_hi[FR_OBS];
+    double heading, heading_quat[4], lateral[3];
+    double vol_lo[3], vol_hi[3];
+    double formation_scale, attitude_scale, safe_distance, weights[4];
+    float obs[FR_AGENTS * FR_OBS];
+    double info[FR_INFO];
+} FrConfig;
+
+long fr_config_size(void) { return (long)sizeof(FrConfig); }
+
+static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* Validate and clip the staged actions, then write the rotor thrusts of both drones.
+ * Returns 1 (and writes nothing) when an action is not finite. thrust_rates reads the body rates
+ * now, so it is called before every physics substep. */
+int fr_actuate(FrConfig *cf) {
+    for (int i = 0; i < FR_AGENTS * 4; i++)
+        if (!isfinite(cf->actions[i])) return 1;
+    for (int i = 0; i < FR_AGENTS * 4; i++) cf->actions[i] = clamp(cf->actions[i], -1.0, 1.0);
+    for (int k = 0; k < FR_AGENTS; k++) {
+        const double *a = cf->actions + 4 * k;
+        double f[4];
+        if (cf->action_type == 0) {
+            for (int r = 0; r < 4; r++) {
+                double s = cf->W[4 * r] * a[0] + cf->W[4 * r + 1] * a[1] + cf->W[4 * r + 2] * a[2]
+                           + cf->W[4 * r + 3] * a[3];
+                f[r] = clamp(s + cf->c[r], 0.0, cf->fmax);
+            }
+        } else if (cf->action_type == 1) {
+            for (int r = 0; r < 4; r++) {
+                double om = 0.5 * (a[r] + 1.0) * cf->omega_max;
+                f[r] = cf->thrust_coefficient * om * om;
+            }
+        } else {
+            const double *w = cf->qvel + cf->vadr[k] + 3;
+            const double *I = cf->inertia;
+            double iw[3] = {I[0] * w[0], I[1] * w[1], I[2] * w[2]};
+            double u[4];
+            u[0] = cf->u_lo + 0.5 * (a[0] + 1.0) * (cf->u_hi - cf->u_lo);
+            double cross[3] = {w[1] * iw[2] - w[2] * iw[1], w[2] * iw[0] - w[0] * iw[2], w[0] * iw[1] - w[1] * iw[0]};
+            for (int j = 0; j < 3; j++)
+                u[1 + j] = I[j] * cf->rate_gain * (a[1 + j] * cf->max_rate - w[j]) + cross[j];
+            for (int r = 0; r < 4; r++) {
+                double s = cf->mixer_inv[4 * r] * u[0] + cf->mixer_inv[4 * r + 1] * u[1]
+                           + cf->mixer_inv[4 * r + 2] * u[2] + cf->mixer_inv[4 * r + 3] * u[3];
+                f[r] = clamp(s, 0.0, cf->fmax);
+            }
+        }
+        for (int r = 0; r < 4; r++) cf->ctrl[cf->cadr[4 * k + r]] = f[r];
+    }
+    return 0;
+}
+
+/* Remember MuJoCo's warning counters as they are now (after a reset). */
+void fr_sync_warnings(FrConfig *cf) {
+    for (int i = 0; i < cf->nwarn; i++) cf->warning_last[i] = cf->warnings[cf->warning_stride * cf->warning_index[i]];
+}
+
+static void euler(const double *q, double *e) {
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    e[0] = atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
+    e[1] = asin(clamp(2 * (w * y - z * x), -1.0, 1.0));
+    e[2] = atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z));
+}
+
+static double dist3(const double *a, const double *b) {
+    double dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
+    return sqrt(dx * dx + dy * dy + dz * dz);
+}
+
+static double sq(double x) { return x * x; }
+
+/* Observations, reward terms and infos of both drones from the state now and ``ref``, this step's
+ * reference row. Returns failure flags: 1 diverged (a MuJoCo warning counter rose or the state is
+ * not finite), 2 the leader and 4 the follower outside the flight volume. */
+int fr_observe(FrConfig *cf, const double *ref, double overlap) {
+    double *inf = cf->info;
+    int flags = 0;
+    for (int i = 0; i < cf->nwarn; i++) {
+        int n = cf->warnings[cf->warning_stride * cf->warning_index[i]];
+        if (n != cf->warning_last[i]) flags |= 1;
+        cf->warning_last[i] = n;
+    }
+    for (int k = 0; k < FR_AGENTS; k++) {
+        double *s = inf + 13 * k;
+        for (int j = 0; j < 7; j++) s[j] = cf->qpos[cf->qadr[k] + j];
+        for (int j = 0; j < 6; j++) s[7 + j] = cf->qvel[cf->vadr[k] + j];
+        for (int j = 0; j < 13; j++)
+            if (!isfinite(s[j])) flags |= 1;
+        for (int j = 0; j < 3; j++)
+            if (!(cf->vol_lo[j] <= s[j] && s[j] <= cf->vol_hi[j])) flags |= 2 << k;
+        euler(s + 3, inf + 26 + 3 * k);
+    }
+    const double *lp = inf, *lq = inf + 3, *lv = inf + 7, *fp = inf + 13, *fq = inf + 16;
+    const double *path = ref + 1, *path_vel = ref + 10, *path_acc = ref + 13, *dys = ref + 16;
+    double leader_yaw = inf[28];
+    double ref_l[FR_HORIZONS * 3], ref_f[FR_HORIZONS * 3];
+    for (int h = 0; h < FR_HORIZONS; h++)
+        for (int j = 0; j < 3; j++) {
+            ref_l[3 * h + j] = path[3 * h + j];
+            ref_f[3 * h + j] = lp[j] + path[3 * h + j] - path[j] + dys[h] * cf->lateral[j];
+        }
+    for (int j = 0; j < 3; j++) {
+        inf[32 + j] = ref_l[j];
+        inf[35 + j] = path_vel[j];
+        inf[38 + j] = ref_f[j];
+        inf[41 + j] = lv[j];
+        inf[44 + j] = path_acc[j];
+    }
+
+    for (int k = 0; k < FR_AGENTS; k++) {
+        const double *s = inf + 13 * k, *o = inf + 13 * (1 - k);
+        const double *q = s + 3, *qo = o + 3;
+        const double *rf = k == 0 ? ref_l : ref_f;
+        const double *rvel = k == 0 ? path_vel : lv;
+        double ryaw = k == 0 ? cf->heading : leader_yaw;
+        double row[FR_OBS];
+        for (int j = 0; j < 3; j++) {
+            row[j] = s[j];
+            row[3 + j] = s[7 + j];
+            row[10 + j] = s[10 + j];
+            row[13 + j] = o[j] - s[j];
+            row[29 + j] = rvel[j];
+        }
+        for (int j = 0; j < 4; j++) row[6 + j] = q[j];
+        /* q* (x) qo */
+        double aw = q[0], ax = -q[1], ay = -q[2], az = -q[3];
+        row[16] = aw * qo[0] - ax * qo[1] - ay * qo[2] - az * qo[3];
+        row[17] = aw * qo[1] + ax * qo[0] + ay * qo[3] - az * qo[2];
+        row[18] = aw * qo[2] - ax * qo[3] + ay * qo[0] + az * qo[1];
+        row[19] = aw * qo[3] + ax * qo[2] - ay * qo[1] + az * qo[0];
+        for (int h = 0; h < FR_HORIZONS; h++)
+            for (int j = 0; j < 3; j++) row[20 + 3 * h + j] = rf[3 * h + j] - s[j];
+        row[32] = cos(ryaw);
+        row[33] = sin(ryaw);
+        float *out = cf->obs + FR_OBS * k;
+        for (int j = 0; j < FR_OBS; j++) {
+            float v = (float)row[j];
+            out[j] = v < cf->obs_lo[j] ? cf->obs_lo[j] : (v > cf->obs_hi[j] ? cf->obs_hi[j] : v);
+        }
+    }
+
+    const double *hq = cf->heading_quat;
+    double cos_half[2] = {fabs(lq[0] * hq[0] + lq[1] * hq[1] + lq[2] * hq[2] + lq[3] * hq[3]),
+                          fabs(fq[0] * lq[0] + fq[1] * lq[1] + fq[2] * lq[2] + fq[3] * lq[3])};
+    double errors[2] = {dist3(lp, ref_l), dist3(fp, ref_f)};
+    double distance = dist3(lp, fp);
+    double proximity = cf->safe_distance > 0 ? fmax(0.0, 1.0 - distance / cf->safe_distance) : 0.0;
+    for (int k = 0; k < FR_AGENTS; k++) {
+        double formation = exp(-sq(errors[k] / cf->formation_scale));
+        double attitude = exp(-sq(2.0 * acos(fmin(1.0, cos_half[k])) / cf->attitude_scale));
+        inf[47 + 3 * k] = formation;
+        inf[48 + 3 * k] = attitude;
+        inf[49 + 3 * k] = -proximity;
+        inf[53 + k] = cf->weights[0] * formation + cf->weights[1] * attitude + cf->weights[2] * overlap
+                      + cf->weights[3] * -proximity;
+    }
+    inf[55] = distance;
+    inf[56] = leader_yaw;
+    inf[57] = dys[0];
+    return flags;
+}

@@ -112,6 +112,7 @@ def main() -> None:
     results = {}
     for name, kwargs, steps in [
         ("state_geometric_overlap", dict(), args.steps),
+        ("state_geometric_overlap_python_step", dict(step_kernel="python"), args.steps),
         ("state_no_perception", dict(perception=None), args.steps),
         ("state_thrust_rates", dict(action_type="thrust_rates"), args.steps),
         ("rgb_both_cameras", dict(obs_type="rgb"), args.camera_steps),
@@ -133,14 +134,16 @@ def main() -> None:
     ratio = env_fps / bare_fps
     print(f"camera frames/s in env {env_fps:.1f}, bare renderer {bare_fps:.1f}, ratio {ratio:.3f}")
     state = results["state_geometric_overlap"]["steps_per_s_median"]
+    probe = flexrig_env.parallel_env()
     payload = {
         "benchmark": "env_throughput",
         "machine": machine(),
+        "step_kernel": probe.step_kernel_status,  # the default env's: compiled, or why not
         "pinned_core": core,
         "control_rate_hz": 100.0,
         "results": results,
-        # Of a state-only step without perception: the physics, rebuilding the return values, and
-        # the rest (actions, thrusts, observations, rewards, failure checks).
+        # Of a state-only step without perception (default step kernel): the physics, rebuilding the
+        # return values, and the rest (actions, thrusts, observations, rewards, failure checks).
         "step_floor": floor,
         "camera": {"env_frames_per_s": env_fps, "bare_renderer_frames_per_s": bare_fps,
                    "bare_runs": bare, "ratio": ratio},

@@ -144,21 +144,25 @@ def env_table(d: dict) -> str:
 
     met = {name: "met" if v["met"] else "not met" for name, v in t.items()}
     state = r["state_geometric_overlap"]["steps_per_s_median"]
+    python = r["state_geometric_overlap_python_step"]["steps_per_s_median"]
     lines = ["| configuration | measured | target |", "|---|---|---|",
              f"| state obs, random actions, 100 Hz control, geometric overlap | {rate('state_geometric_overlap')} "
              f"({state / d['control_rate_hz']:.0f}x real time) | 20,000 steps/s ({met['state_steps_per_s']}) |",
+             "| the same with `step_kernel=\"python\"` (no C compiler) | "
+             f"{rate('state_geometric_overlap_python_step')} "
+             f"({state / python:.1f}x slower) | |",
              f"| state obs, `perception=None` | {rate('state_no_perception')} | |",
-             f"| state obs, `thrust_rates` (inner loop in Python) | {rate('state_thrust_rates')} | |",
+             f"| state obs, `thrust_rates` (inner rate loop at the physics rate) | {rate('state_thrust_rates')} | |",
              f"| both 640x480 cameras at 20 Hz: frames/s in the env vs a bare `mujoco.Renderer` | "
              f"{c['env_frames_per_s']:.1f} vs {c['bare_renderer_frames_per_s']:.1f} (ratio {c['ratio']:.2f}) | "
              f">= 0.9 ({met['camera_ratio']}) |"]
     return "\n".join(lines) + (
-        f"\n\nOf a state-only step without perception ({f['state_no_perception_us']:.0f} µs): "
-        f"{f['physics_us']:.0f} µs in `mj_step` (two 5 ms physics steps, both drones in the air), "
+        f"\n\nOf a state-only step without perception ({f['state_no_perception_us']:.0f} µs, compiled step "
+        f"kernel): {f['physics_us']:.0f} µs in `mj_step` (two 5 ms physics steps, both drones in the air), "
         f"{f['return_values_us']:.0f} µs to rebuild the step's return values (the five per-agent dicts, "
         f"infos of the same structure, fresh arrays) with nothing computed, and "
         f"{f['env_computation_us']:.0f} µs for the rest (action checks, thrusts, observations, rewards, "
-        "failure checks).")
+        f"failure checks). Default env's step kernel in this run: {d['step_kernel'].split(' (')[0]}.")
 
 
 def fill(text: str, tag: str, body: str) -> str:

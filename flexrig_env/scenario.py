@@ -331,7 +331,7 @@ class PathEvaluator:
             acc = r * w * w * (-f * s + left * c)
             return pos, vel, acc, self.heading
         if self.kind in ("waypoints", "lawnmower"):
-            flat = np.atleast_1d(np.asarray(t, dtype=float))
+            flat = np.asarray(t, dtype=float).ravel()  # times of any shape, one per row
             k = np.clip(np.searchsorted(self._seg_t, flat, side="right") - 1, 0, len(self._seg_len) - 1)
             done = flat >= self._seg_t[-1]
             along = np.minimum(flat - self._seg_t[k], self._seg_len[k] / max(self.speed, 1e-12)) * self.speed

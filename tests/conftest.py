@@ -12,3 +12,11 @@ def env():
     e = flexrig_env.parallel_env()
     yield e
     e.close()
+
+
+@pytest.fixture(params=["c", "python"])
+def env_each_kernel(request):
+    """The default env once with the compiled step kernel and once with the pure-Python step."""
+    e = flexrig_env.parallel_env(step_kernel=request.param)
+    yield e
+    e.close()

@@ -7,6 +7,12 @@ import flexrig_env
 from flexrig_env.scenario import Scenario
 
 
+@pytest.fixture
+def env(env_each_kernel):
+    """Every test here runs with the compiled step kernel and with the pure-Python step."""
+    return env_each_kernel
+
+
 def _snapshot(env):
     return env.data.qpos.copy(), env.data.qvel.copy(), env.data.time, env.data.ctrl.copy()
 

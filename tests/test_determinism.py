@@ -3,13 +3,14 @@
 import pickle
 
 import numpy as np
+import pytest
 
 import flexrig_env
 from helpers import hover_action
 
 
-def _rollout(seed, steps=200, images=False, env=None):
-    env = env or flexrig_env.parallel_env()
+def _rollout(seed, steps=200, images=False, env=None, kernel="auto"):
+    env = env or flexrig_env.parallel_env(step_kernel=kernel)
     obs, _ = env.reset(seed=seed)
     for a in env.possible_agents:
         env.action_space(a).seed(seed)
@@ -26,9 +27,10 @@ def _rollout(seed, steps=200, images=False, env=None):
     return np.array(states), frames, env
 
 
-def test_same_seed_bitwise_identical_states_and_images():
-    s1, f1, e1 = _rollout(11, images=True)
-    s2, f2, e2 = _rollout(11, images=True)
+@pytest.mark.parametrize("kernel", ["c", "python"])
+def test_same_seed_bitwise_identical_states_and_images(kernel):
+    s1, f1, e1 = _rollout(11, images=True, kernel=kernel)
+    s2, f2, e2 = _rollout(11, images=True, kernel=kernel)
     assert s1.shape[0] == 201
     assert np.array_equal(s1, s2)
     assert len(f1) == len(f2) == 4
@@ -57,13 +59,15 @@ def test_reset_without_seed_continues_the_stream():
     assert not np.array_equal(a, b)
 
 
-def test_pickle_round_trip_continues_identically():
-    env = flexrig_env.parallel_env()
+@pytest.mark.parametrize("kernel", ["c", "python"])
+def test_pickle_round_trip_continues_identically(kernel):
+    env = flexrig_env.parallel_env(step_kernel=kernel)
     env.reset(seed=3)
     act = {a: np.array([0.0, 0.01, -0.01, 0.0], np.float32) for a in env.agents}
     for _ in range(30):
         env.step(act)
     clone = pickle.loads(pickle.dumps(env))
+    assert clone.step_kernel == kernel
     for _ in range(30):
         o1, r1, *_ = env.step(act)
         o2, r2, *_ = clone.step(act)

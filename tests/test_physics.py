@@ -12,6 +12,12 @@ from flexrig_env.params import GRAVITY, CameraParams, QuadrotorParams
 from flexrig_env.rotations import quat_to_mat
 
 
+@pytest.fixture
+def env(env_each_kernel):
+    """Every test here runs with the compiled step kernel and with the pure-Python step."""
+    return env_each_kernel
+
+
 def test_paper_table_one_izz_is_rejected_with_a_reason():
     with pytest.raises(ValueError, match="triangle inequality"):
         QuadrotorParams(izz=8.9e-2)
@@ -85,9 +91,10 @@ def test_imu_sensors_read_the_state(env):
     np.testing.assert_allclose(quat, env.sim.state("leader").quaternion, atol=1e-12)
 
 
+@pytest.mark.parametrize("kernel", ["c", "python"])
 @pytest.mark.parametrize("action_type", ["thrust_torque", "rotor_speeds", "thrust_rates"])
-def test_random_actions_never_raise_a_mujoco_warning_unnoticed(action_type):
-    env = flexrig_env.parallel_env(action_type=action_type, max_cycles=300, perception=None)
+def test_random_actions_never_raise_a_mujoco_warning_unnoticed(action_type, kernel):
+    env = flexrig_env.parallel_env(action_type=action_type, max_cycles=300, perception=None, step_kernel=kernel)
     for seed in range(4):
         env.reset(seed=seed)
         for a in env.possible_agents:

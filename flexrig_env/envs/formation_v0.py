@@ -176,6 +176,12 @@ class FlexRigParallelEnv(ParallelEnv):
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
+    - ``step_kernel``: ``"auto"`` (default), ``"c"`` or ``"python"``. The step's arithmetic (thrusts,
+      observations, rewards, infos, failure checks) runs in a small C library compiled with the
+      system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
+      step), or in pure Python. ``"auto"`` falls back to Python when there is no compiler;
+      ``"c"`` raises instead. Both give the same results (tested); ``env.step_kernel`` and
+      ``env.step_kernel_status`` say which runs and why.
 
     ## Version History
 
@@ -303,6 +309,8 @@ class FlexRigParallelEnv(ParallelEnv):
                                   self._lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
         self._reference_table = ReferenceTable(self._path, self.scenario, REFERENCE_HORIZONS, self.sim.physics_dt,
                                                self.substeps)
+        if self.overlap is not None:
+            self._kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
         self.step_kernel, self.step_kernel_status = "c", status
 
     # -- pickling: the kernel holds pointers into this process's MjData ---------------------------
@@ -520,7 +528,9 @@ class FlexRigParallelEnv(ParallelEnv):
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:
         tick = self._steps // self.camera_period
-        if self.overlap is not None:
+        if self._kernel is not None and self.overlap is not None:
+            self._overlap_value = self._kernel.overlap_fraction()
+        elif self.overlap is not None:
             self._overlap_value = self.overlap.fraction(self.sim.data, self.sim.camera_pose("leader"),
                                                         self.sim.camera_pose("follower"))
         if self.obs_type != "state" or self.sfm is not None:

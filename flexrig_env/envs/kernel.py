@@ -97,6 +97,11 @@ def _build() -> tuple[ctypes.PyDLL | None, str]:
     lib.fr_actuate.argtypes, lib.fr_actuate.restype = [ptr], ctypes.c_int
     lib.fr_sync_warnings.argtypes, lib.fr_sync_warnings.restype = [ptr], None
     lib.fr_observe.argtypes, lib.fr_observe.restype = [ptr, ctypes.c_void_p, ctypes.c_double], ctypes.c_int
+    vp, i = ctypes.c_void_p, ctypes.c_int
+    lib.fr_overlap_rays.argtypes, lib.fr_overlap_rays.restype = [vp, vp, i, vp], None
+    lib.fr_overlap_targets.argtypes = [vp, vp, vp, vp, i, vp, vp, vp, vp, vp, vp]
+    lib.fr_overlap_targets.restype = i
+    lib.fr_overlap_count.argtypes, lib.fr_overlap_count.restype = [vp, vp, vp, i, ctypes.c_double], i
     return lib, f"compiled ({lib_path})"
 
 
@@ -181,6 +186,43 @@ class StepKernel:
         follower out of the flight volume)."""
         return self._observe(self._ptr, ref_address, overlap)
 
+    def bind_overlap(self, overlap, camera_a: int, camera_b: int) -> None:
+        """Compute ``overlap``'s fraction (a :class:`~flexrig_env.perception.overlap.GeometricOverlap`)
+        of camera ids ``camera_a`` and ``camera_b`` with :meth:`overlap_fraction`: the same rays and
+        ray casts (``mj_multiRay``), the arithmetic around them compiled."""
+        n = overlap.nray
+        self._ov = overlap
+        self._ov_dirs_cam = np.ascontiguousarray(overlap.ray_directions, dtype=np.float64)
+        self._ov_dirs = np.zeros(3 * n)
+        self._ov_dirs_b = np.zeros(3 * n)
+        self._ov_ranges = np.zeros(n)
+        self._ov_geomid = np.zeros((2, n), dtype=np.int32)
+        self._ov_dist = np.zeros((2, n))
+        self._ov_nhit = ctypes.c_int(0)
+        self._ov_half_tan = np.ascontiguousarray(overlap.half_tan, dtype=np.float64)
+        data = self._data
+        self._ov_pos = data.cam_xpos[camera_a], data.cam_xpos[camera_b]
+        xpos, xmat = _address(data.cam_xpos), _address(data.cam_xmat)
+        self._ov_args = (xpos + 24 * camera_a, xmat + 72 * camera_a, xpos + 24 * camera_b, xmat + 72 * camera_b)
+
+    def overlap_fraction(self) -> float:
+        """The bound overlap's fraction now (cameras as of the last ``mj_forward``/``mj_step``)."""
+        ov, lib, n = self._ov, self.lib, self._ov.nray
+        pos_a, xmat_a, pos_b, xmat_b = self._ov_args
+        geomid, dist = self._ov_geomid, self._ov_dist
+        lib.fr_overlap_rays(xmat_a, _address(self._ov_dirs_cam), n, _address(self._ov_dirs))
+        ov.cast_into(self._data, self._ov_pos[0], self._ov_dirs, n, geomid[0], dist[0])
+        m = lib.fr_overlap_targets(pos_a, _address(self._ov_dirs), _address(geomid[0]), _address(dist[0]), n,
+                                   pos_b, xmat_b, _address(self._ov_half_tan), _address(self._ov_dirs_b),
+                                   _address(self._ov_ranges), ctypes.byref(self._ov_nhit))
+        hits = self._ov_nhit.value
+        if hits == 0 or m == 0:
+            return 0.0
+        ov.cast_into(self._data, self._ov_pos[1], self._ov_dirs_b[:3 * m], m, geomid[1, :m], dist[1, :m])
+        seen = lib.fr_overlap_count(_address(geomid[1]), _address(dist[1]), _address(self._ov_ranges), m,
+                                    ov.ray_tolerance)
+        return seen / hits
+
     def __reduce__(self):
         raise TypeError("a StepKernel holds pointers into one MjData and does not pickle; bind a new one")
 
@@ -203,6 +245,7 @@ class ReferenceTable:
         self._rows = np.zeros((0, REF_COLS))
         self._base = 0
         self._next = 0
+        self.fills = 0  # blocks computed (a clock that matches the table needs one per block)
 
     def address(self, time: float) -> int:
         """The address of the row for the clock reading ``time`` (a step after the last, or a new start)."""
@@ -228,6 +271,7 @@ class ReferenceTable:
         self._rows = np.ascontiguousarray(rows)
         self._base = _address(self._rows)
         self._next = 0
+        self.fills += 1
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

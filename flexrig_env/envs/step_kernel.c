@@ -199,3 +199,49 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
     inf[57] = dys[0];
     return flags;
 }
+
+/* -- the geometric overlap's arithmetic (flexrig_env.perception.overlap in Python) ---------------
+ * Camera rotations come from MuJoCo's cam_xmat (x right, y up, z back); OpenCV axes are x right,
+ * y down, z forward: R = xmat diag(1, -1, -1). */
+
+/* World directions (n, 3) of the rays of a camera's grid, given in its OpenCV frame. */
+void fr_overlap_rays(const double *xmat, const double *dirs_cam, int n, double *dirs) {
+    for (int k = 0; k < n; k++) {
+        const double *d = dirs_cam + 3 * k;
+        for (int i = 0; i < 3; i++)
+            dirs[3 * k + i] = xmat[3 * i] * d[0] - xmat[3 * i + 1] * d[1] - xmat[3 * i + 2] * d[2];
+    }
+}
+
+/* From camera A's ray hits (geomid < 0: no hit), the hit points that lie inside camera B's image
+ * and in front of it: unit directions from B (dirs_b) and distances (ranges), packed. Returns
+ * their number; *nhit is the number of A's rays that hit. */
+int fr_overlap_targets(const double *pos_a, const double *dirs_a, const int *geomid, const double *dist, int n,
+                       const double *pos_b, const double *xmat_b, const double *half_tan, double *dirs_b,
+                       double *ranges, int *nhit) {
+    int hits = 0, m = 0;
+    for (int k = 0; k < n; k++) {
+        if (geomid[k] < 0) continue;
+        hits++;
+        double delta[3], pc[3];
+        for (int i = 0; i < 3; i++) delta[i] = pos_a[i] + dirs_a[3 * k + i] * dist[k] - pos_b[i];
+        /* pc = R_b^T delta */
+        pc[0] = xmat_b[0] * delta[0] + xmat_b[3] * delta[1] + xmat_b[6] * delta[2];
+        pc[1] = -(xmat_b[1] * delta[0] + xmat_b[4] * delta[1] + xmat_b[7] * delta[2]);
+        pc[2] = -(xmat_b[2] * delta[0] + xmat_b[5] * delta[1] + xmat_b[8] * delta[2]);
+        if (!(fabs(pc[0]) < pc[2] * half_tan[0] && fabs(pc[1]) < pc[2] * half_tan[1])) continue;
+        double r = sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]);
+        for (int i = 0; i < 3; i++) dirs_b[3 * m + i] = delta[i] / r;
+        ranges[m++] = r;
+    }
+    *nhit = hits;
+    return m;
+}
+
+/* How many of B's rays reach their target: nothing hit, or a hit no nearer than range - tolerance. */
+int fr_overlap_count(const int *geomid, const double *dist, const double *ranges, int m, double tolerance) {
+    int seen = 0;
+    for (int k = 0; k < m; k++)
+        if (geomid[k] < 0 || dist[k] >= ranges[k] - tolerance) seen++;
+    return seen;
+}

@@ -32,25 +32,31 @@ class GeometricOverlap:
         uu, vv = np.meshgrid(u, v)
         pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
         # Ray directions in the OpenCV camera frame (the ideal pinhole: overlap is geometric).
-        self._dirs_cam = pix @ np.linalg.inv(camera.K).T
-        self._dirs_cam /= np.linalg.norm(self._dirs_cam, axis=1, keepdims=True)
-        self.nray = len(self._dirs_cam)
+        self.ray_directions = pix @ np.linalg.inv(camera.K).T
+        self.ray_directions /= np.linalg.norm(self.ray_directions, axis=1, keepdims=True)
+        self.nray = len(self.ray_directions)
         K = camera.K
-        self._half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])  # image half-extent / focal
+        self.half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])  # image half-extent / focal
+        self.ray_tolerance = RAY_TOLERANCE
         self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
         self._group[geomgroup] = 1
         self._geomid = np.zeros(self.nray, dtype=np.int32)
         self._dist = np.zeros(self.nray, dtype=np.float64)
 
+    def cast_into(self, data: mujoco.MjData, origin: np.ndarray, dirs: np.ndarray, n: int, geomid: np.ndarray,
+                  dist: np.ndarray) -> None:
+        """Cast ``n`` rays from ``origin`` along ``dirs`` (flat, 3 n) against the world's geoms into
+        ``geomid`` (-1: no hit) and ``dist``."""
+        mujoco.mj_multiRay(self.model, data, origin, dirs, self._group, 1, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
+
     def _cast(self, data: mujoco.MjData, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         n = len(dirs)
-        mujoco.mj_multiRay(self.model, data, origin, np.ascontiguousarray(dirs).ravel(), self._group, 1, -1,
-                           self._geomid[:n], self._dist[:n], None, n, mujoco.mjMAXVAL)
+        self.cast_into(data, origin, np.ascontiguousarray(dirs).ravel(), n, self._geomid[:n], self._dist[:n])
         return np.where(self._geomid[:n] >= 0, self._dist[:n], np.inf)
 
     def visible_points(self, data: mujoco.MjData, pose: CameraPose) -> np.ndarray:
         """World points (M, 3) of surface seen through the grid of camera ``pose``."""
-        dirs = self._dirs_cam @ pose.rotation.T
+        dirs = self.ray_directions @ pose.rotation.T
         dist = self._cast(data, pose.position, dirs)
         hit = np.isfinite(dist)
         return pose.position + dirs[hit] * dist[hit, None]
@@ -64,10 +70,10 @@ class GeometricOverlap:
         # (no division, so no NaN for points in B's plane; this runs inside env.step).
         delta = points - pose_b.position
         pc = delta @ pose_b.rotation
-        candidate = (np.abs(pc[:, :2]) < pc[:, 2:3] * self._half_tan).all(axis=1)
+        candidate = (np.abs(pc[:, :2]) < pc[:, 2:3] * self.half_tan).all(axis=1)
         if not candidate.any():
             return 0.0
         delta = delta[candidate]
         rng = np.sqrt((delta * delta).sum(axis=1))
         dist = self._cast(data, pose_b.position, delta / rng[:, None])
-        return float(np.count_nonzero(dist >= rng - RAY_TOLERANCE)) / len(points)
+        return float(np.count_nonzero(dist >= rng - self.ray_tolerance)) / len(points)

@@ -1,0 +1,222 @@
+"""The compiled step kernel (envs/step_kernel.c) computes what the pure-Python step computes.
+
+The Python path is the reference: each test puts both on the same state (or the same actions)
+and compares their outputs, so that an error in either shows up as a difference.
+"""
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.envs import kernel as kernel_module
+from flexrig_env.scenario import PathSpec, Scenario, builtin_scenario
+from helpers import hover_action
+
+
+def _pair(**kwargs):
+    envs = flexrig_env.parallel_env(step_kernel="c", **kwargs), flexrig_env.parallel_env(step_kernel="python", **kwargs)
+    assert envs[0].step_kernel == "c" and envs[0]._kernel is not None, envs[0].step_kernel_status
+    assert envs[1].step_kernel == "python" and envs[1]._kernel is None
+    return envs
+
+
+def _put_state(env, qpos, qvel, time):
+    env.data.qpos[:] = qpos
+    env.data.qvel[:] = qvel
+    env.data.time = time
+    mujoco.mj_forward(env.model, env.data)
+
+
+def _assert_same_outputs(c_env, py_env):
+    obs_c, info_c, flags_c = c_env._compute()
+    obs_p, info_p, flags_p = py_env._compute()
+    assert flags_c == flags_p
+    # float32 observations: at most a rounding step apart where the double results differ in the last bit
+    np.testing.assert_allclose(obs_c, obs_p, rtol=3e-7, atol=1e-7)
+    np.testing.assert_allclose(info_c, info_p, rtol=1e-12, atol=1e-12)
+
+
+SCENARIOS = {
+    "paper": builtin_scenario("paper_in_formation"),
+    "baseline_schedule": dataclasses.replace(builtin_scenario("paper_in_formation"),
+                                             baseline_schedule=((0.3, 2.0), (1.2, 0.5))),
+    "circle": dataclasses.replace(builtin_scenario("paper_in_formation"),
+                                  path=PathSpec(kind="circle", radius=3.0, speed=1.0)),
+    "waypoints": dataclasses.replace(builtin_scenario("paper_in_formation"),
+                                     path=PathSpec(kind="waypoints", waypoints=((2.0, 0.0, 0.5), (2.0, 2.0, 0.5)),
+                                                   speed=1.5)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_observations_rewards_and_infos_agree_state_by_state(name):
+    c_env, py_env = _pair(scenario=SCENARIOS[name], reward_weights={"overlap": 0.7, "safety": 3.0},
+                          safe_distance=1.5)
+    c_env.reset(seed=1)
+    py_env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    compared = 0
+    for _ in range(250):  # the Python env flies; the compiled one is put on each of its states
+        act = {a: hover_action(py_env) + 0.2 * rng.uniform(-1, 1, 4).astype(np.float32) for a in py_env.agents}
+        py_env.step(act)
+        if not py_env.agents:
+            py_env.reset()
+        _put_state(c_env, py_env.data.qpos, py_env.data.qvel, py_env.data.time)
+        py_env._overlap_value = c_env._overlap_value = float(rng.uniform())
+        _assert_same_outputs(c_env, py_env)
+        compared += 1
+    assert compared == 250
+    # the reward terms' proximity part is exercised: the drones come closer than 1.5 m
+    assert py_env._compute()[1][49] <= 0.0
+
+
+def test_failure_flags_agree_on_bad_states():
+    c_env, py_env = _pair()
+    c_env.reset(seed=2)
+    py_env.reset(seed=2)
+    base_q, base_v, t = py_env.data.qpos.copy(), py_env.data.qvel.copy(), py_env.data.time
+    hi = py_env.scenario.flight_volume.upper
+    lead = py_env.sim.handles["leader"].qpos.start
+    follow = py_env.sim.handles["follower"].qpos.start
+    cases = {"leader above": (lead + 2, hi[2] + 1.0), "follower beyond x": (follow, hi[0] + 3.0),
+             "leader NaN": (lead + 1, np.nan), "follower inf": (follow + 2, np.inf)}
+    expected = {"leader above": 2, "follower beyond x": 4, "leader NaN": None, "follower inf": None}
+    for name, (index, value) in cases.items():
+        for e in (c_env, py_env):
+            q = base_q.copy()
+            q[index] = value
+            e.data.qpos[:] = q
+            e.data.qvel[:] = base_v
+            e.data.time = t
+        flags = [e._compute()[2] for e in (c_env, py_env)]
+        assert flags[0] == flags[1], name
+        if expected[name] is None:
+            assert flags[0] & 1, name  # not finite: diverged
+        else:
+            assert flags[0] == expected[name], name
+
+
+def test_a_mujoco_warning_is_seen_by_the_kernel():
+    c_env, _ = _pair()
+    c_env.reset(seed=0)
+    assert c_env._compute()[2] == 0
+    c_env.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number += 1
+    assert c_env._compute()[2] & 1
+    assert c_env._compute()[2] == 0  # counted once
+
+
+@pytest.mark.parametrize("action_type", ["thrust_torque", "rotor_speeds", "thrust_rates"])
+def test_rotor_thrusts_agree(action_type):
+    c_env, _ = _pair(action_type=action_type)
+    c_env.reset(seed=4)
+    kernel, sim = c_env._kernel, c_env.sim
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        sim.data.qvel[sim.qvel_index[:, 3:]] = rng.normal(0, 3.0, (2, 3))  # the rate loop reads these
+        actions = rng.uniform(-1.5, 1.5, (2, 4))  # beyond the box too: both clip
+        kernel.actions[:] = actions
+        assert kernel.actuate()
+        rates = sim.data.qvel[sim.qvel_index[:, 3:]]
+        expected = c_env.actuation.rotor_thrusts(np.clip(actions, -1, 1), rates)
+        np.testing.assert_allclose(sim.data.ctrl[sim.ctrl_index].reshape(2, 4), expected, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(kernel.actions, np.clip(actions, -1, 1))
+
+
+def test_non_finite_actions_write_nothing():
+    c_env, _ = _pair()
+    c_env.reset(seed=0)
+    kernel, sim = c_env._kernel, c_env.sim
+    before = sim.data.ctrl.copy()
+    kernel.actions[:] = 0.1
+    kernel.actions[1, 2] = np.nan
+    assert not kernel.actuate()
+    np.testing.assert_array_equal(sim.data.ctrl, before)
+
+
+@pytest.mark.parametrize("action_type", ["thrust_torque", "thrust_rates"])
+def test_rollouts_agree(action_type):
+    envs = _pair(scenario="paper_in_formation", action_type=action_type)
+    runs = []
+    for e in envs:
+        e.reset(seed=7)
+        rng = np.random.default_rng(3)
+        states, rewards, ends = [], [], None
+        for k in range(300):
+            act = {a: hover_action(e) + 0.1 * rng.uniform(-1, 1, 4).astype(np.float32) for a in e.agents}
+            _, r, term, trunc, infos = e.step(act)
+            states.append(e.state())
+            rewards.append([r[a] for a in e.possible_agents])
+            if not e.agents:
+                ends = (k, {a: infos[a]["termination_reason"] for a in e.possible_agents}, term, trunc)
+                break
+        runs.append((np.array(states), np.array(rewards), ends))
+    (s_c, r_c, end_c), (s_p, r_p, end_p) = runs
+    assert end_c == end_p
+    assert len(s_c) == len(s_p) > 100
+    # the thrusts may differ in the last bit (a different summation order), so the flights agree closely, not bitwise
+    np.testing.assert_allclose(s_c, s_p, atol=1e-5)
+    np.testing.assert_allclose(r_c, r_p, atol=1e-5)
+
+
+def test_reference_table_follows_the_clock():
+    env = flexrig_env.parallel_env(step_kernel="c", scenario="paper_in_formation", perception=None)
+    env.reset(seed=0)
+    table = env._reference_table
+    hover = {a: hover_action(env) for a in env.agents}
+    fills = table.fills
+    for _ in range(1200):
+        env.step(hover)
+    assert table.fills - fills == 1200 // table.block  # the clock never left the table
+    # Someone sets the clock: the reference is evaluated at the new time.
+    env.data.time = 3.21
+    _, info, _ = env._compute()
+    pos, vel, acc, _ = env.scenario.reference(3.21)
+    np.testing.assert_allclose(info[32:35], pos, atol=1e-12)
+    np.testing.assert_allclose(info[35:38], vel, atol=1e-12)
+    np.testing.assert_allclose(info[44:47], acc, atol=1e-12)
+
+
+def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
+    monkeypatch.setattr(kernel_module, "_LIBRARY", None)
+    monkeypatch.setattr(kernel_module, "find_compiler", lambda: None)
+    monkeypatch.setenv("FLEXRIG_CACHE", str(tmp_path))
+    env = flexrig_env.parallel_env()
+    assert env.step_kernel == "python"
+    assert "no C compiler" in env.step_kernel_status
+    obs, _ = env.reset(seed=0)
+    env.step({a: hover_action(env) for a in env.agents})
+    monkeypatch.setattr(kernel_module, "_LIBRARY", None)
+    with pytest.raises(RuntimeError, match=r"step_kernel='c'.*no C compiler"):
+        flexrig_env.parallel_env(step_kernel="c")
+
+
+def test_step_kernel_argument_is_checked():
+    with pytest.raises(ValueError, match="step_kernel 'fortran'"):
+        flexrig_env.parallel_env(step_kernel="fortran")
+
+
+def test_baselines_at_matches_baseline_at():
+    sc = Scenario(baseline_schedule=((1.0, 2.0), (2.5, 0.5)))
+    times = np.array([0.0, 0.99, 1.0, 1.7, 2.5, 9.0])
+    np.testing.assert_array_equal(sc.baselines_at(times), [sc.baseline_at(t) for t in times])
+    assert Scenario().baselines_at(np.zeros((2, 3))).shape == (2, 3)
+
+
+def test_overlap_fraction_agrees():
+    env = flexrig_env.parallel_env(step_kernel="c", scenario="paper_in_formation")
+    env.reset(seed=0)
+    rng = np.random.default_rng(5)
+    values = []
+    for _ in range(600):  # wide random attitudes: overlaps from none to most
+        act = {a: hover_action(env) + 0.3 * rng.uniform(-1, 1, 4).astype(np.float32) for a in env.agents}
+        env.step(act)
+        if not env.agents:
+            env.reset()
+        compiled = env._kernel.overlap_fraction()
+        python = env.overlap.fraction(env.data, env.sim.camera_pose("leader"), env.sim.camera_pose("follower"))
+        assert compiled == python
+        values.append(compiled)
+    assert min(values) < 0.2 and max(values) > 0.5  # the comparison covered a range of overlaps

@@ -5,9 +5,12 @@ say why.
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 
@@ -36,3 +39,31 @@ def compile_shared(compiler: str, source: Path, lib: Path, flags: list[str], lib
     lib.parent.mkdir(parents=True, exist_ok=True)
     os.replace(out, lib)
     return None
+
+
+def load_c_library(source: Path, kind: str, flags: list[str]) -> tuple[ctypes.PyDLL | None, str]:
+    """The package's C file ``source`` compiled with ``flags`` (cached under ``cache_dir(kind)`` by
+    a hash of the source and flags) and loaded, with a status line; (None, reason) when there is no
+    compiler or the build or the load fails.
+
+    Loaded as ``ctypes.PyDLL``: the calls are short and keep the GIL (no release and re-acquire per
+    call); the C code must not call back into Python."""
+    text = source.read_bytes()
+    signature = hashlib.sha256(text + " ".join(flags).encode()).hexdigest()[:16]
+    folder = cache_dir(kind)
+    lib_path = folder / f"{source.stem}_{signature}.so"
+    if not lib_path.exists():
+        compiler = find_compiler()
+        if compiler is None:
+            return None, "unavailable: no C compiler found (set CC)"
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            src = Path(tmp) / source.name
+            src.write_bytes(text)
+            failure = compile_shared(compiler, src, lib_path, flags)
+            if failure is not None:
+                return None, f"unavailable: {failure}"
+    try:
+        return ctypes.PyDLL(str(lib_path)), f"compiled ({lib_path})"
+    except OSError as exc:
+        return None, f"unavailable: loading {lib_path} failed ({exc})"

@@ -176,3 +176,32 @@ def test_matching_real_texture_with_ratio_test():
     assert len(m) > 50
     dx = b.points[m[:, 1], 0] - a.points[m[:, 0], 0]
     assert np.median(dx) == pytest.approx(7.0, abs=0.5)
+
+
+def test_compiled_matcher_gives_opencvs_pairs():
+    from flexrig_env.assets.textures import noise_texture
+    from flexrig_env.perception.features import Features, hamming_library, nearest_two
+
+    lib, status = hamming_library()
+    assert lib is not None, status  # CI installs a C compiler: the compiled path must be the one tested
+    rng = np.random.default_rng(1)
+    tex = noise_texture(rng, 512, levels=6, octaves=6)
+    img = np.ascontiguousarray(np.tile(tex[:480, :512], (1, 2, 1))[:, :640])
+    a, b = detect(img), detect(np.roll(img, 5, axis=0))
+    for ratio in (0.6, 0.8, 0.95):
+        compiled = match(a, b, ratio=ratio)
+        assert len(compiled) > 50
+        assert np.array_equal(compiled, match(a, b, ratio=ratio, backend="opencv"))
+    assert np.array_equal(match(a, b, cross_check=True), match(a, b, cross_check=True, backend="opencv"))
+    # Few distinct bits: many ties for the nearest and the second nearest.
+    desc = lambda n: np.packbits(rng.random((n, 256)) < 0.02, axis=1)  # noqa: E731
+    fa = Features(np.zeros((300, 2)), desc(300), np.zeros((300, 3), np.uint8))
+    fb = Features(np.zeros((257, 2)), desc(257), np.zeros((257, 3), np.uint8))
+    assert np.array_equal(match(fa, fb), match(fa, fb, backend="opencv"))
+    index, first, second = nearest_two(fa.descriptors, fb.descriptors)
+    bits = np.unpackbits(fa.descriptors[:, None, :] ^ fb.descriptors[None, :, :], axis=2).sum(axis=2)
+    np.testing.assert_array_equal(first, bits.min(axis=1))
+    np.testing.assert_array_equal(second, np.sort(bits, axis=1)[:, 1])
+    np.testing.assert_array_equal(bits[np.arange(300), index], first)
+    with pytest.raises(ValueError, match="backend"):
+        match(a, b, backend="flann")

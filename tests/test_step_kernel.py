@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import flexrig_env
+from flexrig_env import native
 from flexrig_env.envs import kernel as kernel_module
 from flexrig_env.scenario import PathSpec, Scenario, builtin_scenario
 from helpers import hover_action
@@ -181,7 +182,7 @@ def test_reference_table_follows_the_clock():
 
 def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
     monkeypatch.setattr(kernel_module, "_LIBRARY", None)
-    monkeypatch.setattr(kernel_module, "find_compiler", lambda: None)
+    monkeypatch.setattr(native, "find_compiler", lambda: None)
     monkeypatch.setenv("FLEXRIG_CACHE", str(tmp_path))
     env = flexrig_env.parallel_env()
     assert env.step_kernel == "python"

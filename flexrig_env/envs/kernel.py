@@ -12,14 +12,12 @@ keyed by a hash of the source), like the MPC's generated solver.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from flexrig_env.native import cache_dir, compile_shared, find_compiler
+from flexrig_env.native import load_c_library
 
 SOURCE = Path(__file__).with_name("step_kernel.c")
 AGENTS_N = 2
@@ -69,30 +67,12 @@ def load_library() -> tuple[ctypes.PyDLL | None, str]:
 
 
 def _build() -> tuple[ctypes.PyDLL | None, str]:
-    source = SOURCE.read_bytes()
-    flags = ["-O2", "-fno-fast-math"]  # IEEE arithmetic, as Python's floats
-    signature = hashlib.sha256(source + " ".join(flags).encode()).hexdigest()[:16]
-    folder = cache_dir("kernel")
-    lib_path = folder / f"step_kernel_{signature}.so"
-    if not lib_path.exists():
-        compiler = find_compiler()
-        if compiler is None:
-            return None, "unavailable: no C compiler found (set CC)"
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            src = Path(tmp) / "step_kernel.c"
-            src.write_bytes(source)
-            failure = compile_shared(compiler, src, lib_path, flags)
-            if failure is not None:
-                return None, f"unavailable: {failure}"
-    try:
-        # PyDLL: the calls are short and keep the GIL (no release and re-acquire per call).
-        lib = ctypes.PyDLL(str(lib_path))
-    except OSError as exc:
-        return None, f"unavailable: loading {lib_path} failed ({exc})"
+    lib, status = load_c_library(SOURCE, "kernel", ["-O2", "-fno-fast-math"])  # IEEE arithmetic, as Python's
+    if lib is None:
+        return None, status
     lib.fr_config_size.restype = ctypes.c_long
     if lib.fr_config_size() != ctypes.sizeof(FrConfig):
-        return None, f"unavailable: {lib_path} does not match FrConfig (stale build?)"
+        return None, f"unavailable: the library does not match FrConfig ({status})"
     ptr = ctypes.POINTER(FrConfig)
     lib.fr_actuate.argtypes, lib.fr_actuate.restype = [ptr], ctypes.c_int
     lib.fr_sync_warnings.argtypes, lib.fr_sync_warnings.restype = [ptr], None
@@ -102,7 +82,7 @@ def _build() -> tuple[ctypes.PyDLL | None, str]:
     lib.fr_overlap_targets.argtypes = [vp, vp, vp, vp, i, vp, vp, vp, vp, vp, vp]
     lib.fr_overlap_targets.restype = i
     lib.fr_overlap_count.argtypes, lib.fr_overlap_count.restype = [vp, vp, vp, i, ctypes.c_double], i
-    return lib, f"compiled ({lib_path})"
+    return lib, status
 
 
 def _address(array: np.ndarray) -> int:

@@ -7,12 +7,18 @@ lets an OpenCV exception escape.
 
 from __future__ import annotations
 
+import ctypes
+import platform
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from flexrig_env.native import load_c_library
+
 MIN_CONTRAST = 2.0  # grey-level standard deviation under which a frame counts as uniform
+DESCRIPTOR_BYTES = 32  # ORB's 256 bits
 
 
 @dataclass(frozen=True)
@@ -100,23 +106,76 @@ def _bucket(keypoints, shape: tuple[int, int], grid: tuple[int, int], n: int) ->
     return [keypoints[i] for i in chosen]
 
 
-def match(a: Features, b: Features, ratio: float = 0.8, cross_check: bool = False) -> np.ndarray:
+def match(a: Features, b: Features, ratio: float = 0.8, cross_check: bool = False,
+          backend: str = "auto") -> np.ndarray:
     """Index pairs (M, 2) of nearest neighbours in Hamming space passing the ratio test.
 
-    ``cross_check`` additionally keeps only mutual nearest neighbours.
+    ``cross_check`` additionally keeps only mutual nearest neighbours. ``backend``: ``"auto"``
+    finds the two nearest neighbours with the compiled brute force of ``hamming.c`` where a C
+    compiler is available (the same pairs as OpenCV's, about four times faster), else with
+    OpenCV's ``BFMatcher``; ``"opencv"`` always uses OpenCV.
     """
+    if backend not in ("auto", "opencv"):
+        raise ValueError(f"backend {backend!r} is not 'auto' or 'opencv'")
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    pairs = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    good = [(m[0].queryIdx, m[0].trainIdx) for m in pairs
-            if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    out = np.array(good, dtype=np.int64).reshape(-1, 2)
+    nearest = nearest_two(a.descriptors, b.descriptors) if backend == "auto" else None
+    if nearest is not None:
+        index, first, second = nearest
+        good = np.flatnonzero(first < ratio * second)
+        out = np.stack([good, index[good]], axis=1).astype(np.int64)
+    else:
+        pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2)
+        good = [(m[0].queryIdx, m[0].trainIdx) for m in pairs
+                if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+        out = np.array(good, dtype=np.int64).reshape(-1, 2)
     if cross_check and len(out):
-        back = matcher.match(b.descriptors, a.descriptors)
+        back = cv2.BFMatcher(cv2.NORM_HAMMING).match(b.descriptors, a.descriptors)
         best = {m.queryIdx: m.trainIdx for m in back}
         out = out[[best.get(j) == i for i, j in out]]
     return out
+
+
+_HAMMING: tuple[ctypes.PyDLL | None, str] | None = None
+
+
+def hamming_library() -> tuple[ctypes.PyDLL | None, str]:
+    """The compiled brute-force matcher (``hamming.c``, built and cached on first use) and a status
+    line; (None, reason) without a C compiler. Once per process."""
+    global _HAMMING
+    if _HAMMING is None:
+        flags = ["-O2"]
+        if platform.machine().lower() in ("x86_64", "amd64") and _cpu_has("popcnt"):
+            flags.append("-mpopcnt")  # the instruction, not GCC's portable bit-counting routine
+        lib, status = load_c_library(Path(__file__).with_name("hamming.c"), "perception", flags)
+        if lib is not None:
+            vp, i = ctypes.c_void_p, ctypes.c_int
+            lib.fr_hamming_knn2.argtypes, lib.fr_hamming_knn2.restype = [vp, i, vp, i, vp, vp, vp], None
+        _HAMMING = (lib, status)
+    return _HAMMING
+
+
+def _cpu_has(flag: str) -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and flag in line.split() for line in f)
+    except OSError:
+        return False
+
+
+def nearest_two(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """For each row of ``a`` (N, 32) uint8: the index of its nearest row of ``b`` (M >= 2) in Hamming
+    distance, that distance and the second nearest's, by the compiled matcher; None when it is not
+    available or the descriptors are not 32-byte rows."""
+    lib = hamming_library()[0]
+    if (lib is None or a.dtype != np.uint8 or b.dtype != np.uint8 or a.ndim != 2 or b.ndim != 2
+            or a.shape[1] != DESCRIPTOR_BYTES or b.shape[1] != DESCRIPTOR_BYTES or len(b) < 2):
+        return None
+    a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+    index, first, second = (np.empty(len(a), dtype=np.int32) for _ in range(3))
+    lib.fr_hamming_knn2(a.ctypes.data, len(a), b.ctypes.data, len(b), index.ctypes.data, first.ctypes.data,
+                        second.ctypes.data)
+    return index, first, second
 
 
 TRACK_LK = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))

@@ -6,7 +6,7 @@ import pytest
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
 from flexrig_env.perception.bundle import rotation_matrix
-from flexrig_env.perception.dense import DenseConfig, dense_points
+from flexrig_env.perception.dense import DenseConfig, dense_points, retriangulate
 from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import reconstruct_pair
@@ -186,6 +186,35 @@ def test_block_matching_follows_the_pose_it_is_given(pair):
     bad = map_accuracy(dense_points(left, right, env.intrinsics, env.distortion, turned, t, pl, 3.0, 8.0).points,
                        env.world)
     assert bad["median"] > 3 * good["median"] and bad["precision_5cm"] < good["precision_5cm"] - 0.2
+
+
+def test_retriangulating_a_cloud_with_its_own_pose_returns_its_points(pair):
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    cloud = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
+    again = retriangulate(cloud, R, t, pl, 3.0, 8.0)
+    assert len(again) == len(cloud) > 2000
+    np.testing.assert_allclose(again.points, cloud.points, atol=1e-6)
+    assert np.array_equal(again.colors, cloud.colors)
+
+
+def test_retriangulating_with_a_corrected_pose_is_matching_again(pair):
+    # Matched with the right camera turned 0.2 degrees about the vertical axis (the depths come out
+    # scaled), then triangulated again with the true pose: as accurate as matching with the true pose.
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    turned = rotation_matrix(np.radians(0.2) * np.array([0.0, 1.0, 0.0])) @ R
+    off = dense_points(left, right, env.intrinsics, env.distortion, turned, t, pl, 3.0, 8.0)
+    fixed = retriangulate(off, R, t, pl, 3.0, 8.0)
+    fresh = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
+    acc_off, acc_fixed, acc_fresh = (map_accuracy(c.points, env.world) for c in (off, fixed, fresh))
+    assert acc_off["median"] > 3 * acc_fixed["median"]
+    assert acc_fixed["median"] < 1.2 * acc_fresh["median"]
+    assert acc_fixed["precision_5cm"] > acc_fresh["precision_5cm"] - 0.02
+    assert len(fixed) > 0.9 * len(fresh)
+    depth = (fixed.points - pl.position) @ pl.rotation[:, 2]
+    assert depth.min() >= 3.0 and depth.max() <= 8.0
+    assert "no rays" in retriangulate(type(off)(), R, t, pl, 3.0, 8.0).reason
 
 
 def test_block_matching_covers_the_left_margin(pair):

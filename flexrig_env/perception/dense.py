@@ -88,6 +88,9 @@ class DenseCloud:
     colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     reason: str | None = None
     disparity_range: tuple[int, int] = (0, 0)  # (min, number) searched, px in the rectified image
+    # The matched pixels' rays (N, 3), z = 1, in the left and the right camera frames (undistorted):
+    # what the matcher measured, independent of the pose that rectified the pair.
+    rays: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -152,7 +155,38 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
     z = fb / disp
     keep = (z >= min_depth) & (z <= max_depth)
     u, v, z = u[keep], v[keep], z[keep]
+    disp = disp[keep]
     rect = np.stack([(u - cx) * z / f, (v - cy) * z / f, z], axis=1)
     cam = rect @ R1  # x_rect = R1 x_cam
     world = cam @ left_pose.rotation.T + left_pose.position
-    return DenseCloud(world, color_l[v, u], None if len(world) else "no disparity found", (lo, span))
+    right_rays = np.stack([(u - disp - cx) / f, (v - cy) / f, np.ones(len(u))], axis=1) @ R2
+    rays = (cam / cam[:, 2:3], right_rays / right_rays[:, 2:3])
+    return DenseCloud(world, color_l[v, u], None if len(world) else "no disparity found", (lo, span), rays)
+
+
+def retriangulate(cloud: DenseCloud, R: np.ndarray, t: np.ndarray, left_pose: CameraPose, min_depth: float,
+                  max_depth: float) -> DenseCloud:
+    """``cloud``'s matched pixels triangulated again with another relative pose ``x_right = R x_left
+    + t`` (``t`` metric): the point of each left ray nearest to its right ray, kept between
+    ``min_depth`` and ``max_depth`` along the left camera's axis.
+
+    For a pose corrected by a small rotation (the pipeline's provisional keyframes once the bias
+    estimate settles) this is what matching the pair again would give, at a small part of the
+    cost: the matches were found along the old rectification's rows, which a correction of a few
+    hundredths of a degree moves by less than a tenth of a pixel. With the pose that rectified the
+    pair it returns the cloud's own points."""
+    if cloud.rays is None or len(cloud) == 0:
+        return DenseCloud(reason=cloud.reason or "no rays to triangulate", disparity_range=cloud.disparity_range)
+    r1, r2 = cloud.rays
+    R, t = np.asarray(R, dtype=float), np.asarray(t, dtype=float).reshape(3)
+    d1 = r1 @ R.T  # the left rays in the right camera's frame: a d1 + t = b r2
+    a11, a12, a22 = (d1 * d1).sum(axis=1), -(d1 * r2).sum(axis=1), (r2 * r2).sum(axis=1)
+    b1, b2 = -(d1 @ t), r2 @ t
+    det = a11 * a22 - a12 * a12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = (b1 * a22 - a12 * b2) / det  # along the left ray, whose z is 1
+    keep = np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth)
+    cam = r1[keep] * depth[keep, None]
+    world = cam @ left_pose.rotation.T + left_pose.position
+    return DenseCloud(world, cloud.colors[keep], None if len(world) else "no point in the depth range",
+                      cloud.disparity_range, (r1[keep], r2[keep]))

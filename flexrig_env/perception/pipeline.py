@@ -22,7 +22,7 @@ import numpy as np
 
 from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
 from flexrig_env.perception.camera import CameraPose
-from flexrig_env.perception.dense import DenseConfig, dense_points
+from flexrig_env.perception.dense import DenseCloud, DenseConfig, dense_points, retriangulate
 from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
@@ -136,7 +136,9 @@ class SfMPipeline:
         self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the images' measurements
         self._motion_bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the leader motion's
         self._previous: tuple | None = None  # the last keyframe pair, for the next motion measurement
-        self._provisional: list[tuple] = []  # (rec, odometry (R, t), baseline, left_pose, merged, images)
+        # (rec, odometry (R, t), baseline, left_pose, merged, images, its dense cloud)
+        self._provisional: list[tuple] = []
+        self._last_dense: DenseCloud | None = None  # the dense cloud of the last _integrate
         self.frames = 0
         self.keyframes = 0
         self._gray: np.ndarray | None = None
@@ -197,7 +199,7 @@ class SfMPipeline:
         settling = max(len(self._motion_bias), len(self._bias)) < self._settle
         merged = [self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
-            self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images))
+            self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images, self._last_dense))
         elif self._provisional:
             merged += self._refit_provisional()
         result = self._result(start, tracked, rec, merged, before)
@@ -245,25 +247,33 @@ class SfMPipeline:
         """The keyframes merged while the bias estimate was young, taken out of the map and merged
         again with the settled estimate (each was off by its young estimate's error)."""
         refits = []
-        for rec, odometry, baseline, left_pose, merged, images in self._provisional:
+        for rec, odometry, baseline, left_pose, merged, images, dense in self._provisional:
             if merged.merged_points is not None:
                 self.map.remove(merged.merged_points, merged.merged_colors)
-            refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images))
+            refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images, dense))
         self._provisional.clear()
         return refits
 
-    def _integrate(self, rec: PairReconstruction, left_pose: CameraPose,
-                   images: tuple[np.ndarray, np.ndarray]) -> PairReconstruction:
+    def _integrate(self, rec: PairReconstruction, left_pose: CameraPose, images: tuple[np.ndarray, np.ndarray],
+                   matched: DenseCloud | None = None) -> PairReconstruction:
+        """Merge ``rec``'s points and its pair's block-matched points into the map; ``matched``: the
+        pair's earlier dense cloud, triangulated again with ``rec``'s pose instead of matching the
+        pair again (a provisional keyframe's refit: its pose changed by the settled bias, a few
+        hundredths of a degree)."""
         depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
         points, colors = rec.points[near], rec.colors[near]
+        self._last_dense = None
         if self.dense is not None and (rec.fused or not self.rotation_window):
             # the search reaches the nearest features (a low percentile: one bad point must not
             # widen it to the matcher's limit)
             nearest = float(np.percentile(depth, 2)) if len(depth) else self.dense_min_depth
-            cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose,
-                                 max(0.5, min(self.dense_min_depth, 0.9 * nearest)),
-                                 self.dense.max_depth or self.max_depth, self.dense)
+            depths = (max(0.5, min(self.dense_min_depth, 0.9 * nearest)), self.dense.max_depth or self.max_depth)
+            if matched is not None and matched.rays is not None:
+                cloud = retriangulate(matched, rec.R, rec.t, left_pose, *depths)
+            else:
+                cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose, *depths, self.dense)
+            self._last_dense = cloud
             rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
             points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
         stats = self.map.integrate(points, colors, icp=self.icp)

@@ -221,3 +221,20 @@ def test_overlap_fraction_agrees():
         assert compiled == python
         values.append(compiled)
     assert min(values) < 0.2 and max(values) > 0.5  # the comparison covered a range of overlaps
+
+
+def test_every_c_source_is_package_data():
+    # The C files are compiled where the package is installed: a wheel without them falls back to
+    # Python silently, so pyproject.toml must list each one's package.
+    from fnmatch import fnmatch
+    from pathlib import Path
+
+    from flexrig_env.scenario import tomllib
+
+    root = Path(flexrig_env.__file__).parent
+    data = tomllib.loads((root.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    sources = sorted(root.rglob("*.c"))
+    assert len(sources) >= 2
+    for src in sources:
+        package = ".".join(("flexrig_env", *src.parent.relative_to(root).parts))
+        assert any(fnmatch(src.name, pattern) for pattern in data.get(package, [])), f"{src} is not package data"

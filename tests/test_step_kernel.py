@@ -238,3 +238,20 @@ def test_every_c_source_is_package_data():
     for src in sources:
         package = ".".join(("flexrig_env", *src.parent.relative_to(root).parts))
         assert any(fnmatch(src.name, pattern) for pattern in data.get(package, [])), f"{src} is not package data"
+
+
+def test_weights_replaced_mid_episode_apply_at_once():
+    from flexrig_env.envs.rewards import RewardWeights
+
+    rewards = []
+    for env in _pair(scenario="paper_in_formation"):
+        env.reset(seed=0)
+        hover = {a: hover_action(env) for a in env.agents}
+        env.step(hover)
+        env.reward_weights, env.safe_distance = RewardWeights(formation=3.0, overlap=2.0), 2.0
+        _, r, _, _, infos = env.step(hover)
+        terms = infos["leader"]["reward_terms"]
+        assert terms["safety"] < 0  # the drones are 1 m apart: within the new 2 m safe distance
+        assert r["leader"] == pytest.approx(env.reward_weights.total(terms), abs=1e-12)
+        rewards.append(r["leader"])
+    assert rewards[0] == pytest.approx(rewards[1], abs=1e-12)

@@ -290,6 +290,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self._obs_low2 = np.tile(self._obs_low, (len(AGENTS), 1))
         self._obs_high2 = np.tile(self._obs_high, (len(AGENTS), 1))
         self._step_kernel_request = step_kernel
+        self._kernel_rewards: tuple[RewardWeights, float] | None = None
         self._bind_kernel()
 
     def _bind_kernel(self) -> None:
@@ -418,9 +419,13 @@ class FlexRigParallelEnv(ParallelEnv):
         return obs, infos
 
     def _configure_kernel(self) -> None:
-        w = self.reward_weights  # read at every reset: a user may have replaced the weights
-        self._kernel.configure((w.formation, w.attitude, w.overlap, w.safety), self.safe_distance)
+        self._configure_rewards()
         self._kernel.sync_warnings()
+
+    def _configure_rewards(self) -> None:
+        w = self.reward_weights
+        self._kernel.configure((w.formation, w.attitude, w.overlap, w.safety), self.safe_distance)
+        self._kernel_rewards = (w, self.safe_distance)  # what the kernel holds (a user may replace them)
 
     def step(self, actions: dict[str, Any]):
         if not self._started:
@@ -608,6 +613,8 @@ class FlexRigParallelEnv(ParallelEnv):
         kernel = self._kernel
         if kernel is None:
             return self._compute_python()
+        if self._kernel_rewards[0] is not self.reward_weights or self._kernel_rewards[1] != self.safe_distance:
+            self._configure_rewards()
         flags = kernel.observe(self._reference_table.address(self.sim.data.time), self._overlap_value)
         return kernel.obs.copy(), kernel.info.copy(), flags
 

@@ -16,7 +16,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
 from flexrig_env.envs.core import FlexRigSim
-from flexrig_env.envs.kernel import EULER, REFS, TERMS, ReferenceTable, StepKernel, load_library
+from flexrig_env.envs.kernel import ACCEL, EULER, REFS, STATE, TERMS, ReferenceTable, StepKernel, load_library
 from flexrig_env.envs.rewards import (ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights, attitude_term, formation_term,
                                       safety_term)
 from flexrig_env.perception.overlap import GeometricOverlap
@@ -460,7 +460,7 @@ class FlexRigParallelEnv(ParallelEnv):
         obs_array, info, flags = self._compute()
         failed = False
         if flags or sim.data.ncon:
-            rows = info[:26].reshape(2, 13)
+            rows = info[:2 * STATE].reshape(2, STATE)
             failures = sim.classify(flags, rows[:, :7], rows[:, 7:])
             failed = any(r is not None for r in failures.values())
         if failed:
@@ -680,7 +680,7 @@ class FlexRigParallelEnv(ParallelEnv):
         weights = self.reward_weights
         sfm_terms = self._sfm_terms if self.sfm is not None else None
         t = self.sim.time
-        accel = info[44:47]
+        accel = info[ACCEL:ACCEL + 3]
         obs, rewards, infos = {}, {}, {}
         for k, agent in enumerate(AGENTS):
             if self.obs_type == "state":
@@ -699,7 +699,7 @@ class FlexRigParallelEnv(ParallelEnv):
                 terms.update(sfm_terms)
                 reward = None
             rewards[agent] = weights.total(terms) if reward is None else reward
-            s, o, r = 13 * k, 13 * (1 - k), REFS + 6 * k
+            s, o, r = STATE * k, STATE * (1 - k), REFS + 6 * k
             infos[agent] = {
                 "position": info[s:s + 3], "quaternion": info[s + 3:s + 7], "velocity": info[s + 7:s + 10],
                 "angular_velocity": info[s + 10:s + 13], "euler": info[EULER + 3 * k:EULER + 3 * k + 3],

@@ -94,7 +94,7 @@ class StepKernel:
     observation's constants. It does not pickle (the env rebinds one after unpickling).
 
     ``actions`` (2, 4) is where the env stages the raw actions; :meth:`actuate` clips them in place
-    and writes the rotor thrusts. ``obs`` (2, 34) float32 and ``info`` (57,) are the outputs of
+    and writes the rotor thrusts. ``obs`` (2, 34) float32 and ``info`` (58,) are the outputs of
     :meth:`observe` (overwritten by the next call: copy what is kept).
     """
 

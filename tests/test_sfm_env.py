@@ -85,6 +85,27 @@ def test_voxel_map_remove_takes_back_exactly_one_add():
     np.testing.assert_array_equal(both.points, before)
 
 
+def test_a_point_further_along_its_ray_joins_the_voxel_there():
+    m = VoxelMap(0.05)
+    origin = np.zeros(3)
+    surface = np.array([[0.025, 0.025, 5.025]])  # a voxel on the camera's axis, 5 m away
+    m.add(surface, [[10, 20, 30]])
+    behind = np.array([[0.025, 0.025, 5.125]])  # the same ray, 10 cm further: two voxels behind
+    codes = m.assign(behind, origin, reach=0.2)
+    assert m.add(behind, [[30, 20, 10]], codes) == 0  # no voxel of its own
+    assert len(m) == 1 and m.counts[0] == 2
+    np.testing.assert_allclose(m.points[0], [0.025, 0.025, 5.075])  # the mean of both looks
+    np.testing.assert_array_equal(m.assign(behind, origin, reach=0.05), m._codes(behind))  # beyond a 5 cm reach
+    np.testing.assert_array_equal(m.assign(behind, None, reach=0.2), m._codes(behind))  # no ray without an origin
+    beside = np.array([[0.125, 0.025, 5.025]])  # 10 cm across the ray: a voxel of its own
+    assert m.add(beside, [[0, 0, 0]], m.assign(beside, origin, reach=0.2)) == 1
+    m.remove(behind, [[30, 20, 10]], codes)  # taken back with the voxel it joined
+    assert m.counts[0] == 1
+    np.testing.assert_allclose(m.points[0], surface[0])
+    with pytest.raises(ValueError, match="only a cloud that was added"):
+        m.remove(behind, [[30, 20, 10]])  # its own voxel never held it
+
+
 def test_icp_recovers_a_known_offset():
     rng = np.random.default_rng(0)
     # A structured cloud: three faces of a box, as the cubes give.

@@ -5,6 +5,12 @@ Each keyframe's cloud is aligned to the map with kiss-icp's point-to-point regis
 odometry-anchored pose: identity) and merged. A voxel keeps the running mean of its points, their
 mean colour and how often it was seen, so memory is bounded by the mapped volume, not the flight
 time.
+
+A stereo point is uncertain along its viewing ray (its depth) and precise across it. Merged with
+an ``origin`` and a ``reach``, a point whose own voxel is still empty joins the nearest existing
+voxel along its ray from the camera within ``reach`` instead of opening a voxel of its own: a
+second look at a surface refines that surface's voxel rather than adding one beside it, as depth
+fusion does along rays.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ class MapStats:
     icp_correction: float  # m: how far ICP moved the new cloud (0 when its correction was rejected)
     icp_accepted: bool = False
     merged: np.ndarray | None = None  # the points as merged (after any ICP correction), for remove()
+    codes: np.ndarray | None = None  # the voxel each merged point joined, for remove()
 
 
 class VoxelMap:
@@ -80,14 +87,51 @@ class VoxelMap:
             self._color_sum[:, k] += sign * np.bincount(slots, weights=colors[:, k], minlength=n)
         self._count += sign * np.bincount(slots, minlength=n)
 
-    def add(self, points: np.ndarray, colors: np.ndarray) -> int:
-        """Merge points (N, 3) with colours (N, 3); returns how many voxels were new."""
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
-        colors = np.asarray(colors, dtype=float).reshape(-1, 3)
-        codes, inverse = np.unique(self._codes(points), return_inverse=True)
+    def _find(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of sorted ``codes`` among the map's keys and whether each is there."""
         pos = np.searchsorted(self._keys, codes)
         found = pos < len(self._keys)
         found[found] = self._keys[pos[found]] == codes[found]
+        return pos, found
+
+    def _exists(self, codes: np.ndarray) -> np.ndarray:
+        """Whether each of ``codes`` (any order) is a voxel of the map (searched in sorted order:
+        three times faster on tens of thousands of codes)."""
+        unique, inverse = np.unique(codes, return_inverse=True)
+        return self._find(unique)[1][inverse.ravel()]
+
+    def assign(self, points: np.ndarray, origin: np.ndarray | None = None, reach: float = 0.0) -> np.ndarray:
+        """The voxel code each point (N, 3) joins: its own voxel; or, with ``origin`` and its own
+        voxel still empty, the nearest existing voxel along the ray from ``origin`` through it
+        within ``reach`` metres (either side, in steps of one voxel; in front first at equal
+        distance)."""
+        codes = self._codes(points)
+        steps = int(reach // self.voxel_size)
+        if origin is None or steps < 1 or not len(self._keys) or not len(points):
+            return codes
+        idx = np.flatnonzero(~self._exists(codes))
+        if not len(idx):
+            return codes
+        rays = points[idx] - np.asarray(origin, dtype=float).reshape(1, 3)
+        rays *= self.voxel_size / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        for k in range(1, steps + 1):  # one voxel further each round, for the points still unmatched
+            pts, ray = points[idx], rays
+            step_codes = self._codes(np.concatenate([pts - k * ray, pts + k * ray]))  # towards the camera first
+            hit = self._exists(step_codes).reshape(2, len(idx))
+            joined = hit.any(axis=0)
+            codes[idx[joined]] = np.where(hit[0, joined], step_codes[:len(idx)][joined], step_codes[len(idx):][joined])
+            idx, rays = idx[~joined], rays[~joined]
+            if not len(idx):
+                break
+        return codes
+
+    def add(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None) -> int:
+        """Merge points (N, 3) with colours (N, 3), each into its own voxel or into ``codes``
+        (from :meth:`assign`); returns how many voxels were new."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        colors = np.asarray(colors, dtype=float).reshape(-1, 3)
+        codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
+        pos, found = self._find(codes)
         slot = np.empty(len(codes), dtype=np.int64)
         slot[found] = self._slots[pos[found]]
         new = int(len(codes) - found.sum())
@@ -103,12 +147,13 @@ class VoxelMap:
         self._seen[slot] += 1
         return new
 
-    def remove(self, points: np.ndarray, colors: np.ndarray) -> int:
-        """Take back one earlier :meth:`add` of exactly these points and colours (a keyframe being
-        re-estimated); voxels left empty are dropped. Returns how many voxels were dropped."""
+    def remove(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None) -> int:
+        """Take back one earlier :meth:`add` of exactly these points and colours (with the ``codes``
+        it was given, if any): a keyframe being re-estimated. Voxels left empty are dropped.
+        Returns how many voxels were dropped."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
-        codes, inverse = np.unique(self._codes(points), return_inverse=True)
+        codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
         pos = np.minimum(np.searchsorted(self._keys, codes), max(len(self._keys) - 1, 0))
         if len(codes) and (not len(self._keys) or (self._keys[pos] != codes).any()):
             raise ValueError("remove(): a voxel holds none of these points; only a cloud that was added can be removed")
@@ -145,8 +190,9 @@ class VoxelMap:
         return pose
 
     def integrate(self, points: np.ndarray, colors: np.ndarray, icp: bool = True,
-                  icp_min_gain: float = 0.3) -> MapStats:
-        """Align (optionally) and merge one keyframe's cloud.
+                  icp_min_gain: float = 0.3, origin: np.ndarray | None = None, reach: float = 0.0) -> MapStats:
+        """Align (optionally) and merge one keyframe's cloud seen from ``origin`` (``reach``: see
+        :meth:`assign`).
 
         ICP's correction is kept only when it brings the cloud's overlap with the map at least
         ``icp_min_gain`` closer (median distance of the points within ``ICP_GATE`` m of the map).
@@ -164,7 +210,8 @@ class VoxelMap:
         if not accepted:
             moved = points
         correction = float(np.linalg.norm(moved - points, axis=1).mean()) if len(points) else 0.0
-        return MapStats(len(self), self.add(moved, colors), correction, accepted, moved)
+        codes = self.assign(moved, origin, reach)
+        return MapStats(len(self), self.add(moved, colors, codes), correction, accepted, moved, codes)
 
     def overlap_distance(self, points: np.ndarray) -> float | None:
         """Median distance from ``points`` to the nearest map point, over those within ``ICP_GATE``

@@ -100,6 +100,11 @@ class SfMPipeline:
             (:mod:`.dense`), to the map beside the features' points; None or False: features only
             (the paper's sparse map). Its depth range: from ``dense_min_depth`` (m; the nearest
             feature point's depth, if nearer) to ``max_depth``.
+        merge_reach: how far (m) along its viewing ray from the left camera a new point looks for an
+            existing map voxel to join when its own voxel is empty (:meth:`.map.VoxelMap.assign`);
+            0: every point into its own voxel. Each keyframe's points lie 97-99% within 5 cm of the
+            true surfaces, but each one off by more than half a voxel opened a voxel of its own,
+            so that over every voxel the map's precision was 0.82 (paper world).
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
@@ -107,7 +112,7 @@ class SfMPipeline:
                  icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
                  bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
-                 dense_min_depth: float = 3.0) -> None:
+                 dense_min_depth: float = 3.0, merge_reach: float = 0.2) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -133,6 +138,9 @@ class SfMPipeline:
             raise ValueError(f"dense_min_depth must lie in (0, max_depth={max_depth}) m, got {dense_min_depth!r}")
         self.dense: DenseConfig | None = dense or None
         self.dense_min_depth = float(dense_min_depth)
+        if not (isinstance(merge_reach, (int, float)) and 0 <= merge_reach < 10 * voxel_size):
+            raise ValueError(f"merge_reach must lie in [0, {10 * voxel_size:g}) m (ten voxels), got {merge_reach!r}")
+        self.merge_reach = float(merge_reach)
         self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the images' measurements
         self._motion_bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the leader motion's
         self._previous: tuple | None = None  # the last keyframe pair, for the next motion measurement
@@ -249,7 +257,7 @@ class SfMPipeline:
         refits = []
         for rec, odometry, baseline, left_pose, merged, images, dense in self._provisional:
             if merged.merged_points is not None:
-                self.map.remove(merged.merged_points, merged.merged_colors)
+                self.map.remove(merged.merged_points, merged.merged_colors, merged.merged_codes)
             refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images, dense))
         self._provisional.clear()
         return refits
@@ -276,9 +284,9 @@ class SfMPipeline:
             self._last_dense = cloud
             rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
             points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
-        stats = self.map.integrate(points, colors, icp=self.icp)
+        stats = self.map.integrate(points, colors, icp=self.icp, origin=left_pose.position, reach=self.merge_reach)
         rec.voxels_added, rec.icp_accepted = stats.voxels_added, stats.icp_accepted
-        rec.merged_points, rec.merged_colors = stats.merged, colors
+        rec.merged_points, rec.merged_colors, rec.merged_codes = stats.merged, colors, stats.codes
         return rec
 
     def _result(self, start: float, tracked: int, rec: PairReconstruction, merged: list[PairReconstruction],

@@ -30,7 +30,8 @@ PERCEPTION_MODES = (None, "geometric", "sfm")
 STEP_KERNELS = ("auto", "c", "python")
 REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
-# adds about 750 (features and block matching), the first ones several thousand.
+# adds about 480 on average (features and block matching, merged along rays), the first ones
+# several thousand.
 COVERAGE_VOXELS = 1000
 SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
 SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's

@@ -123,9 +123,6 @@ class FlexRigSim:
     def time(self) -> float:
         return float(self.data.time)
 
-    def set_rotor_thrusts(self, agent: str, thrusts: np.ndarray) -> None:
-        self.data.ctrl[self.handles[agent].actuators] = thrusts
-
     def set_all_rotor_thrusts(self, thrusts: np.ndarray) -> None:
         """Rotor thrusts (2, 4) of both drones in AGENTS order."""
         self.data.ctrl[self.ctrl_index] = thrusts.ravel()

@@ -183,24 +183,27 @@ class StepKernel:
         data = self._data
         self._ov_pos = data.cam_xpos[camera_a], data.cam_xpos[camera_b]
         xpos, xmat = _address(data.cam_xpos), _address(data.cam_xmat)
-        self._ov_args = (xpos + 24 * camera_a, xmat + 72 * camera_a, xpos + 24 * camera_b, xmat + 72 * camera_b)
+        self._ov_cameras = (xpos + 24 * camera_a, xmat + 72 * camera_a, xpos + 24 * camera_b, xmat + 72 * camera_b)
+        # the buffers never move: their addresses once, not at every camera tick
+        self._ov_ptr = {name: _address(getattr(self, f"_ov_{name}")) for name in
+                        ("dirs_cam", "dirs", "dirs_b", "ranges", "half_tan")}
+        self._ov_ptr.update(geomid_a=_address(self._ov_geomid[0]), dist_a=_address(self._ov_dist[0]),
+                            geomid_b=_address(self._ov_geomid[1]), dist_b=_address(self._ov_dist[1]))
 
     def overlap_fraction(self) -> float:
         """The bound overlap's fraction now (cameras as of the last ``mj_forward``/``mj_step``)."""
-        ov, lib, n = self._ov, self.lib, self._ov.nray
-        pos_a, xmat_a, pos_b, xmat_b = self._ov_args
+        ov, lib, n, p = self._ov, self.lib, self._ov.nray, self._ov_ptr
+        pos_a, xmat_a, pos_b, xmat_b = self._ov_cameras
         geomid, dist = self._ov_geomid, self._ov_dist
-        lib.fr_overlap_rays(xmat_a, _address(self._ov_dirs_cam), n, _address(self._ov_dirs))
+        lib.fr_overlap_rays(xmat_a, p["dirs_cam"], n, p["dirs"])
         ov.cast_into(self._data, self._ov_pos[0], self._ov_dirs, n, geomid[0], dist[0])
-        m = lib.fr_overlap_targets(pos_a, _address(self._ov_dirs), _address(geomid[0]), _address(dist[0]), n,
-                                   pos_b, xmat_b, _address(self._ov_half_tan), _address(self._ov_dirs_b),
-                                   _address(self._ov_ranges), ctypes.byref(self._ov_nhit))
+        m = lib.fr_overlap_targets(pos_a, p["dirs"], p["geomid_a"], p["dist_a"], n, pos_b, xmat_b, p["half_tan"],
+                                   p["dirs_b"], p["ranges"], ctypes.byref(self._ov_nhit))
         hits = self._ov_nhit.value
         if hits == 0 or m == 0:
             return 0.0
         ov.cast_into(self._data, self._ov_pos[1], self._ov_dirs_b[:3 * m], m, geomid[1, :m], dist[1, :m])
-        seen = lib.fr_overlap_count(_address(geomid[1]), _address(dist[1]), _address(self._ov_ranges), m,
-                                    ov.ray_tolerance)
+        seen = lib.fr_overlap_count(p["geomid_b"], p["dist_b"], p["ranges"], m, ov.ray_tolerance)
         return seen / hits
 
     def __reduce__(self):

@@ -56,13 +56,14 @@ class SB3Policy:
     def load(cls, path: str | Path, algorithm: str | None = None, deterministic: bool = True) -> SB3Policy:
         """Load ``path`` (a ``.zip`` saved by SB3); ``algorithm`` ("PPO", "SAC", ...) is read from
         the file name when omitted (``ppo_follower.zip``)."""
+        path = Path(path)
+        if not path.is_file():
+            what = "is a directory, not a file" if path.is_dir() else "does not exist"
+            raise ValueError(f"SB3 checkpoint {str(path)!r} {what}")
         try:
             import stable_baselines3 as sb3
         except ImportError:
             raise ValueError("SB3Policy needs stable-baselines3: pip install 'flexrig-env[rl]'") from None
-        path = Path(path)
-        if not path.exists():
-            raise ValueError(f"SB3 checkpoint {str(path)!r} does not exist")
         name = (algorithm or path.stem.split("_")[0]).upper()
         if not hasattr(sb3, name):
             raise ValueError(f"unknown SB3 algorithm {name!r} for {path.name}; pass algorithm='PPO' or 'SAC'")

@@ -144,13 +144,15 @@ class FlexRigParallelEnv(ParallelEnv):
     faster than 0.75 m/s or tilted more than 30 degrees, leaves ``scenario.flight_volume``, or the
     simulation diverges (non-finite state or a MuJoCo warning; MuJoCo's auto-reset is disabled).
     ``infos[agent]["termination_reason"]`` says which (``"partner_terminated"`` for the other
-    drone). Truncation after ``max_cycles`` steps (default: the scenario's duration).
+    drone), and ``infos[agent]["failures"]`` gives every drone's own failure (``{"leader": None,
+    "follower": "crash_on_floor"}``: the follower ended the episode; both when both failed in the
+    same step). Truncation after ``max_cycles`` steps (default: the scenario's duration).
 
     ## Info
 
     ``position`` (3,), ``quaternion`` (4,) (w, x, y, z), ``velocity`` (3,), ``angular_velocity``
     (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
-    yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``overlap``, ``baseline``
+    yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``failures`` (agent -> its own failure or None), ``overlap``, ``baseline``
     (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s).
 
     ## Arguments
@@ -282,6 +284,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self._np_random_seed: int | None = None
         self._steps = 0
         self._started = False
+        self._failures: dict[str, str | None] = dict.fromkeys(AGENTS)
         self._overlap_value = 0.0
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
@@ -408,6 +411,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._steps = 0
         self._started = True
+        self._failures = dict.fromkeys(self.possible_agents)
         if self._kernel is not None:
             self._configure_kernel()
         if self.perception == "sfm":
@@ -466,6 +470,7 @@ class FlexRigParallelEnv(ParallelEnv):
             failed = any(r is not None for r in failures.values())
         if failed:
             reasons = {a: failures[a] or "partner_terminated" for a in self.possible_agents}
+            self._failures = dict(failures)
         else:
             reasons = {a: None for a in self.possible_agents}
         obs, rewards, infos = self._package(obs_array, info, reasons)
@@ -682,6 +687,7 @@ class FlexRigParallelEnv(ParallelEnv):
         sfm_terms = self._sfm_terms if self.sfm is not None else None
         t = self.sim.time
         accel = info[ACCEL:ACCEL + 3]
+        failures = self._failures
         obs, rewards, infos = {}, {}, {}
         for k, agent in enumerate(AGENTS):
             if self.obs_type == "state":
@@ -708,8 +714,8 @@ class FlexRigParallelEnv(ParallelEnv):
                               "yaw": heading if k == 0 else leader_yaw},
                 "partner": {"position": info[o:o + 3], "quaternion": info[o + 3:o + 7],
                             "velocity": info[o + 7:o + 10], "angular_velocity": info[o + 10:o + 13]},
-                "reward_terms": terms, "termination_reason": reason, "overlap": overlap,
-                "baseline": distance, "baseline_reference": dy, "time": t,
+                "reward_terms": terms, "termination_reason": reason, "failures": dict(failures),
+                "overlap": overlap, "baseline": distance, "baseline_reference": dy, "time": t,
             }
             if sfm_terms is not None:
                 infos[agent]["map"] = dict(self._map_info)

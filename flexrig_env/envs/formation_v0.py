@@ -48,6 +48,9 @@ OBS_LAYOUT: dict[str, slice] = {
     "reference_yaw": slice(32, 34),
 }
 OBS_SIZE = 34
+# Action dtypes whose cast to float64 cannot overflow (longdouble can): the fast paths take only these.
+_FAST_DTYPES = frozenset(np.dtype(t) for t in (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16,
+                                                 np.int8, np.uint8, np.uint16, np.uint32, np.uint64))
 OBS_MARGIN = 1.0  # m beyond the flight volume that position bounds allow
 MAX_OBS_SPEED = 30.0  # m/s
 MAX_OBS_RATE = 50.0  # rad/s
@@ -488,7 +491,7 @@ class FlexRigParallelEnv(ParallelEnv):
         if type(actions) is dict and len(actions) == 2:  # fast path: two real-valued (4,) arrays
             a0, a1 = actions.get(lead), actions.get(follow)
             if (type(a0) is np.ndarray and type(a1) is np.ndarray and a0.shape == (4,) and a1.shape == (4,)
-                    and a0.dtype.kind in "fiu" and a1.dtype.kind in "fiu"):
+                    and a0.dtype in _FAST_DTYPES and a1.dtype in _FAST_DTYPES):
                 staged = kernel.actions
                 staged[0] = a0
                 staged[1] = a1
@@ -509,11 +512,11 @@ class FlexRigParallelEnv(ParallelEnv):
             missing = [a for a in self.agents if a not in actions]
             raise ValueError(f"no action for agent(s) {missing}; every active agent must act each step")
         raw = [actions[a] for a in self.agents]
-        ok = all(type(r) is np.ndarray and r.dtype.kind in "fiu" for r in raw)
-        if ok:  # fast path: real-valued arrays
+        ok = all(type(r) is np.ndarray and r.dtype in _FAST_DTYPES for r in raw)
+        if ok:  # fast path: arrays whose cast to float64 is exact or rounds (never overflows)
             try:
                 stacked = np.array(raw, dtype=np.float64)
-                ok = stacked.shape == (len(self.agents), 4) and math.isfinite(stacked.sum())
+                ok = stacked.shape == (len(self.agents), 4) and bool(np.isfinite(stacked).all())
             except ValueError:  # ragged
                 ok = False
         if not ok:
@@ -535,6 +538,9 @@ class FlexRigParallelEnv(ParallelEnv):
             raise ValueError(f"action for {agent!r} has shape {a.shape}; expected (4,)")
         if not np.isfinite(a).all():
             raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
+        with np.errstate(over="ignore"):  # a longdouble beyond float64's range would become inf
+            if not np.isfinite(a.astype(np.float64)).all():
+                raise ValueError(f"action for {agent!r} holds values beyond float64's range: {a.tolist()}")
 
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:

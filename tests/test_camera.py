@@ -83,9 +83,14 @@ def test_depth_backprojection_lies_on_true_surfaces():
 def test_distortion_moves_a_point_where_the_model_says():
     params = CameraParams(distortion=(-0.25, 0.08, 0.001, -0.0015, 0.0))
     cam = CameraModel(params)
+    # Points on a ring 0.3-0.42 (normalised radius) off the optical axis, all around it: there the
+    # model moves a pixel by 2-9 px, far more than the 0.6 px the centroid is compared within, so an
+    # image left undistorted (or distorted the wrong way) cannot pass.
     rng = np.random.default_rng(1)
-    for _ in range(5):
-        p_cam = np.array([rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9), 3.0])
+    for k in range(8):
+        angle = 2 * np.pi * k / 8 + rng.uniform(0, 0.3)
+        r = rng.uniform(0.3, 0.42)
+        p_cam = np.array([3.0 * r * np.cos(angle), 3.0 * r * np.sin(angle) * 0.75, 3.0])
         ideal, _ = cam.project(p_cam, distort=False)
         expected, _ = cam.project(p_cam, distort=True)
         img = np.zeros((params.height, params.width, 3), np.uint8)
@@ -97,8 +102,8 @@ def test_distortion_moves_a_point_where_the_model_says():
         # The dot was drawn at the rounded ideal pixel; compare displacements.
         shift = expected[0] - ideal[0]
         measured = centroid - np.round(ideal[0])
-        np.testing.assert_allclose(measured, shift, atol=0.6)
-        assert np.linalg.norm(shift) > 0.5 or np.linalg.norm(ideal[0] - [320, 240]) < 100
+        assert np.linalg.norm(shift) > 2.0, (k, shift)  # the case is one where distortion shows
+        assert np.linalg.norm(measured - shift) < 0.6, (k, measured, shift)
 
 
 def test_env_renders_distorted_frames_when_d_is_set():

@@ -129,10 +129,20 @@ def test_bad_frames_give_reasons_not_exceptions(image, reason):
 
 
 def test_textureless_frame_yields_no_matches():
+    from flexrig_env.assets.textures import noise_texture
+
     smooth = np.tile(np.linspace(0, 255, 640, dtype=np.uint8)[None, :, None], (480, 1, 3))  # a ramp: no corners
     f = detect(smooth)
-    assert len(f) < 10
-    assert len(match(f, f)) == len(match(f, f))  # does not raise on tiny sets
+    assert len(f) == 0 and f.reason == "no features found"
+    assert f.points.shape == (0, 2) and f.descriptors.shape == (0, 32)
+    tex = noise_texture(np.random.default_rng(1), 512, levels=6, octaves=6)
+    textured = detect(np.ascontiguousarray(np.tile(tex, (1, 2, 1))[:480, :640]))
+    assert len(match(textured, textured)) > 1000  # the control: the matcher does match a textured frame
+    one = type(textured)(textured.points[:1], textured.descriptors[:1], textured.colors[:1])
+    for backend in ("auto", "opencv"):
+        for a, b in ((f, f), (f, textured), (textured, f), (one, textured), (textured, one)):
+            pairs = match(a, b, backend=backend)
+            assert pairs.shape == (0, 2) and pairs.dtype == np.int64, (backend, len(a), len(b))
 
 
 def test_too_few_matches_and_pure_rotation_are_reported():

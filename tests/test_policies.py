@@ -76,9 +76,29 @@ def test_rollout_metrics_on_a_hand_checkable_case():
         for agent in env.possible_agents:
             terms = r["reward_terms"][agent]
             assert r["return"][agent] == pytest.approx(sum(getattr(w, k) * v for k, v in terms.items()), rel=1e-9)
-            # formation term in (0, 1] per step: the sum is at most the step count
-            assert 0 < terms["formation"] <= 150
+            # Hovering on the spot, a few cm off the reference at most: each step's formation and attitude
+            # terms are within 0.5% of their maximum 1, so each sum is within 0.5% of the 150 steps.
+            assert 0.995 * 150 < terms["formation"] <= 150 and 0.995 * 150 < terms["attitude"] <= 150
+            assert terms["overlap"] == 0.0 and terms["safety"] == 0.0  # no perception; 1 m apart, no failure
         assert r["baseline_rmse"] < 0.05 and r["yaw_mad"] < 0.05
+    # The same episode flown by hand: rollout's sums are the sums of the steps' rewards and terms.
+    obs, infos = env.reset(seed=1)
+    for p in pol.values():
+        p.reset(1)
+    returns = dict.fromkeys(env.possible_agents, 0.0)
+    sums = {a: {} for a in env.possible_agents}
+    steps = 0
+    while env.agents:
+        obs, rewards, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+        steps += 1
+        for a in env.possible_agents:
+            returns[a] += rewards[a]
+            for k, v in infos[a]["reward_terms"].items():
+                sums[a][k] = sums[a].get(k, 0.0) + v
+    assert steps == res[1]["steps"]
+    for a in env.possible_agents:
+        assert res[1]["return"][a] == pytest.approx(returns[a], rel=1e-12)
+        assert res[1]["reward_terms"][a] == pytest.approx(sums[a], rel=1e-12)
     # Different seeds perturb the start differently.
     assert res[0]["return"]["leader"] != res[1]["return"]["leader"]
 

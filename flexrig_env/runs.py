@@ -1,10 +1,16 @@
-"""Run folders: every file written atomically (temporary file in the same folder, then rename)."""
+"""Run folders: every file written atomically (temporary file in the same folder, then rename).
+
+JSON is written strictly (no ``NaN`` or ``Infinity``, which are not JSON): a value that is not
+finite is written as ``null`` and named, with what it was, in the document's ``"non_finite"``
+table (``{"roll_mad": "nan"}``); anything else that JSON cannot hold raises.
+"""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -39,20 +45,40 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode())
 
 
-def _jsonable(value: Any) -> Any:
+def _jsonable(value: Any, where: str, non_finite: dict[str, str], before: dict[str, str]) -> Any:
+    """``value`` as plain JSON types; non-finite floats become None and are noted in ``non_finite``
+    (as is a None that ``before``, the table read back from an earlier file, names)."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return {k: _jsonable(v, f"{where}.{k}" if where else str(k), non_finite, before) for k, v in value.items()}
     if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, f"{where}[{i}]", non_finite, before) for i, v in enumerate(value)]
+    if value is None and where in before:
+        non_finite[where] = before[where]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        non_finite[where] = repr(value)
+        return None
+    if isinstance(value, Path):
+        return str(value)
     return value
 
 
+def strict_json(payload: dict[str, Any]) -> str:
+    """``payload`` as strict JSON text (see the module docstring)."""
+    non_finite: dict[str, str] = {}
+    before = payload.get("non_finite")
+    before = before if isinstance(before, dict) else {}
+    data = _jsonable({k: v for k, v in payload.items() if k != "non_finite"}, "", non_finite, before)
+    if non_finite:
+        data["non_finite"] = non_finite
+    return json.dumps(data, indent=2, allow_nan=False) + "\n"  # allow_nan=False: a value missed here raises
+
+
 def write_json(path: str | Path, payload: dict[str, Any]) -> Path:
-    return atomic_write_text(path, json.dumps(_jsonable(payload), indent=2) + "\n")
+    return atomic_write_text(path, strict_json(payload))
 
 
 def write_csv(path: str | Path, columns: dict[str, np.ndarray]) -> Path:

@@ -70,7 +70,7 @@ def test_recorder_collects_env_infos():
     assert arrays["follower_reward"][1] == rewards["follower"]
 
 
-def test_writers_are_atomic_and_readable(tmp_path):
+def test_writers_are_readable(tmp_path):
     p = write_json(tmp_path / "m.json", {"a": np.float64(1.5), "b": np.arange(3)})
     assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2]}
     c = write_csv(tmp_path / "t.csv", {"time": np.arange(3.0), "pos": np.ones((3, 2))})
@@ -79,3 +79,50 @@ def test_writers_are_atomic_and_readable(tmp_path):
     atomic_write_text(tmp_path / "m.json", "new")
     assert (tmp_path / "m.json").read_text() == "new"
     assert (tmp_path / "m.json").stat().st_mode & 0o044  # readable by others, not mkstemp's 0600
+
+
+@pytest.mark.parametrize("where", ["os.fsync", "os.replace"])
+def test_a_write_interrupted_midway_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch, where):
+    target = tmp_path / "metrics.json"
+    write_json(target, {"complete": True, "samples": 151})
+    before = target.read_bytes()
+    calls = []
+
+    def interrupted(*args):  # the write dies after the new bytes went to the temporary file
+        calls.append(args)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(where, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_json(target, {"complete": False, "samples": 3})
+    monkeypatch.undo()
+    assert calls, f"{where} was never reached: the test interrupted nothing"
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+
+
+def _strict_loads(text):
+    def refuse(constant):
+        raise AssertionError(f"{constant} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_json_is_strict_non_finite_values_become_null_with_a_reason(tmp_path):
+    p = write_json(tmp_path / "m.json", {"roll_mad": float("nan"), "map": {"median": np.float32("inf")},
+                                         "series": [1.0, -np.inf], "ok": 2.0})
+    data = _strict_loads(p.read_text())
+    assert data["roll_mad"] is None and data["map"]["median"] is None and data["series"] == [1.0, None]
+    assert data["non_finite"] == {"roll_mad": "nan", "map.median": "inf", "series[1]": "-inf"}
+    assert data["ok"] == 2.0
+    # Read back and written again (flexrig evaluate does), a null keeps its reason; a value now finite drops it.
+    data["map"]["median"] = 0.5
+    again = _strict_loads(write_json(tmp_path / "m.json", data).read_text())
+    assert again["non_finite"] == {"roll_mad": "nan", "series[1]": "-inf"}
+
+
+def test_a_value_json_cannot_hold_raises_instead_of_writing(tmp_path):
+    write_json(tmp_path / "m.json", {"a": 1})
+    with pytest.raises(TypeError):
+        write_json(tmp_path / "m.json", {"a": object()})
+    assert json.loads((tmp_path / "m.json").read_text()) == {"a": 1}

@@ -38,12 +38,14 @@ from _common import machine, write_json  # noqa: E402
 from hypothesis import settings  # noqa: E402
 
 
-def run_property(name: str, test: str, examples: int, seed: int, **params) -> dict:
-    """One property with ``examples`` examples; its counts and, if it failed, the failure."""
-    # The tests carry no settings of their own: they take the profile loaded when their module is
-    # imported, so the module is imported again under this run's profile.
+def run_property(name: str, test: str, examples: int, seed: int, factor: int = 1, **params) -> dict:
+    """One property with ``examples`` examples (the profile's ``examples / factor``, for a test that
+    runs ``factor`` times its profile's examples); its counts and, if it failed, the failure."""
+    # The tests take the profile loaded when their module is imported (the scenario property ten
+    # times its examples), so the module is imported again under this run's profile.
     global props
-    settings.register_profile("fuzz", settings.get_profile("large"), max_examples=examples, database=None)
+    settings.register_profile("fuzz", settings.get_profile("large"), max_examples=max(1, examples // factor),
+                              database=None)
     settings.load_profile("fuzz")
     props = importlib.reload(props)
     configured = hypothesis.seed(seed)(getattr(props, test))
@@ -102,7 +104,7 @@ def main() -> None:
             results.append(run_property("step_before_reset", "test_step_before_reset_is_refused",
                                         args.reset_examples, args.seed, kernel=kernel, action_type=action_type))
     results.append(run_property("scenario_from_dict", "test_scenario_from_arbitrary_dicts_is_valid_or_names_a_key",
-                                args.scenario_examples, args.seed))
+                                args.scenario_examples, args.seed, factor=props.SCENARIO_FACTOR))
     totals: dict[str, int] = {}
     for r in results:
         for k, v in r["counts"].items():

@@ -13,6 +13,7 @@
   finite and no faster than ``params.MAX_SPEED`` over the whole duration.
 
 The profiles are in conftest.py: ``ci`` (default, a few seconds) and ``large``
+(the scenario property runs ten times the profile's examples: a dict costs a millisecond)
 (``HYPOTHESIS_PROFILE=large``, or ``python benchmarks/fuzz.py``, which records the counts). The envs
 are built once per module (2.4 s each with the default world's textures, 0.4 s with 16 px ones:
 textures play no part in a step's input checks) and reset per example.
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, note
+from hypothesis import assume, given, note, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -395,6 +396,7 @@ def _put(data: dict, path: str, value: Any) -> None:
 
 
 LEAF_TYPES = {p: (tp, d) for p, tp, d in LEAVES}
+SCENARIO_FACTOR = 10  # a dict costs a millisecond, a step sequence tens: ten times the profile's examples
 
 
 @st.composite
@@ -448,6 +450,7 @@ def _names_a_key(msg: str, data: dict) -> bool:
     return any(re.search(r"(?<![\w.])" + re.escape(k) + r"(?![\w])", msg) for k in keys if k)
 
 
+@settings(max_examples=SCENARIO_FACTOR * settings.default.max_examples)
 @given(data=scenario_dicts())
 def test_scenario_from_arbitrary_dicts_is_valid_or_names_a_key(data):
     try:

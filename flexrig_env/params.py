@@ -12,12 +12,22 @@ why they depart from it (Izz, the arm length, the maximum rotor speed).
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from flexrig_env.validation import Problem, Rule, validate
+
 GRAVITY = 9.81
 """Gravitational acceleration (m/s^2), the same constant MuJoCo is given."""
+
+MAX_SPEED = 30.0
+"""The fastest a drone or its reference may move (m/s): the speed bound of the env's observations."""
+
+
+def _positive(v: float) -> bool:
+    return v > 0
 
 
 @dataclass(frozen=True)
@@ -58,25 +68,32 @@ class QuadrotorParams:
     body_half_extents: tuple[float, float, float] = (0.06, 0.06, 0.03)
     rotor_radius: float = 0.08
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        **{name: (_positive, "a positive finite number") for name in (
+            "mass", "ixx", "iyy", "izz", "thrust_coefficient", "drag_coefficient", "arm_length", "max_rotor_speed",
+            "max_body_rate", "rate_gain", "rotor_radius")},
+        "body_half_extents": (lambda h: all(v > 0 for v in h), "3 positive finite numbers (m)"),
+    }
+
     def __post_init__(self) -> None:
-        for name in ("mass", "ixx", "iyy", "izz", "thrust_coefficient", "drag_coefficient",
-                     "arm_length", "max_rotor_speed", "max_body_rate", "rate_gain", "rotor_radius"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"QuadrotorParams.{name} must be a positive finite number, got {value!r}")
+        validate(self, self._RULES, "quadrotor", self._relations)
+
+    def _relations(self) -> list[Problem]:
+        problems = []
         i = (self.ixx, self.iyy, self.izz)
-        for k in range(3):
-            if i[k] > i[(k + 1) % 3] + i[(k + 2) % 3]:
-                raise ValueError(
-                    f"QuadrotorParams inertia (ixx, iyy, izz) = {i} violates the triangle inequality "
-                    "(each moment must not exceed the sum of the other two); note that the paper's "
-                    "Table I value izz = 8.9e-2 does"
-                )
+        if any(i[k] > i[(k + 1) % 3] + i[(k + 2) % 3] for k in range(3)):
+            problems.append(Problem("quadrotor.izz", i, "", text=(
+                f"quadrotor: inertia (ixx, iyy, izz) = {i} violates the triangle inequality (each moment must not "
+                "exceed the sum of the other two); note that the paper's Table I value izz = 8.9e-2 does")))
         if self.max_thrust <= self.mass * GRAVITY:
-            raise ValueError(
-                f"QuadrotorParams: total thrust {self.max_thrust:.3g} N at max_rotor_speed cannot lift "
-                f"the weight {self.mass * GRAVITY:.3g} N"
-            )
+            problems.append(Problem("quadrotor.max_rotor_speed", self.max_rotor_speed, "", text=(
+                f"quadrotor: total thrust {self.max_thrust:.3g} N at max_rotor_speed cannot lift the weight "
+                f"{self.mass * GRAVITY:.3g} N")))
+        if max(self.body_half_extents[:2]) >= self.arm_length:
+            problems.append(Problem("quadrotor.body_half_extents", self.body_half_extents,
+                                    f"a body narrower than the arms (half extents in x and y < arm_length = "
+                                    f"{self.arm_length:g} m)"))
+        return problems
 
     # Derived quantities: computed, never stored twice.
     @property
@@ -88,6 +105,11 @@ class QuadrotorParams:
     def yaw_moment_ratio(self) -> float:
         """``d / b`` (m): yaw moment per newton of rotor thrust (the actuator gear)."""
         return self.drag_coefficient / self.thrust_coefficient
+
+    @property
+    def footprint_radius(self) -> float:
+        """``arm_length + rotor_radius`` (m): the drone's extent from its centre in the rotor plane."""
+        return self.arm_length + self.rotor_radius
 
     @property
     def max_rotor_thrust(self) -> float:
@@ -177,21 +199,18 @@ class CameraParams:
     offset: tuple[float, float, float] = (0.1, 0.0, -0.05)
     distortion: tuple[float, float, float, float, float] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "width": (lambda v: 16 <= v <= 8192, "an integer in [16, 8192] (px)"),
+        "height": (lambda v: 16 <= v <= 8192, "an integer in [16, 8192] (px)"),
+        "fovy": (lambda v: 0.0 < v < 170.0, "an angle in (0, 170) degrees"),
+        "rate": (lambda v: 0.0 < v <= 1000.0, "a frame rate in (0, 1000] Hz"),
+        "pitch_down": (lambda v: -90.0 < v < 90.0, "an angle in (-90, 90) degrees"),
+        "offset": (lambda o: all(abs(v) <= 1.0 for v in o), "3 finite numbers within 1 m of the body centre"),
+        "distortion": (lambda d: all(abs(v) <= 10.0 for v in d), "5 finite coefficients (k1, k2, p1, p2, k3)"),
+    }
+
     def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and 16 <= value <= 8192):
-                raise ValueError(f"CameraParams.{name} must be an integer in [16, 8192], got {value!r}")
-        if not (0.0 < self.fovy < 170.0):
-            raise ValueError(f"CameraParams.fovy must lie in (0, 170) degrees, got {self.fovy!r}")
-        if not (math.isfinite(self.rate) and self.rate > 0):
-            raise ValueError(f"CameraParams.rate must be positive, got {self.rate!r}")
-        if not (-90.0 < self.pitch_down < 90.0):
-            raise ValueError(f"CameraParams.pitch_down must lie in (-90, 90) degrees, got {self.pitch_down!r}")
-        if len(self.distortion) != 5 or not all(math.isfinite(c) for c in self.distortion):
-            raise ValueError(f"CameraParams.distortion must be 5 finite numbers, got {self.distortion!r}")
-        if len(self.offset) != 3:
-            raise ValueError(f"CameraParams.offset must have 3 entries, got {self.offset!r}")
+        validate(self, self._RULES, "camera")
 
     @property
     def focal_length(self) -> float:

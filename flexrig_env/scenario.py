@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,16 +28,25 @@ from typing import Any, Literal
 import numpy as np
 
 from flexrig_env.params import CameraParams, QuadrotorParams
+from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
+MAX_DURATION = 86400.0  # s: a day of flight; more is a unit mistake
+MAX_COLUMN_HEIGHT = 100  # cubes
+MAX_GRID = 100  # rows or columns of the generated world
+MAX_POSITION_NOISE = 1.0  # m: a start noise beyond it scatters the drones across the world
 
-def _check(ok: bool, key: str, value: Any, expected: str) -> None:
-    if not ok:
-        raise ValueError(f"{key} = {value!r}: expected {expected}")
+
+def _positive(v: float) -> bool:
+    return v > 0
+
+
+def _non_negative(v: float) -> bool:
+    return v >= 0
 
 
 @dataclass(frozen=True)
@@ -65,18 +73,31 @@ class WorldSpec:
     texture_size: int = 256
     floor_texture_tile: float = 2.0
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "seed": (_non_negative, "an integer >= 0 (NumPy's seeds are)"),
+        "columns": (lambda cs: all(1 <= c[2] <= MAX_COLUMN_HEIGHT for c in cs),
+                    f"(x, y, height) triples: finite x, y in metres, an integer height in [1, {MAX_COLUMN_HEIGHT}] "
+                    "cubes"),
+        "origin": (None, "2 finite numbers (m)"),
+        "rows": (lambda v: 0 <= v <= MAX_GRID, f"an integer in [0, {MAX_GRID}]"),
+        "cols": (lambda v: 0 <= v <= MAX_GRID, f"an integer in [0, {MAX_GRID}]"),
+        "spacing": (_positive, "a finite number > 0 (m)"),
+        "min_height": (lambda v: 1 <= v <= MAX_COLUMN_HEIGHT, f"an integer in [1, {MAX_COLUMN_HEIGHT}]"),
+        "max_height": (lambda v: 1 <= v <= MAX_COLUMN_HEIGHT, f"an integer in [1, {MAX_COLUMN_HEIGHT}]"),
+        "fill": (lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]"),
+        "cube_size": (_positive, "a finite number > 0 (m)"),
+        "floor_half_size": (_positive, "a finite number > 0 (m)"),
+        "texture_size": (lambda v: 16 <= v <= 2048, "an integer in [16, 2048]"),
+        "floor_texture_tile": (_positive, "a finite number > 0 (m)"),
+    }
+
     def __post_init__(self) -> None:
-        _check(self.rows >= 0 and self.cols >= 0, "world.rows/cols", (self.rows, self.cols), ">= 0")
-        _check(self.spacing > 0, "world.spacing", self.spacing, "> 0")
-        _check(1 <= self.min_height <= self.max_height, "world.min_height/max_height",
-               (self.min_height, self.max_height), "1 <= min_height <= max_height")
-        _check(0.0 <= self.fill <= 1.0, "world.fill", self.fill, "a probability in [0, 1]")
-        _check(self.cube_size > 0, "world.cube_size", self.cube_size, "> 0")
-        _check(self.floor_half_size > 0, "world.floor_half_size", self.floor_half_size, "> 0")
-        _check(16 <= self.texture_size <= 2048, "world.texture_size", self.texture_size, "in [16, 2048]")
-        _check(self.floor_texture_tile > 0, "world.floor_texture_tile", self.floor_texture_tile, "> 0")
-        for c in self.columns:
-            _check(len(c) == 3 and int(c[2]) >= 1, "world.columns", c, "(x, y, height >= 1)")
+        validate(self, self._RULES, "world", self._relations)
+
+    def _relations(self) -> list[Problem]:
+        if self.min_height > self.max_height:
+            return [Problem("world.min_height", self.min_height, f"<= world.max_height = {self.max_height}")]
+        return []
 
     def column_layout(self) -> list[tuple[float, float, int]]:
         """The columns as ``(x, y, height_in_cubes)``, explicit or generated from the seed."""
@@ -91,6 +112,12 @@ class WorldSpec:
                 if keep:
                     out.append((self.origin[0] + i * self.spacing, self.origin[1] + j * self.spacing, h))
         return out
+
+    def column_boxes(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Each column as an axis-aligned box ``(lower corner, upper corner)`` (m), floor to top."""
+        half = self.cube_size / 2.0
+        return [(np.array([x - half, y - half, 0.0]), np.array([x + half, y + half, h * self.cube_size]))
+                for x, y, h in self.column_layout()]
 
 
 @dataclass(frozen=True)
@@ -120,19 +147,25 @@ class PathSpec:
     lane_length: float = 4.0
     lane_spacing: float = 1.0
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "speed": (_non_negative, "a finite speed >= 0 (m/s)"),
+        "amplitude": (_non_negative, "a finite number >= 0 (m)"),
+        "period": (_positive, "a finite number > 0 (s)"),
+        "heading": (None, "a finite angle in radians"),
+        "radius": (_positive, "a finite number > 0 (m)"),
+        "waypoints": (None, "(x, y, z) offsets from the start: 3 finite numbers each (m)"),
+        "lanes": (lambda v: 1 <= v <= 1000, "an integer in [1, 1000]"),
+        "lane_length": (_positive, "a finite number > 0 (m)"),
+        "lane_spacing": (_non_negative, "a finite number >= 0 (m)"),
+    }
+
     def __post_init__(self) -> None:
-        kinds = ("sinusoid", "circle", "waypoints", "lawnmower")
-        _check(self.kind in kinds, "path.kind", self.kind, f"one of {list(kinds)}")
-        _check(math.isfinite(self.radius) and self.radius > 0, "path.radius", self.radius, "> 0")
-        _check(self.kind != "waypoints" or len(self.waypoints) >= 1, "path.waypoints", self.waypoints,
-               "at least one (x, y, z) offset for kind 'waypoints'")
-        _check(self.lanes >= 1 and self.lane_length > 0 and self.lane_spacing >= 0,
-               "path.lanes/lane_length/lane_spacing", (self.lanes, self.lane_length, self.lane_spacing),
-               "lanes >= 1, lane_length > 0, lane_spacing >= 0")
-        _check(self.axis in ("lateral", "vertical"), "path.axis", self.axis, "'lateral' or 'vertical'")
-        _check(math.isfinite(self.speed) and self.speed >= 0, "path.speed", self.speed, ">= 0")
-        _check(math.isfinite(self.amplitude) and self.amplitude >= 0, "path.amplitude", self.amplitude, ">= 0")
-        _check(math.isfinite(self.period) and self.period > 0, "path.period", self.period, "> 0")
+        validate(self, self._RULES, "path", self._relations)
+
+    def _relations(self) -> list[Problem]:
+        if self.kind == "waypoints" and not self.waypoints:
+            return [Problem("path.waypoints", self.waypoints, "at least one (x, y, z) offset for kind 'waypoints'")]
+        return []
 
 
 @dataclass(frozen=True)
@@ -142,9 +175,13 @@ class DronePose:
     position: tuple[float, float, float]
     yaw: float = 0.0
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "position": (None, "3 finite numbers (m)"),
+        "yaw": (None, "a finite angle in radians"),
+    }
+
     def __post_init__(self) -> None:
-        _check(len(self.position) == 3 and all(math.isfinite(p) for p in self.position),
-               "initial position", self.position, "3 finite numbers")
+        validate(self, self._RULES)
 
 
 @dataclass(frozen=True)
@@ -160,9 +197,14 @@ class InitialConditions:
     position_noise: float = 0.02
     yaw_noise: float = 0.02
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "position_noise": (lambda v: 0 <= v <= MAX_POSITION_NOISE,
+                           f"a standard deviation in [0, {MAX_POSITION_NOISE}] m"),
+        "yaw_noise": (lambda v: 0 <= v <= math.pi, "a standard deviation in [0, pi] rad"),
+    }
+
     def __post_init__(self) -> None:
-        _check(self.position_noise >= 0, "initial.position_noise", self.position_noise, ">= 0")
-        _check(self.yaw_noise >= 0, "initial.yaw_noise", self.yaw_noise, ">= 0")
+        validate(self, self._RULES, "initial")
 
 
 @dataclass(frozen=True)
@@ -172,9 +214,18 @@ class FlightVolume:
     lower: tuple[float, float, float] = (-8.0, -6.0, -0.05)
     upper: tuple[float, float, float] = (14.0, 6.0, 8.0)
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "lower": (None, "3 finite numbers (m): the observation space's bounds derive from them"),
+        "upper": (None, "3 finite numbers (m): the observation space's bounds derive from them"),
+    }
+
     def __post_init__(self) -> None:
-        _check(all(lo < hi for lo, hi in zip(self.lower, self.upper)), "flight_volume",
-               (self.lower, self.upper), "lower < upper on every axis")
+        validate(self, self._RULES, "flight_volume", self._relations)
+
+    def _relations(self) -> list[Problem]:
+        if all(lo < hi for lo, hi in zip(self.lower, self.upper)):
+            return []
+        return [Problem("flight_volume", (self.lower, self.upper), "lower < upper on every axis")]
 
     def contains(self, p: np.ndarray) -> bool:
         return bool(np.all(p >= self.lower) and np.all(p <= self.upper))
@@ -189,6 +240,11 @@ class Scenario:
     structure-from-motion pipeline takes from odometry as its scale (the paper's external source).
     ``baseline_schedule`` optionally changes it during flight: ``((t0, dy0), (t1, dy1), ...)`` holds
     ``dy_k`` from ``t_k`` on (piecewise constant), ``baseline`` before the first entry.
+
+    Construction refuses what cannot be flown (:mod:`flexrig_env.scenario_checks`): a baseline at
+    which the rotors touch, a start outside the flight volume, inside a cube or on the partner, a
+    reference path or formation slot that leaves the volume, a path faster than the observations
+    represent or more agile than the thrust allows; and warns once of a path through a cube.
     """
 
     name: str = "paper_sinusoid"
@@ -203,18 +259,20 @@ class Scenario:
     quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
     camera: CameraParams = field(default_factory=CameraParams)
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "name": (lambda v: 0 < len(v) <= 200 and v.isprintable(), "a non-empty printable string"),
+        "duration": (lambda v: 0 < v <= MAX_DURATION, f"a finite duration in (0, {MAX_DURATION:g}] seconds"),
+        "baseline": (_positive, "a finite number > 0 metres"),
+        "odometry_noise": (_non_negative, "a finite number >= 0 metres"),
+        "baseline_schedule": (lambda s: all(dy > 0 and t >= 0 for t, dy in s),
+                              "(time >= 0 s, baseline > 0 m) pairs of finite numbers"),
+    }
+
     def __post_init__(self) -> None:
-        _check(math.isfinite(self.duration) and self.duration > 0, "duration", self.duration, "> 0 seconds")
-        _check(math.isfinite(self.baseline) and self.baseline >= 0, "baseline", self.baseline, ">= 0 metres")
-        _check(math.isfinite(self.odometry_noise) and self.odometry_noise >= 0, "odometry_noise",
-               self.odometry_noise, ">= 0 metres")
-        last = -math.inf
-        for entry in self.baseline_schedule:
-            _check(len(entry) == 2, "baseline_schedule", entry, "(time, baseline) pairs")
-            t, dy = entry
-            _check(t > last, "baseline_schedule", self.baseline_schedule, "strictly increasing times")
-            _check(math.isfinite(dy) and dy >= 0, "baseline_schedule", entry, "baselines >= 0")
-            last = t
+        from flexrig_env.scenario_checks import scenario_problems, warn_of_hazards
+
+        validate(self, self._RULES, "", lambda: scenario_problems(self))
+        warn_of_hazards(self)
 
     # -- mission geometry -------------------------------------------------------------------------
     def baseline_at(self, t: float) -> float:
@@ -254,32 +312,30 @@ class Scenario:
 
     # -- serialisation ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return _to_plain(self)
+        return to_plain(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Scenario:
-        """Build a scenario from nested dicts; keys missing take their defaults.
+        """Build a scenario from nested dicts; keys missing take their defaults (a drone's pose
+        given in part keeps the rest of its default pose).
 
         Raises:
-            ValueError: naming the key, the value and what was expected, for an unknown key, a value
-                of the wrong type, or a value out of range.
+            ConfigError: a ``ValueError`` naming, for every problem of the table at once, the key,
+                the value and what was expected: an unknown key, a value of the wrong type, a value
+                out of range, a scenario that cannot be flown.
         """
-        return _from_plain(cls, data, "")
+        return from_plain(cls, data, "")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-            data.pop("run", None)  # a run folder's config.toml: the [run] table is the CLI's
-        except FileNotFoundError:
-            raise ValueError(f"scenario file {str(path)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"scenario file {str(path)!r} is not valid TOML: {exc}") from None
+        """Read a scenario TOML file (a run folder's ``config.toml`` too: its ``[run]`` table is the
+        CLI's and is left out). Raises ``ValueError`` naming the file for every problem."""
+        data = read_toml(path, "scenario file")
+        data.pop("run", None)
         try:
             return cls.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f"scenario file {str(path)!r}: {exc}") from None
+        except ConfigError as exc:
+            raise ConfigError(exc.problems, f"scenario file {str(path)!r}") from None
 
     def to_toml(self) -> str:
         return dump_toml(self.to_dict())
@@ -419,75 +475,23 @@ def resolve_scenario(scenario: Scenario | str | Path | None) -> Scenario:
 
 
 # -- helpers --------------------------------------------------------------------------------------
-def _to_plain(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, tuple):
-        return [_to_plain(v) for v in obj]
-    return obj
-
-
-def _from_plain(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ValueError(f"{where or 'scenario'} = {data!r}: expected a table")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        full = f"{where}.{key}" if where else key
-        if key not in names:
-            raise ValueError(f"unknown key {full!r}; expected one of {sorted(names)}")
-        kwargs[key] = _coerce(hints[key], value, full)
+def read_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
+    """The tables of a TOML file; ``ValueError`` naming the file when it is missing, a directory,
+    unreadable, not UTF-8 or not TOML."""
+    path = Path(path)
+    name = str(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {name!r} is a directory, not a file")
     try:
-        return cls(**kwargs)
-    except ValueError as exc:
-        prefix = f"{where}: " if where and not str(exc).startswith(where) else ""
-        raise ValueError(f"{prefix}{exc}") from None
-
-
-def _coerce(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _from_plain(tp, value, where)
-    if origin is Literal:
-        allowed = typing.get_args(tp)
-        if value not in allowed:
-            raise ValueError(f"{where} = {value!r}: expected one of {list(allowed)}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        errors = []
-        for arg in typing.get_args(tp):
-            try:
-                return _coerce(arg, value, where)
-            except ValueError as exc:
-                errors.append(str(exc))
-        raise ValueError(errors[0])
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where} = {value!r}: expected an array")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ValueError(f"{where} = {value!r}: expected {len(args)} entries")
-        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where} = {value!r}: expected a number")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where} = {value!r}: expected an integer")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where} = {value!r}: expected a string")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where} = {value!r}: expected true or false")
-        return value
-    raise TypeError(f"no TOML conversion for {tp!r} at {where}")  # a programming error, not user input
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{what} {name!r} does not exist") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{what} {name!r} is not UTF-8 text: {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"{what} {name!r} cannot be read: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{what} {name!r} is not valid TOML: {exc}") from None
 
 
 def _toml_value(v: Any) -> str:

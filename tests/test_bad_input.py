@@ -77,15 +77,15 @@ def test_unknown_agent_space():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(obs_type="depth"), "obs_type 'depth'"),
-        (dict(action_type="velocity"), "action_type 'velocity'"),
-        (dict(render_mode="human"), "render_mode 'human'"),
+        (dict(obs_type="depth"), "obs_type = 'depth': expected one of"),
+        (dict(action_type="velocity"), "action_type = 'velocity': expected one of"),
+        (dict(render_mode="human"), "render_mode = 'human': expected None or one of"),
         (dict(control_rate=-5), "control_rate"),
         (dict(control_rate=50.0, physics_dt=0.004), "multiple of the camera rate"),
-        (dict(physics_dt=0.003), "must divide the control period"),
-        (dict(max_cycles=0), "max_cycles"),
-        (dict(reward_weights={"formaton": 1.0}), r"unknown reward weight\(s\) \['formaton'\]"),
-        (dict(perception="lidar"), "perception 'lidar'"),
+        (dict(physics_dt=0.003), "physics_dt = 0.003: expected a time step that divides the control period"),
+        (dict(max_cycles=0), "max_cycles = 0: expected None or an integer >= 1"),
+        (dict(reward_weights={"formaton": 1.0}), r"unknown key 'reward_weights.formaton'"),
+        (dict(perception="lidar"), "perception = 'lidar': expected one of"),
         (dict(scenario="moon_base"), "'moon_base' is neither a built-in name"),
         (dict(scenario=Scenario().replace(baseline=1.0)), None),
     ],
@@ -99,7 +99,7 @@ def test_invalid_configuration_fails_at_construction(kwargs, match):
 
 
 def test_negative_baseline_and_unknown_scenario_key():
-    with pytest.raises(ValueError, match=r"baseline = -1.0: expected >= 0"):
+    with pytest.raises(ValueError, match=r"baseline = -1.0: expected a finite number > 0"):
         Scenario.from_dict({"baseline": -1.0})
     with pytest.raises(ValueError, match=r"unknown key 'path.sped'"):
         Scenario.from_dict({"path": {"sped": 1.0}})

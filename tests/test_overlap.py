@@ -29,7 +29,11 @@ def test_opposite_heading_does_not_overlap():
 
 
 def test_overlap_shrinks_as_the_baseline_grows():
-    values = [_hover_env(follower_offset=(0.0, -b, 0.0))[1]["leader"]["overlap"] for b in (0.25, 1.0, 2.0, 4.0)]
+    values = [_hover_env(follower_offset=(0.0, -b, 0.0))[1]["leader"]["overlap"] for b in (1.0, 2.0, 4.0)]
+    # A 0.25 m rig cannot be flown (the rotors touch; the scenario refuses it), but its cameras can be cast from.
+    env, _ = _hover_env()
+    lead = env.camera_pose("leader")
+    values.insert(0, env.overlap.fraction(env.data, lead, CameraPose(lead.rotation, lead.position + [0, -0.25, 0])))
     assert values[0] > 0.9
     assert all(a > b for a, b in zip(values, values[1:])), values
 

@@ -7,7 +7,7 @@ import pytest
 
 import flexrig_env
 from flexrig_env.assets.world import world_geometry
-from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, WorldSpec, builtin_scenario, resolve_scenario
+from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, WorldSpec, builtin_scenario, resolve_scenario, tomllib
 
 
 def test_toml_round_trip(tmp_path):
@@ -23,12 +23,13 @@ def test_toml_round_trip(tmp_path):
     "text, match",
     [
         ("duration = 10.0\n[path]\nsped = 1.0\n", r"unknown key 'path.sped'; expected one of \['amplitude'"),
-        ("[path]\nspeed = 'fast'\n", r"path.speed = 'fast': expected a number"),
+        ("[path]\nspeed = 'fast'\n", r"path.speed = 'fast': expected a finite speed >= 0"),
         ("[path]\naxis = 'diagonal'\n", r"path.axis = 'diagonal': expected one of \['lateral', 'vertical'\]"),
         ("[camera]\nwidth = 640.5\n", r"camera.width = 640.5: expected an integer"),
-        ("[initial.leader]\nposition = [0.0, 1.0]\n", r"initial.leader.position = \[0.0, 1.0\]: expected 3 entries"),
+        ("[initial.leader]\nposition = [0.0, 1.0]\n",
+         r"initial.leader.position = \[0.0, 1.0\]: expected 3 finite numbers"),
         ("[quadrotor]\nizz = 0.089\n", r"quadrotor: .*triangle inequality"),
-        ("duration = -3.0\n", r"duration = -3.0: expected > 0 seconds"),
+        ("duration = -3.0\n", r"duration = -3.0: expected a finite duration in \(0, 86400\] seconds"),
         ("baseline_schedule = [[5.0, 1.0], [2.0, 2.0]]\n", r"strictly increasing times"),
         ("duration = \n", r"not valid TOML"),
     ],
@@ -136,7 +137,7 @@ def test_path_kinds_start_at_the_leader_and_are_consistent(path):
         np.testing.assert_allclose(v_fd, sc.reference(t)[1], atol=1e-5)
         assert np.linalg.norm(sc.reference(t)[1]) == pytest.approx(path["speed"], rel=1e-6)
     # The TOML round trip keeps the path.
-    assert Scenario.from_dict(__import__("tomllib").loads(sc.to_toml())) == sc
+    assert Scenario.from_dict(tomllib.loads(sc.to_toml())) == sc
 
 
 def test_waypoint_paths_end_and_hold():
@@ -169,4 +170,4 @@ def test_the_documented_default_scenario_is_the_default():
     text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
     block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
     assert block == Scenario().to_toml()
-    assert Scenario.from_dict(__import__("tomllib").loads(block)) == Scenario()
+    assert Scenario.from_dict(tomllib.loads(block)) == Scenario()

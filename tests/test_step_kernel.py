@@ -43,7 +43,7 @@ def _assert_same_outputs(c_env, py_env):
 SCENARIOS = {
     "paper": builtin_scenario("paper_in_formation"),
     "baseline_schedule": dataclasses.replace(builtin_scenario("paper_in_formation"),
-                                             baseline_schedule=((0.3, 2.0), (1.2, 0.5))),
+                                             baseline_schedule=((0.3, 2.0), (1.2, 0.6))),
     "circle": dataclasses.replace(builtin_scenario("paper_in_formation"),
                                   path=PathSpec(kind="circle", radius=3.0, speed=1.0)),
     "waypoints": dataclasses.replace(builtin_scenario("paper_in_formation"),
@@ -195,12 +195,12 @@ def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
 
 
 def test_step_kernel_argument_is_checked():
-    with pytest.raises(ValueError, match="step_kernel 'fortran'"):
+    with pytest.raises(ValueError, match="step_kernel = 'fortran': expected one of"):
         flexrig_env.parallel_env(step_kernel="fortran")
 
 
 def test_baselines_at_matches_baseline_at():
-    sc = Scenario(baseline_schedule=((1.0, 2.0), (2.5, 0.5)))
+    sc = Scenario(baseline_schedule=((1.0, 2.0), (2.5, 0.6)))
     times = np.array([0.0, 0.99, 1.0, 1.7, 2.5, 9.0])
     np.testing.assert_array_equal(sc.baselines_at(times), [sc.baseline_at(t) for t in times])
     assert Scenario().baselines_at(np.zeros((2, 3))).shape == (2, 3)

@@ -14,20 +14,19 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from flexrig_env.assets.world import AGENTS
-from flexrig_env.envs.actuation import ACTION_TYPES, ActionType, Actuation
+from flexrig_env.envs.actuation import ActionType, Actuation
+from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
 from flexrig_env.envs.kernel import ACCEL, EULER, REFS, STATE, TERMS, ReferenceTable, StepKernel, load_library
 from flexrig_env.envs.rewards import (ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights, attitude_term, formation_term,
                                       safety_term)
+from flexrig_env.params import MAX_SPEED
 from flexrig_env.perception.overlap import GeometricOverlap
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
 from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
-OBS_TYPES = ("state", "rgb", "state_rgb")
-PERCEPTION_MODES = (None, "geometric", "sfm")
-STEP_KERNELS = ("auto", "c", "python")
 REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
 # adds about 480 on average (features and block matching, merged along rays), the first ones
@@ -52,7 +51,7 @@ OBS_SIZE = 34
 _FAST_DTYPES = frozenset(np.dtype(t) for t in (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16,
                                                  np.int8, np.uint8, np.uint16, np.uint32, np.uint64))
 OBS_MARGIN = 1.0  # m beyond the flight volume that position bounds allow
-MAX_OBS_SPEED = 30.0  # m/s
+MAX_OBS_SPEED = MAX_SPEED  # m/s (params: reference paths are held below it too)
 MAX_OBS_RATE = 50.0  # rad/s
 
 
@@ -214,65 +213,31 @@ class FlexRigParallelEnv(ParallelEnv):
         overlap_grid: tuple[int, int] = (12, 9),
         step_kernel: Literal["auto", "c", "python"] = "auto",
     ) -> None:
-        self.scenario = resolve_scenario(scenario)
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type {obs_type!r} is not one of {list(OBS_TYPES)}")
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type {action_type!r} is not one of {list(ACTION_TYPES)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
-        if perception not in PERCEPTION_MODES:
-            raise ValueError(f"perception {perception!r} is not one of {list(PERCEPTION_MODES)}")
-        if step_kernel not in STEP_KERNELS:
-            raise ValueError(f"step_kernel {step_kernel!r} is not one of {list(STEP_KERNELS)}")
-        if not (isinstance(control_rate, (int, float)) and math.isfinite(control_rate) and control_rate > 0):
-            raise ValueError(f"control_rate must be a positive number of Hz, got {control_rate!r}")
-        if not (isinstance(physics_dt, (int, float)) and 0 < physics_dt <= 0.02):
-            raise ValueError(f"physics_dt must lie in (0, 0.02] s, got {physics_dt!r}")
-        substeps = (1.0 / control_rate) / physics_dt
-        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
-            raise ValueError(f"physics_dt={physics_dt} must divide the control period 1/{control_rate} s")
-        camera_period = control_rate / self.scenario.camera.rate
-        if abs(camera_period - round(camera_period)) > 1e-6 or round(camera_period) < 1:
-            raise ValueError(f"control_rate={control_rate} Hz must be a multiple of the camera rate "
-                             f"{self.scenario.camera.rate} Hz")
-        if max_cycles is None:
-            max_cycles = int(round(self.scenario.duration * control_rate))
-        if not (isinstance(max_cycles, (int, np.integer)) and max_cycles >= 1):
-            raise ValueError(f"max_cycles must be a positive integer, got {max_cycles!r}")
-        if not (isinstance(safe_distance, (int, float)) and safe_distance >= 0):
-            raise ValueError(f"safe_distance must be >= 0 m, got {safe_distance!r}")
-        if reward_weights is None:
-            reward_weights = RewardWeights()
-        elif isinstance(reward_weights, dict):
-            unknown = set(reward_weights) - set(RewardWeights.__dataclass_fields__)
-            if unknown:
-                raise ValueError(f"unknown reward weight(s) {sorted(unknown)}; expected "
-                                 f"{sorted(RewardWeights.__dataclass_fields__)}")
-            reward_weights = RewardWeights(**reward_weights)
-
-        self.obs_type = obs_type
-        self.action_type = action_type
-        self.control_rate = float(control_rate)
+        self.config = EnvConfig(
+            scenario=resolve_scenario(scenario), obs_type=obs_type, action_type=action_type, control_rate=control_rate,
+            physics_dt=physics_dt, max_cycles=max_cycles, render_mode=render_mode,
+            reward_weights=RewardWeights() if reward_weights is None else reward_weights, safe_distance=safe_distance,
+            perception=perception, odometry_noise=odometry_noise, overlap_grid=overlap_grid, step_kernel=step_kernel)
+        cfg = self.config
+        self.scenario = cfg.scenario
+        self.obs_type = cfg.obs_type
+        self.action_type = cfg.action_type
+        self.control_rate = cfg.control_rate
         self.control_dt = 1.0 / self.control_rate
-        self.substeps = int(round(substeps))
-        self.camera_period = int(round(camera_period))
-        self.max_cycles = int(max_cycles)
-        self.render_mode = render_mode
-        self.reward_weights = reward_weights
-        self.safe_distance = float(safe_distance)
-        self.perception = perception
+        self.substeps = cfg.substeps
+        self.camera_period = cfg.camera_period
+        self.max_cycles = cfg.episode_steps
+        self.render_mode = cfg.render_mode
+        self.reward_weights = cfg.reward_weights
+        self.safe_distance = cfg.safe_distance
+        self.perception = cfg.perception
         self.metadata = {**self.metadata, "render_fps": int(round(self.control_rate))}
 
-        self.sim = FlexRigSim(self.scenario, physics_dt=physics_dt)
-        self.actuation = Actuation(self.scenario.quadrotor, action_type)
-        self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, overlap_grid) \
-            if perception in ("geometric", "sfm") else None
-        if odometry_noise is None:
-            odometry_noise = self.scenario.odometry_noise
-        if not (isinstance(odometry_noise, (int, float)) and odometry_noise >= 0):
-            raise ValueError(f"odometry_noise must be >= 0 m, got {odometry_noise!r}")
-        self.odometry_noise = float(odometry_noise)
+        self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt)
+        self.actuation = Actuation(self.scenario.quadrotor, cfg.action_type)
+        self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, cfg.overlap_grid) \
+            if cfg.perception in ("geometric", "sfm") else None
+        self.odometry_noise = cfg.odometry_sigma
         self.sfm: SfMPipeline | None = None
         self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
         self._map_info: dict[str, Any] = {}
@@ -296,7 +261,7 @@ class FlexRigParallelEnv(ParallelEnv):
         self._heading_quat = yaw_quat(self._path.heading)
         self._obs_low2 = np.tile(self._obs_low, (len(AGENTS), 1))
         self._obs_high2 = np.tile(self._obs_high, (len(AGENTS), 1))
-        self._step_kernel_request = step_kernel
+        self._step_kernel_request = cfg.step_kernel
         self._kernel_rewards: tuple[RewardWeights, float] | None = None
         self._bind_kernel()
 

@@ -28,6 +28,15 @@ class _View(gymnasium.Env):
     def render(self):
         return self.parallel_env.render()
 
+    def _check_can_step(self) -> None:
+        """Gymnasium's own error for a step before reset or after the episode's end (what
+        ``gymnasium.make``'s order enforcing raises), also for a view built directly."""
+        par = self.parallel_env
+        if not par._started:
+            raise gymnasium.error.ResetNeeded("step() called before reset(); call env.reset() first")
+        if not par.agents:
+            raise gymnasium.error.ResetNeeded("step() called after the episode ended; call env.reset()")
+
     def close(self) -> None:
         self.parallel_env.close()
 
@@ -72,6 +81,7 @@ class FollowerEnv(_View):
         return obs["follower"], {**infos["follower"], "leader_info": infos["leader"]}
 
     def step(self, action: Any):
+        self._check_can_step()  # before the leader's policy reads an info that does not exist yet
         leader_action = self.leader_policy.act(self._leader_obs, self._leader_info)
         obs, rewards, terms, truncs, infos = self.parallel_env.step({"leader": leader_action, "follower": action})
         self._leader_obs, self._leader_info = obs["leader"], infos["leader"]
@@ -120,6 +130,7 @@ class PairEnv(_View):
         return self._join(obs), dict(infos)
 
     def step(self, action: Any):
+        self._check_can_step()
         a = np.asarray(action)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")

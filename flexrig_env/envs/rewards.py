@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+
+from flexrig_env.validation import validate
 
 FORMATION_SCALE = 0.5  # m: formation term is exp(-(error / scale)^2)
 ATTITUDE_SCALE = 0.2  # rad: attitude term is exp(-(angle / scale)^2)
@@ -33,9 +35,7 @@ class RewardWeights:
     match_overlap: float = 0.5
 
     def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise ValueError(f"reward weight {name!r} must be a finite number, got {value!r}")
+        validate(self, {}, "reward_weights")
 
     def total(self, terms: dict[str, float]) -> float:
         """The weighted sum of the terms present (the four base terms, and the map terms with SfM)."""

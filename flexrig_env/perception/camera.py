@@ -28,6 +28,18 @@ class CameraPose:
         return cls(np.asarray(cam_xmat, dtype=float).reshape(3, 3) @ MUJOCO_TO_OPENCV,
                    np.asarray(cam_xpos, dtype=float).copy())
 
+    def reason(self) -> str | None:
+        """Why this pose cannot anchor a reconstruction (None when it can): wrong shapes, values that
+        are not finite, or a rotation that is not one."""
+        R, c = np.asarray(self.rotation, dtype=float), np.asarray(self.position, dtype=float)
+        if R.shape != (3, 3) or c.shape != (3,):
+            return f"pose of shapes {R.shape}, {c.shape}; expected (3, 3), (3,)"
+        if not (np.isfinite(R).all() and np.isfinite(c).all()):
+            return "pose not finite"
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            return "pose rotation is not a rotation matrix"
+        return None
+
     def world_to_camera(self, points: np.ndarray) -> np.ndarray:
         """Points (N, 3) in the world to camera coordinates (N, 3)."""
         return (np.asarray(points, dtype=float) - self.position) @ self.rotation

@@ -13,6 +13,7 @@ odometry only, so it runs on recorded images as well as inside the env.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -161,7 +162,7 @@ class SfMPipeline:
         when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`)."""
         start = time.perf_counter()
         self.frames += 1
-        reason = check_image(left) or check_image(right)
+        reason = check_image(left) or check_image(right) or self._odometry_reason(left_pose, baseline, right_pose)
         if reason is not None:
             return FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
         gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
@@ -213,6 +214,19 @@ class SfMPipeline:
         result = self._result(start, tracked, rec, merged, before)
         result.bias = bias_measurement
         return result
+
+    def _odometry_reason(self, left_pose: CameraPose, baseline: float, right_pose: CameraPose | None) -> str | None:
+        """Why the odometry cannot anchor this pair (None when it can): a pose that is not finite
+        or not a rotation, or a baseline that is not a positive length within the mapped depth
+        (longer, every point it triangulates lies beyond ``max_depth``: a keyframe of no points)."""
+        for name, pose in (("left", left_pose), ("right", right_pose)):
+            why = None if pose is None else pose.reason()
+            if why is not None:
+                return f"odometry: the {name} camera's {why}"
+        if not (isinstance(baseline, (int, float, np.floating, np.integer)) and math.isfinite(baseline)
+                and 0 < baseline <= self.max_depth):
+            return f"odometry: baseline {baseline!r} m is not a length in (0, max_depth = {self.max_depth:g}] m"
+        return None
 
     def _bias_estimate(self) -> np.ndarray | None:
         """The current estimate of odometry's relative-attitude bias (rotation vector), or None."""

@@ -91,6 +91,11 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
         return PairReconstruction(False, f"image sizes differ: {left.shape} and {right.shape}")
     if not (np.isfinite(baseline) and baseline > 0):
         return PairReconstruction(False, f"baseline {baseline!r} m from odometry is not positive")
+    why = left_pose.reason()
+    if why is not None:
+        return PairReconstruction(False, f"left camera {why}")
+    if odometry_pose is not None and CameraPose(*(np.asarray(v, dtype=float) for v in odometry_pose)).reason():
+        return PairReconstruction(False, "relative pose from odometry: not a finite rotation and translation")
     fa, fb = detect(left, n_features, grid=feature_grid), detect(right, n_features, grid=feature_grid)
     for name, f in (("left", fa), ("right", fb)):
         if f.reason is not None:

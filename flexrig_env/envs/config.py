@@ -1,0 +1,107 @@
+"""The env's keyword arguments as one frozen, validated record (:class:`EnvConfig`).
+
+Checked the way scenarios are (:mod:`flexrig_env.validation`): NumPy numbers count as numbers,
+``bool`` does not, floats must be finite, and every problem of one call is reported at once with
+the argument's name. The relations to the scenario (the control period against the physics step
+and the camera rate, the episode length against the control period) are checked here too, so that
+a bad value is named where the user set it (a scenario's ``duration``, not ``max_cycles``).
+"""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass, field
+from typing import Literal
+
+from flexrig_env.envs.actuation import ACTION_TYPES
+from flexrig_env.envs.rewards import RewardWeights
+from flexrig_env.scenario import Scenario
+from flexrig_env.validation import Problem, Rule, validate
+
+OBS_TYPES = ("state", "rgb", "state_rgb")
+PERCEPTION_MODES = (None, "geometric", "sfm")
+STEP_KERNELS = ("auto", "c", "python")
+RENDER_MODES = ("rgb_array",)
+MAX_CONTROL_RATE = 10_000.0  # Hz
+MAX_OVERLAP_RAYS = 200  # per image axis
+MAX_PHYSICS_DT = 0.02  # s
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything :class:`~flexrig_env.envs.formation_v0.FlexRigParallelEnv` is configured with
+    besides its scenario (whose docstring documents each argument). ``max_cycles`` and
+    ``odometry_noise`` None take the scenario's duration and noise; :meth:`resolved` fills them."""
+
+    scenario: Scenario
+    obs_type: Literal["state", "rgb", "state_rgb"] = "state"
+    action_type: Literal["thrust_torque", "rotor_speeds", "thrust_rates"] = "thrust_torque"
+    control_rate: float = 100.0
+    physics_dt: float = 0.005
+    max_cycles: int | None = None
+    render_mode: Literal["rgb_array"] | None = None
+    reward_weights: RewardWeights = field(default_factory=RewardWeights)
+    safe_distance: float = 0.4
+    perception: Literal["geometric", "sfm"] | None = "geometric"
+    odometry_noise: float | None = None
+    overlap_grid: tuple[int, int] = (12, 9)
+    step_kernel: Literal["auto", "c", "python"] = "auto"
+
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "obs_type": (None, f"one of {list(OBS_TYPES)}"),
+        "action_type": (None, f"one of {list(ACTION_TYPES)}"),
+        "control_rate": (lambda v: 0 < v <= MAX_CONTROL_RATE, f"a rate in (0, {MAX_CONTROL_RATE:g}] Hz"),
+        "physics_dt": (lambda v: 0 < v <= MAX_PHYSICS_DT, f"a time step in (0, {MAX_PHYSICS_DT}] s"),
+        "max_cycles": (lambda v: v is None or v >= 1, "None or an integer >= 1 (steps)"),
+        "render_mode": (None, f"None or one of {list(RENDER_MODES)}"),
+        "reward_weights": (None, "a RewardWeights or a dict of its fields (formation, attitude, overlap, safety, "
+                                 "coverage, match_overlap)"),
+        "safe_distance": (lambda v: v >= 0, "a finite distance >= 0 (m)"),
+        "perception": (None, f"one of {list(PERCEPTION_MODES)}"),
+        "odometry_noise": (lambda v: v is None or v >= 0, "None or a finite standard deviation >= 0 (m)"),
+        "overlap_grid": (lambda g: all(1 <= n <= MAX_OVERLAP_RAYS for n in g),
+                         f"(columns, rows): 2 integers in [1, {MAX_OVERLAP_RAYS}]"),
+        "step_kernel": (None, f"one of {list(STEP_KERNELS)}"),
+    }
+
+    def __post_init__(self) -> None:
+        validate(self, self._RULES, "", self._relations)
+
+    def _relations(self) -> list[Problem]:
+        problems = []
+        sc = self.scenario
+        substeps = (1.0 / self.control_rate) / self.physics_dt
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            problems.append(Problem("physics_dt", self.physics_dt,
+                                    f"a time step that divides the control period 1/{self.control_rate:g} s"))
+        camera_period = self.control_rate / sc.camera.rate
+        if abs(camera_period - round(camera_period)) > 1e-6 or round(camera_period) < 1:
+            problems.append(Problem("control_rate", self.control_rate,
+                                    f"a multiple of the camera rate {sc.camera.rate:g} Hz"))
+        if self.max_cycles is None and round(sc.duration * self.control_rate) < 1:
+            problems.append(Problem("duration", sc.duration, (
+                f"a scenario duration of at least one control period ({1.0 / self.control_rate:g} s at "
+                f"control_rate = {self.control_rate:g} Hz)")))
+        return problems
+
+    @property
+    def substeps(self) -> int:
+        return int(round((1.0 / self.control_rate) / self.physics_dt))
+
+    @property
+    def camera_period(self) -> int:
+        """Control steps per camera frame."""
+        return int(round(self.control_rate / self.scenario.camera.rate))
+
+    @property
+    def episode_steps(self) -> int:
+        """``max_cycles``, or the scenario's duration in control steps."""
+        if self.max_cycles is not None:
+            return self.max_cycles
+        return int(round(self.scenario.duration * self.control_rate))
+
+    @property
+    def odometry_sigma(self) -> float:
+        """``odometry_noise``, or the scenario's."""
+        return float(self.scenario.odometry_noise if self.odometry_noise is None else self.odometry_noise)
+

@@ -145,13 +145,18 @@ def _sampled(sc: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _cube_hits(sc: Scenario, points: np.ndarray, radius: float) -> list[tuple[int, str]]:
     """(first sample index, column description) for every column that a sphere of ``radius`` at
     some of ``points`` overlaps."""
+    boxes = sc.world.column_boxes()
+    if not boxes:
+        return []
+    lo, hi = (np.array([b[i] for b in boxes]) for i in (0, 1))  # (B, 3) each
+    p = points[:, None, :]
+    gap = np.maximum(np.maximum(lo - p, p - hi), 0.0)  # (N, B, 3): distance outside each box per axis
+    close = np.einsum("nbk,nbk->nb", gap, gap) < radius * radius
     hits = []
-    for c, (lo, hi) in enumerate(sc.world.column_boxes()):
-        gap = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0.0), axis=1)
-        inside = np.flatnonzero(gap < radius)
-        if len(inside):
-            centre = (lo + hi) / 2
-            hits.append((int(inside[0]), f"cube column {c} at ({centre[0]:g}, {centre[1]:g}), {hi[2]:g} m high"))
+    for c in np.flatnonzero(close.any(axis=0)):
+        centre = (lo[c] + hi[c]) / 2
+        hits.append((int(np.argmax(close[:, c])), f"cube column {c} at ({centre[0]:g}, {centre[1]:g}), "
+                                                  f"{hi[c][2]:g} m high"))
     return hits
 
 

@@ -159,6 +159,10 @@ class FlexRigParallelEnv(ParallelEnv):
 
     ## Arguments
 
+    Checked at construction, all at once (:class:`~flexrig_env.envs.config.EnvConfig`, kept as
+    ``env.config``): a bad value raises ``ValueError`` naming the argument, the value and what was
+    expected. NumPy numbers are accepted wherever a number is; ``bool`` is not a number.
+
     - ``scenario``: a :class:`~flexrig_env.scenario.Scenario`, a built-in name or a TOML path.
     - ``obs_type``: ``"state"``, ``"rgb"`` or ``"state_rgb"``.
     - ``action_type``: ``"thrust_torque"``, ``"rotor_speeds"`` or ``"thrust_rates"``.

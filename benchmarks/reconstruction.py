@@ -42,6 +42,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 
+import mujoco
 import numpy as np
 from _common import machine, pin_to_one_core, write_json
 
@@ -171,13 +172,17 @@ def baseline_study() -> dict:
     for b in BASELINES:
         depth_all, err_all, failures = [], [], []
         for x in STUDY_POSITIONS:
-            # Hover facing the cubes: their faces are 4.5 to 8.5 m away, the floor nearer.
-            start = InitialConditions(leader=DronePose((x, 0.0, 2.0), 0.0), follower=DronePose((x, -b, 2.0), 0.0),
+            # Hover facing the cubes: their faces are 4.5 to 8.5 m away, the floor nearer. The
+            # scenario flies at 1 m; the follower is then put at b for the images only (a rig
+            # shorter than 0.5 m cannot be flown, its rotors touch, but its cameras can be rendered).
+            start = InitialConditions(leader=DronePose((x, 0.0, 2.0), 0.0), follower=DronePose((x, -1.0, 2.0), 0.0),
                                       position_noise=0.0, yaw_noise=0.0)
-            sc = flexrig_env.builtin_scenario("hover").replace(baseline=b, path=PathSpec(speed=0.0, amplitude=0.0),
+            sc = flexrig_env.builtin_scenario("hover").replace(baseline=1.0, path=PathSpec(speed=0.0, amplitude=0.0),
                                                                initial=start)
             env = flexrig_env.parallel_env(scenario=sc, perception=None)
             env.reset(seed=0)
+            env.data.qpos[env.sim.handles["follower"].qpos][:3] = (x, -b, 2.0)
+            mujoco.mj_forward(env.model, env.data)
             im = env.camera_images()
             pl = env.camera_pose("leader")
             res = reconstruct_pair(im["leader"], im["follower"], env.intrinsics, env.distortion, b, pl)

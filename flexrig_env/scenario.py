@@ -39,6 +39,8 @@ MAX_DURATION = 86400.0  # s: a day of flight; more is a unit mistake
 MAX_COLUMN_HEIGHT = 100  # cubes
 MAX_GRID = 100  # rows or columns of the generated world
 MAX_POSITION_NOISE = 1.0  # m: a start noise beyond it scatters the drones across the world
+MAX_COORDINATE = 10_000.0  # m: positions, extents and path sizes (beyond: a unit mistake, and float32 observations)
+MAX_SIZE = 100.0  # m: a cube, the grid spacing, the floor texture's tile
 
 
 def _positive(v: float) -> bool:
@@ -47,6 +49,10 @@ def _positive(v: float) -> bool:
 
 def _non_negative(v: float) -> bool:
     return v >= 0
+
+
+def _within(values: tuple[float, ...]) -> bool:
+    return all(abs(v) <= MAX_COORDINATE for v in values)
 
 
 @dataclass(frozen=True)
@@ -75,20 +81,20 @@ class WorldSpec:
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "seed": (_non_negative, "an integer >= 0 (NumPy's seeds are)"),
-        "columns": (lambda cs: all(1 <= c[2] <= MAX_COLUMN_HEIGHT for c in cs),
-                    f"(x, y, height) triples: finite x, y in metres, an integer height in [1, {MAX_COLUMN_HEIGHT}] "
-                    "cubes"),
-        "origin": (None, "2 finite numbers (m)"),
+        "columns": (lambda cs: all(1 <= c[2] <= MAX_COLUMN_HEIGHT and _within(c[:2]) for c in cs),
+                    f"(x, y, height) triples: x, y within {MAX_COORDINATE:g} m, an integer height in "
+                    f"[1, {MAX_COLUMN_HEIGHT}] cubes"),
+        "origin": (_within, f"2 finite numbers within {MAX_COORDINATE:g} m"),
         "rows": (lambda v: 0 <= v <= MAX_GRID, f"an integer in [0, {MAX_GRID}]"),
         "cols": (lambda v: 0 <= v <= MAX_GRID, f"an integer in [0, {MAX_GRID}]"),
-        "spacing": (_positive, "a finite number > 0 (m)"),
+        "spacing": (lambda v: 0 < v <= MAX_SIZE, f"a number in (0, {MAX_SIZE:g}] (m)"),
         "min_height": (lambda v: 1 <= v <= MAX_COLUMN_HEIGHT, f"an integer in [1, {MAX_COLUMN_HEIGHT}]"),
         "max_height": (lambda v: 1 <= v <= MAX_COLUMN_HEIGHT, f"an integer in [1, {MAX_COLUMN_HEIGHT}]"),
         "fill": (lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]"),
-        "cube_size": (_positive, "a finite number > 0 (m)"),
-        "floor_half_size": (_positive, "a finite number > 0 (m)"),
+        "cube_size": (lambda v: 0 < v <= MAX_SIZE, f"a number in (0, {MAX_SIZE:g}] (m)"),
+        "floor_half_size": (lambda v: 0 < v <= MAX_COORDINATE, f"a number in (0, {MAX_COORDINATE:g}] (m)"),
         "texture_size": (lambda v: 16 <= v <= 2048, "an integer in [16, 2048]"),
-        "floor_texture_tile": (_positive, "a finite number > 0 (m)"),
+        "floor_texture_tile": (lambda v: 0 < v <= MAX_SIZE, f"a number in (0, {MAX_SIZE:g}] (m)"),
     }
 
     def __post_init__(self) -> None:
@@ -149,14 +155,15 @@ class PathSpec:
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "speed": (_non_negative, "a finite speed >= 0 (m/s)"),
-        "amplitude": (_non_negative, "a finite number >= 0 (m)"),
+        "amplitude": (lambda v: 0 <= v <= MAX_COORDINATE, f"a number in [0, {MAX_COORDINATE:g}] (m)"),
         "period": (_positive, "a finite number > 0 (s)"),
         "heading": (None, "a finite angle in radians"),
-        "radius": (_positive, "a finite number > 0 (m)"),
-        "waypoints": (None, "(x, y, z) offsets from the start: 3 finite numbers each (m)"),
+        "radius": (lambda v: 0 < v <= MAX_COORDINATE, f"a number in (0, {MAX_COORDINATE:g}] (m)"),
+        "waypoints": (lambda ws: all(_within(w) for w in ws),
+                      f"(x, y, z) offsets from the start: 3 finite numbers each, within {MAX_COORDINATE:g} m"),
         "lanes": (lambda v: 1 <= v <= 1000, "an integer in [1, 1000]"),
-        "lane_length": (_positive, "a finite number > 0 (m)"),
-        "lane_spacing": (_non_negative, "a finite number >= 0 (m)"),
+        "lane_length": (lambda v: 0 < v <= MAX_COORDINATE, f"a number in (0, {MAX_COORDINATE:g}] (m)"),
+        "lane_spacing": (lambda v: 0 <= v <= MAX_COORDINATE, f"a number in [0, {MAX_COORDINATE:g}] (m)"),
     }
 
     def __post_init__(self) -> None:
@@ -176,7 +183,7 @@ class DronePose:
     yaw: float = 0.0
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
-        "position": (None, "3 finite numbers (m)"),
+        "position": (_within, f"3 finite numbers within {MAX_COORDINATE:g} m"),
         "yaw": (None, "a finite angle in radians"),
     }
 
@@ -215,8 +222,10 @@ class FlightVolume:
     upper: tuple[float, float, float] = (14.0, 6.0, 8.0)
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
-        "lower": (None, "3 finite numbers (m): the observation space's bounds derive from them"),
-        "upper": (None, "3 finite numbers (m): the observation space's bounds derive from them"),
+        "lower": (_within, f"3 finite numbers within {MAX_COORDINATE:g} m: the observation space's bounds "
+                           "derive from them"),
+        "upper": (_within, f"3 finite numbers within {MAX_COORDINATE:g} m: the observation space's bounds "
+                           "derive from them"),
     }
 
     def __post_init__(self) -> None:

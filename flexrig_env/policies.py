@@ -82,7 +82,11 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
 
     Each entry: ``seed``, ``steps``, ``return`` and ``reward_terms`` (summed per agent), the formation
     metrics of :func:`~flexrig_env.metrics.formation_metrics` (baseline RMSE, roll/pitch/yaw mean
-    absolute differences, overlap min/mean, ...), the ``termination_reason`` and ``truncated``, with
+    absolute differences, overlap min/mean, ...), the ``termination_reason`` (the leader's, as the
+    env gives it: ``"partner_terminated"`` when the follower failed) and ``truncated``; ``failures``
+    (agent -> that drone's own failure reason or None), ``ended_by`` (the drones whose failure ended
+    the episode, [] when none) and ``outcome``: ``"crashed"`` (a drone failed), ``"completed"`` (the
+    episode ran to its end) or ``"stopped"`` (``max_steps`` reached first); with
     ``perception="sfm"`` the map's size and accuracy (``map``), and the mean compute time per step of
     each agent's policy.
     """
@@ -114,8 +118,12 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
                 for k, v in infos[a]["reward_terms"].items():
                     terms[a][k] = terms[a].get(k, 0.0) + v
             truncated = any(truncs.values())
+        failures = dict(infos["leader"].get("failures") or dict.fromkeys(env.possible_agents))
+        ended_by = [a for a, r in failures.items() if r]
+        outcome = "crashed" if ended_by else ("stopped" if env.agents else "completed")
         entry = {"seed": int(seed), "steps": steps, "return": returns, "reward_terms": terms,
                  "termination_reason": infos["leader"]["termination_reason"], "truncated": truncated,
+                 "failures": failures, "ended_by": ended_by, "outcome": outcome,
                  "compute_ms_per_step": {a: 1e3 * compute[a] / max(steps, 1) for a in compute},
                  **formation_metrics(rec.arrays())}
         sfm = getattr(env, "sfm", None)

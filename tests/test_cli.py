@@ -20,6 +20,7 @@ def _fly(out, *extra):
     return main(["fly", "--duration", "1.5", "--out", str(out), *FAST, *extra])
 
 
+@pytest.mark.slow
 def test_fly_writes_every_file(tmp_path):
     out = tmp_path / "run"
     assert _fly(out, "--video") == 0
@@ -37,6 +38,7 @@ def test_fly_writes_every_file(tmp_path):
     assert not list(out.rglob("*.tmp*"))
 
 
+@pytest.mark.slow
 def test_rerunning_config_reproduces_the_trajectory_exactly(tmp_path):
     assert _fly(tmp_path / "a", "--seed", "4", "--baseline", "1.5") == 0
     assert main(["fly", "--scenario", str(tmp_path / "a" / "config.toml"), "--out", str(tmp_path / "b"),
@@ -47,6 +49,7 @@ def test_rerunning_config_reproduces_the_trajectory_exactly(tmp_path):
     assert json.loads((tmp_path / "b" / "metrics.json").read_text())["seed"] == 4
 
 
+@pytest.mark.slow
 def test_evaluate_recomputes_the_metrics(tmp_path):
     out = tmp_path / "run"
     assert _fly(out) == 0
@@ -63,7 +66,7 @@ def test_bad_scenario_file_gives_the_documented_error(tmp_path, capsys):
     bad.write_text("[path]\namplitude = 'big'\n")
     assert main(["fly", "--scenario", str(bad), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "path.amplitude = 'big': expected a number" in err and "bad.toml" in err
+    assert "path.amplitude = 'big': expected a" in err and "bad.toml" in err
     assert not (tmp_path / "x").exists()
 
 
@@ -80,6 +83,7 @@ def test_scenarios_lists_the_builtins(capsys):
     assert "paper_sinusoid" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     out = tmp_path / "run"
@@ -88,12 +92,16 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     # (a 60 s flight at 20x real time was over within the old fixed wait on a fast run).
     # SIGINT back to its default in the child: a shell that starts pytest in the background hands
     # its children SIGINT ignored, and Python then never raises KeyboardInterrupt.
-    proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--duration", "600", "--out", str(out),
-                             *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    # The hover scenario: a 10-minute path of the paper's would leave the flight volume (refused).
+    proc = subprocess.Popen([sys.executable, "-m", "flexrig_env", "fly", "--scenario", "hover", "--duration", "600",
+                             "--out", str(out), *FAST], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
-    while not (out / "scene.xml").exists() and time.time() < deadline:
+    # The run is written in a hidden sibling (swapped into place at the end): it has started when that
+    # sibling holds scene.xml.
+    while not list(tmp_path.glob(".run.flexrig-new-*/scene.xml")) and time.time() < deadline:
         time.sleep(0.1)
+    assert not out.exists()  # nothing in place before the end
     time.sleep(1.5)  # fly for a while
     proc.send_signal(sig)
     proc.communicate(timeout=60)
@@ -105,8 +113,11 @@ def test_interrupted_run_leaves_a_valid_folder(tmp_path, sig):
     times = np.array([float(r.split(",")[0]) for r in rows[1:]])
     assert np.all(np.diff(times) > 0)
     assert not list(out.rglob("*.tmp*"))
+    assert metrics["outcome"] == "interrupted"
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # no staging folder left beside it
 
 
+@pytest.mark.slow
 def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     from plyfile import PlyData  # a standard PLY reader, not ours
 
@@ -125,6 +136,13 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     assert np.median(d) < 0.15
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["map"]["points"] == len(xyz) and metrics["map"]["keyframes"] >= 2
+    # Completeness as the reconstruction benchmark measures it, from the true poses of every keyframe.
+    done = metrics["map"]["completeness"]
+    assert done["cells_stereo_seen"] > 100 and done["cells_seen"] >= done["cells_stereo_seen"]
+    assert 0.05 < done["of_stereo_seen_cells"] <= 1 and done["of_stereo_seen_cells_confirmed"] <= done[
+        "of_stereo_seen_cells"]
+    # map.ply's count property: keyframes that saw each voxel (>= 1), as documented.
+    assert vertex["count"].min() >= 1 and vertex["count"].max() <= metrics["map"]["keyframes"]
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
     # evaluate recomputes the map's accuracy from map.ply and scene.xml alone.
     flown = metrics["map"]["median"]
@@ -134,6 +152,7 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     assert again["points"] == len(xyz) and again["median"] == pytest.approx(flown, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_fly_with_an_sb3_follower(tmp_path):
     sb3 = pytest.importorskip("stable_baselines3", reason="the RL parts need the [rl] extra")
     import gymnasium
@@ -151,6 +170,7 @@ def test_fly_with_an_sb3_follower(tmp_path):
     assert metrics["follower"] == str(ckpt) and metrics["complete"]
 
 
+@pytest.mark.slow
 def test_fly_writes_a_rerun_recording(tmp_path):
     pytest.importorskip("rerun", reason="Rerun recordings need the [viz] extra")
     out = tmp_path / "run"

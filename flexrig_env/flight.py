@@ -1,0 +1,175 @@
+"""One flight of ``flexrig fly``: the run folder's first files, the episode, and everything written
+after it, whatever ended it (the end, a crash, Ctrl-C or SIGTERM, an error), then the folder swapped
+into place (:class:`~flexrig_env.run_folder.RunFolder`)."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("flexrig")
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_sigterm(signum, frame):  # pragma: no cover - exercised through a subprocess in the tests
+    raise _Stop()
+
+
+def start_folder(path: Path, env, scenario, args, seed, leader, follower, perception, action_type) -> dict:
+    """config.toml and scene.xml, and the video and Rerun writers: everything written before the flight."""
+    import flexrig_env
+    from flexrig_env.assets.export import export_scene
+    from flexrig_env.run_folder import VideoWriter
+    from flexrig_env.runs import atomic_write_text
+    from flexrig_env.scenario import dump_toml
+
+    run_table = {"seed": seed, "leader": leader, "follower": follower, "perception": perception,
+                 "action_type": action_type, "control_rate": env.control_rate, "physics_dt": env.sim.physics_dt,
+                 "flexrig_env": flexrig_env.__version__}
+    config = dump_toml({**scenario.to_dict(), "run": run_table})
+    atomic_write_text(path / "config.toml", config)
+    export_scene(scenario, path, physics_dt=env.sim.physics_dt)
+    setup = {"config_sha256": hashlib.sha256(config.encode()).hexdigest(), "video": None, "recording": None}
+    if args.video:
+        setup["video"] = VideoWriter(path / "cameras.mp4", env.scenario.camera)
+    if args.rerun:
+        from flexrig_env.rerun_log import RerunRecorder
+
+        setup["recording"] = RerunRecorder(path / "run.rrd", env)
+    return setup
+
+
+def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) -> dict[str, Any]:
+    """Fly the episode; write trajectory, metrics and figures whatever happens; swap the folder in."""
+    from flexrig_env.metrics import FlightRecorder
+    from flexrig_env.provenance import SolveTimes
+
+    scenario = env.scenario
+    video, recording = setup["video"], setup["recording"]
+    recorder, solves = FlightRecorder(), SolveTimes()
+    mixer_inputs = {a: np.zeros(4) for a in env.possible_agents}
+    keyframe_poses: list[tuple[Any, Any]] = []
+    outcome, infos, bar = "interrupted", {}, None
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    wall = time.perf_counter()
+    try:
+        obs, infos = env.reset(seed=seed)
+        for pol in policies.values():
+            pol.reset(seed)
+        recorder.record(infos, None, mixer_inputs)
+        if recording is not None:
+            recording.log(0, infos)
+        if not args.quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(scenario.duration, 2), unit="sim s", bar_format="{l_bar}{bar}| {n:.1f}/{total} "
+                       "sim s [{elapsed}<{remaining}{postfix}]")
+        ticks = 0
+        while env.agents:
+            actions = {}
+            for a in env.agents:
+                actions[a] = policies[a].act(obs[a], infos[a])
+                solves.observe(a, policies[a])
+            obs, rewards, _, _, infos = env.step(actions)
+            for a in env.possible_agents:
+                mixer_inputs[a] = env.scenario.quadrotor.mixer @ env.data.ctrl[env.sim.handles[a].actuators]
+            recorder.record(infos, rewards, mixer_inputs)
+            ticks += 1
+            if "map" in infos["leader"] and infos["leader"]["map"]["keyframes"] > len(keyframe_poses):
+                keyframe_poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
+            if video is not None and ticks % env.camera_period == 0:
+                video.add(env.camera_image("leader"), env.camera_image("follower"))
+            if recording is not None:
+                recording.log(ticks, infos)
+            if bar is not None and ticks % 20 == 0:
+                t = infos["leader"]["time"]
+                bar.n = round(t, 2)
+                points = f", map {infos['leader']['map']['points']} pts" if "map" in infos["leader"] else ""
+                bar.set_postfix_str(f"{t / (time.perf_counter() - wall):.1f}x real time, "
+                                    f"overlap {infos['leader']['overlap']:.2f}{points}", refresh=True)
+        failures = infos["leader"].get("failures") or {}
+        outcome = "crashed" if any(failures.values()) else "completed"
+    except (KeyboardInterrupt, _Stop):
+        log.warning("interrupted: writing what was flown so far")
+    except BaseException:
+        outcome = "error"  # a bug: the folder is written with what was flown, then the traceback
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall
+        try:
+            metrics = _write_results(folder.path, env, policies, recorder, solves, keyframe_poses, infos, outcome,
+                                     wall, setup, args, seed, leader, follower)
+        finally:
+            env.close()
+            folder.commit()
+    return metrics
+
+
+def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos, outcome, wall, setup, args,
+                   seed, leader, follower) -> dict[str, Any]:
+    from flexrig_env.metrics import formation_metrics
+    from flexrig_env.provenance import map_completeness, provenance
+    from flexrig_env.runs import save_png, write_csv, write_json
+    from flexrig_env.viz import save_flight_figures
+
+    data = recorder.arrays()
+    if len(recorder):
+        write_csv(path / "trajectory.csv", _trajectory_columns(data))
+    metrics: dict[str, Any] = formation_metrics(data) if len(recorder) > 1 else {}
+    info = infos.get("leader", {})
+    failures = dict(info.get("failures") or dict.fromkeys(env.possible_agents))
+    flown = float(data["time"][-1]) if len(recorder) else 0.0
+    metrics.update({
+        "complete": outcome in ("completed", "crashed"), "outcome": outcome, "failures": failures,
+        "ended_by": [a for a, r in failures.items() if r], "end_time": flown,
+        "termination_reason": info.get("termination_reason"), "samples": len(recorder),
+        "wall_time_s": wall, "real_time_factor": flown / wall if wall > 0 else None,
+        "scenario": env.scenario.name, "seed": seed, "leader": leader, "follower": follower,
+        "paper": {"roll_mad": 0.02, "pitch_mad": 0.02, "yaw_mad": 0.07},
+        "options": {k: v for k, v in vars(args).items() if k != "func"},
+        "config_sha256": setup["config_sha256"], "mpc": solves.report(policies),
+        "provenance": provenance(env, policies)})
+    write_json(path / "metrics.json", metrics)
+    if env.sfm is not None:
+        from flexrig_env.perception.evaluation import map_report
+        from flexrig_env.viz import save_reconstruction_figure
+
+        env.sfm.map.write_ply(path / "map.ply")
+        metrics["map"] = map_report(env.sfm.map, env.world, env.sfm.keyframes)
+        metrics["map"]["completeness"] = map_completeness(env, keyframe_poses)
+        write_json(path / "metrics.json", metrics)
+        save_reconstruction_figure(path / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
+    if len(recorder) > 1:
+        save_flight_figures(path / "figures", data, metrics.get("time_to_formation"), env.world)
+        save_png(path / "figures" / "chase_view.png", env.render())
+    if setup["video"] is not None:
+        setup["video"].close()
+    if setup["recording"] is not None:
+        setup["recording"].close()
+        metrics["rerun_image_frames"] = setup["recording"].frames
+        write_json(path / "metrics.json", metrics)
+    return metrics
+
+
+def _trajectory_columns(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    cols = {"time": data["time"]}
+    for agent in ("leader", "follower"):
+        for key in ("position", "quaternion", "velocity", "inputs"):
+            cols[f"{agent}_{key}"] = data[f"{agent}_{key}"]
+    cols.update({"baseline": data["baseline"], "baseline_reference": data["baseline_reference"],
+                 "overlap": data["overlap"]})
+    return cols
+
+

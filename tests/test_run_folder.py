@@ -11,8 +11,7 @@ import pytest
 
 import flexrig_env.cli as cli
 from flexrig_env.cli import main
-
-FAST = ["--leader", "reference", "--follower", "reference", "--perception", "none", "--quiet", "--duration", "0.5"]
+from flown_run import FAST, flown_once
 
 
 def _strict(path: Path) -> dict:
@@ -24,13 +23,8 @@ def _strict(path: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory) -> Path:
-    """One short run folder, flown once (without its figures, which take seconds to draw and which
-    nothing here reads); tests work on copies (:func:`run`)."""
-    out = tmp_path_factory.mktemp("flown") / "run"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("flexrig_env.viz.save_flight_figures", lambda *a, **k: None)
-        assert main(["fly", "--out", str(out), *FAST]) == 0
-    return out
+    """One short run folder (shared with the property tests); tests work on copies (:func:`run`)."""
+    return flown_once(tmp_path_factory)
 
 
 @pytest.fixture

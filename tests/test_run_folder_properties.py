@@ -17,8 +17,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flexrig_env.cli import main
+from flown_run import flown_once
 
-FAST = ["--leader", "reference", "--follower", "reference", "--perception", "none", "--quiet", "--duration", "0.5"]
 FILES = ("trajectory.csv", "config.toml", "metrics.json", "map.ply", "scene.xml")
 ALWAYS_REFUSED = ("trajectory.csv", "config.toml", "map.ply")  # any cut or loss of these
 FIGURES = ("duration", "samples", "leader_path_rmse", "time_to_formation")
@@ -49,9 +49,7 @@ def _evaluate(folder: Path) -> tuple[int, str]:
 def pristine(tmp_path_factory):
     """A flown run folder with a map, and what evaluate makes of it intact."""
     folder = tmp_path_factory.mktemp("pristine") / "run"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("flexrig_env.viz.save_flight_figures", lambda *a, **k: None)  # seconds nothing here reads
-        assert main(["fly", "--out", str(folder), *FAST]) == 0
+    shutil.copytree(flown_once(tmp_path_factory), folder, symlinks=True)
     _write_map(folder)
     reference = tmp_path_factory.mktemp("reference") / "run"
     shutil.copytree(folder, reference)

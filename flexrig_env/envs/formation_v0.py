@@ -189,7 +189,7 @@ class FlexRigParallelEnv(ParallelEnv):
       observations, rewards, infos, failure checks) runs in a small C library compiled with the
       system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
       step), or in pure Python. ``"auto"`` falls back to Python when there is no compiler;
-      ``"c"`` raises instead. Both give the same results (tested); ``env.step_kernel`` and
+      ``"c"`` raises instead. Both agree to rounding, not bit for bit (qpos within 1e-11 m over 500 steps; tested); ``env.step_kernel`` and
       ``env.step_kernel_status`` say which runs and why.
 
     ## Version History

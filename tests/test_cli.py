@@ -168,6 +168,8 @@ def test_fly_with_an_sb3_follower(tmp_path):
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["follower"] == str(ckpt) and metrics["complete"]
+    versions = metrics["provenance"]["versions"]  # an SB3 policy flew: its libraries are recorded too
+    assert versions["stable-baselines3"] == sb3.__version__ and versions["torch"]
 
 
 @pytest.mark.slow

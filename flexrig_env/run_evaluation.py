@@ -41,7 +41,7 @@ def evaluate_folder(folder: Path) -> dict[str, Any]:
     columns = read_trajectory(traj, TRAJECTORY_COLUMNS)
     n, t = len(columns["time"]), columns["time"]
     rate = float(run["control_rate"])
-    late = np.flatnonzero(np.abs(t - np.arange(n) / rate) > 1e-6)
+    late = np.flatnonzero(np.abs(t - np.arange(n) / rate) > 0.25 / rate)  # a line missing moves by 1 / rate
     if len(late):
         raise ValueError(f"{traj} line {late[0] + 2}: time {t[late[0]]!r}, expected {late[0] / rate!r} at "
                          f"{rate:g} Hz (a line missing or the file damaged)")

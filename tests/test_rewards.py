@@ -48,5 +48,5 @@ def test_overlap_term_is_zero_without_perception():
 
 
 def test_bad_weight_is_rejected():
-    with pytest.raises(ValueError, match="reward weight 'overlap'"):
+    with pytest.raises(ValueError, match=r"reward_weights\.overlap = nan: expected a finite number"):
         RewardWeights(overlap=float("nan"))

@@ -4,6 +4,7 @@ The Python path is the reference: each test puts both on the same state (or the 
 and compares their outputs, so that an error in either shows up as a difference.
 """
 
+import ctypes
 import dataclasses
 
 import mujoco
@@ -13,6 +14,7 @@ import pytest
 import flexrig_env
 from flexrig_env import native
 from flexrig_env.envs import kernel as kernel_module
+from flexrig_env.envs.layout import INFO_LAYOUT
 from flexrig_env.scenario import PathSpec, Scenario, builtin_scenario
 from helpers import hover_action
 
@@ -71,7 +73,7 @@ def test_observations_rewards_and_infos_agree_state_by_state(name):
         compared += 1
     assert compared == 250
     # the reward terms' proximity part is exercised: the drones come closer than 1.5 m
-    assert py_env._compute()[1][49] <= 0.0
+    assert py_env._compute()[1][INFO_LAYOUT["leader_proximity"]] <= 0.0
 
 
 def test_failure_flags_agree_on_bad_states():
@@ -175,9 +177,9 @@ def test_reference_table_follows_the_clock():
     env.data.time = 3.21
     _, info, _ = env._compute()
     pos, vel, acc, _ = env.scenario.reference(3.21)
-    np.testing.assert_allclose(info[32:35], pos, atol=1e-12)
-    np.testing.assert_allclose(info[35:38], vel, atol=1e-12)
-    np.testing.assert_allclose(info[44:47], acc, atol=1e-12)
+    np.testing.assert_allclose(info[INFO_LAYOUT["leader_reference_position"]], pos, atol=1e-12)
+    np.testing.assert_allclose(info[INFO_LAYOUT["path_velocity"]], vel, atol=1e-12)
+    np.testing.assert_allclose(info[INFO_LAYOUT["path_acceleration"]], acc, atol=1e-12)
 
 
 def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
@@ -255,3 +257,39 @@ def test_weights_replaced_mid_episode_apply_at_once():
         assert r["leader"] == pytest.approx(env.reward_weights.total(terms), abs=1e-12)
         rewards.append(r["leader"])
     assert rewards[0] == pytest.approx(rewards[1], abs=1e-12)
+
+
+def test_the_config_struct_and_the_layouts_have_one_definition():
+    lib, status = kernel_module.load_library()
+    assert lib is not None, status
+    assert kernel_module.config_mismatch(lib) is None  # size and every field offset, C against ctypes
+
+    class Shifted(kernel_module.FrConfig):  # a mirror whose fields moved: the check names the first
+        _fields_ = [("extra", ctypes.c_int)]
+
+    assert kernel_module.FrConfig.info.offset != Shifted.extra.offset
+    from flexrig_env.envs import layout
+
+    defines = dict(d[2:].split("=") for d in layout.c_defines())
+    # every field of every layout reaches the compiler, at its offset
+    for prefix, lay in (("OBS", layout.OBS_LAYOUT), ("INFO", layout.INFO_LAYOUT), ("REF", layout.REF_LAYOUT)):
+        for name, sl in lay.items():
+            assert int(defines[f"FR_{prefix}_{name.upper()}"]) == sl.start
+    assert int(defines["FR_INFO"]) == layout.INFO_SIZE == kernel_module.INFO_N
+    # the C source uses no literal offsets into the info vector or the observation any more
+    source = kernel_module.SOURCE.read_text()
+    import re
+
+    assert not re.search(r"inf\[\d+|inf \+ \d+|row\[\d+", source)
+
+
+def test_a_kernel_compiled_without_the_layout_macros_is_refused(tmp_path):
+    from flexrig_env.native import compile_shared, find_compiler
+
+    compiler = find_compiler()
+    if compiler is None:
+        pytest.skip("no C compiler on this machine: nothing to compile")
+    src = tmp_path / "k.c"
+    src.write_text(kernel_module.SOURCE.read_text())
+    failure = compile_shared(compiler, src, tmp_path / "k.so", ["-O0"])
+    assert failure is not None and "layout macros" in failure

@@ -1,12 +1,16 @@
-"""PettingZoo parallel environment: two camera drones forming a flexible stereo rig."""
+"""PettingZoo parallel environment: two camera drones forming a flexible stereo rig.
+
+The class docstring is the specification. The plumbing lives beside it: the arguments
+(``config.py``), the layouts (``layout.py``), the simulation (``core.py``), the actions
+(``actions.py``), the step's arithmetic compiled (``kernel.py``) and in Python (``python_step.py``),
+the map terms (``sfm_task.py``) and the packing of the returned dicts (``returns.py``).
+"""
 
 from __future__ import annotations
 
-import math
 from typing import Any, Literal
 
 import gymnasium
-import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -17,42 +21,17 @@ from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actuation import ActionType, Actuation
 from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
-from flexrig_env.envs.kernel import ACCEL, EULER, REFS, STATE, TERMS, ReferenceTable, StepKernel, load_library
-from flexrig_env.envs.rewards import (ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights, attitude_term, formation_term,
-                                      safety_term)
-from flexrig_env.params import MAX_SPEED
+from flexrig_env.envs.kernel import CompiledStep, ReferenceTable, StepKernel, load_library
+from flexrig_env.envs.layout import INFO_LAYOUT, OBS_LAYOUT, REFERENCE_HORIZONS, STATE_SIZE, state_bounds
+from flexrig_env.envs.python_step import PythonStep
+from flexrig_env.envs.returns import package
+from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights
+from flexrig_env.envs.sfm_task import SfMTask
 from flexrig_env.perception.overlap import GeometricOverlap
-from flexrig_env.perception.pipeline import SfMPipeline
-from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
 from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
-REFERENCE_HORIZONS = (0.0, 0.5, 1.0)  # s: reference positions given ahead in the observation
-# New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
-# adds about 480 on average (features and block matching, merged along rays), the first ones
-# several thousand.
-COVERAGE_VOXELS = 1000
-SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
-SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's
-
-OBS_LAYOUT: dict[str, slice] = {
-    "position": slice(0, 3),
-    "velocity": slice(3, 6),
-    "quaternion": slice(6, 10),
-    "angular_velocity": slice(10, 13),
-    "partner_relative_position": slice(13, 16),
-    "partner_relative_quaternion": slice(16, 20),
-    "reference_relative_position": slice(20, 29),
-    "reference_velocity": slice(29, 32),
-    "reference_yaw": slice(32, 34),
-}
-OBS_SIZE = 34
-# Action dtypes whose cast to float64 cannot overflow (longdouble can): the fast paths take only these.
-_FAST_DTYPES = frozenset(np.dtype(t) for t in (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16,
-                                                 np.int8, np.uint8, np.uint16, np.uint32, np.uint64))
-OBS_MARGIN = 1.0  # m beyond the flight volume that position bounds allow
-MAX_OBS_SPEED = MAX_SPEED  # m/s (params: reference paths are held below it too)
-MAX_OBS_RATE = 50.0  # rad/s
+_STATES = slice(INFO_LAYOUT["leader_state"].start, INFO_LAYOUT["follower_state"].stop)  # both drones', in order
 
 
 class FlexRigParallelEnv(ParallelEnv):
@@ -217,38 +196,30 @@ class FlexRigParallelEnv(ParallelEnv):
         overlap_grid: tuple[int, int] = (12, 9),
         step_kernel: Literal["auto", "c", "python"] = "auto",
     ) -> None:
-        self.config = EnvConfig(
+        self.config = cfg = EnvConfig(
             scenario=resolve_scenario(scenario), obs_type=obs_type, action_type=action_type, control_rate=control_rate,
             physics_dt=physics_dt, max_cycles=max_cycles, render_mode=render_mode,
             reward_weights=RewardWeights() if reward_weights is None else reward_weights, safe_distance=safe_distance,
             perception=perception, odometry_noise=odometry_noise, overlap_grid=overlap_grid, step_kernel=step_kernel)
-        cfg = self.config
         self.scenario = cfg.scenario
-        self.obs_type = cfg.obs_type
-        self.action_type = cfg.action_type
+        self.obs_type, self.action_type, self.perception = cfg.obs_type, cfg.action_type, cfg.perception
         self.control_rate = cfg.control_rate
         self.control_dt = 1.0 / self.control_rate
-        self.substeps = cfg.substeps
-        self.camera_period = cfg.camera_period
-        self.max_cycles = cfg.episode_steps
+        self.substeps, self.camera_period, self.max_cycles = cfg.substeps, cfg.camera_period, cfg.episode_steps
         self.render_mode = cfg.render_mode
-        self.reward_weights = cfg.reward_weights
-        self.safe_distance = cfg.safe_distance
-        self.perception = cfg.perception
+        self.reward_weights, self.safe_distance = cfg.reward_weights, cfg.safe_distance  # replaceable mid-episode
+        self.odometry_noise = cfg.odometry_sigma
         self.metadata = {**self.metadata, "render_fps": int(round(self.control_rate))}
 
         self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt)
         self.actuation = Actuation(self.scenario.quadrotor, cfg.action_type)
         self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, cfg.overlap_grid) \
             if cfg.perception in ("geometric", "sfm") else None
-        self.odometry_noise = cfg.odometry_sigma
-        self.sfm: SfMPipeline | None = None
-        self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
-        self._map_info: dict[str, Any] = {}
+        self._sfm = SfMTask(self.sim.camera_model.K, self.sim.camera_model.dist) if cfg.perception == "sfm" else None
         self.obs_layout = dict(OBS_LAYOUT)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
-        self._obs_low, self._obs_high = self._state_bounds()
+        self._obs_low, self._obs_high = state_bounds(self.scenario.flight_volume)
         self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
         self._action_spaces = {a: spaces.Box(-1.0, 1.0, (4,), np.float32) for a in self.possible_agents}
         self.state_space = spaces.Box(-np.inf, np.inf, (26,), np.float32)
@@ -261,18 +232,13 @@ class FlexRigParallelEnv(ParallelEnv):
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
-        self._lateral = self.scenario.lateral_direction
-        self._heading_quat = yaw_quat(self._path.heading)
-        self._obs_low2 = np.tile(self._obs_low, (len(AGENTS), 1))
-        self._obs_high2 = np.tile(self._obs_high, (len(AGENTS), 1))
         self._step_kernel_request = cfg.step_kernel
-        self._kernel_rewards: tuple[RewardWeights, float] | None = None
-        self._bind_kernel()
+        self._bind_step()
 
-    def _bind_kernel(self) -> None:
-        """Use the compiled step kernel when asked for (``"c"``) or available (``"auto"``)."""
-        self._kernel: StepKernel | None = None
-        self._reference_table: ReferenceTable | None = None
+    def _bind_step(self) -> None:
+        """The step's arithmetic: compiled when asked for (``"c"``) or available (``"auto"``), else Python."""
+        python = PythonStep(self.sim, self.actuation, self._path, self._obs_low, self._obs_high, self.substeps)
+        self._stepper: CompiledStep | PythonStep = python
         if self._step_kernel_request == "python":
             self.step_kernel, self.step_kernel_status = "python", "python (requested)"
             return
@@ -282,46 +248,37 @@ class FlexRigParallelEnv(ParallelEnv):
                 raise RuntimeError(f"step_kernel='c' but the compiled step kernel is {status}")
             self.step_kernel, self.step_kernel_status = "python", f"python (the compiled kernel is {status})"
             return
-        self._kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
-                                  self._lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
-        self._reference_table = ReferenceTable(self._path, self.scenario, REFERENCE_HORIZONS, self.sim.physics_dt,
-                                               self.substeps)
+        kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
+                            self.scenario.lateral_direction, (FORMATION_SCALE, ATTITUDE_SCALE))
+        table = ReferenceTable(self._path, self.scenario, REFERENCE_HORIZONS, self.sim.physics_dt, self.substeps)
         if self.overlap is not None:
-            self._kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
+            kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
+        self._stepper = CompiledStep(kernel, table, self.sim, self.actuation.needs_rate_loop, self.substeps)
         self.step_kernel, self.step_kernel_status = "c", status
 
-    # -- pickling: the kernel holds pointers into this process's MjData ---------------------------
+    @property
+    def _kernel(self) -> StepKernel | None:
+        return self._stepper.kernel if isinstance(self._stepper, CompiledStep) else None
+
+    @property
+    def _reference_table(self) -> ReferenceTable | None:
+        return self._stepper.table if isinstance(self._stepper, CompiledStep) else None
+
+    # -- pickling: the compiled step holds pointers into this process's MjData --------------------
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_kernel"] = state["_reference_table"] = None
+        state["_stepper"] = None
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         if self.step_kernel == "c":
             self._step_kernel_request = "auto"  # a machine without a compiler falls back to Python
-            self._bind_kernel()
-            if self._kernel is not None and self._started:
-                self._configure_kernel()
+        self._bind_step()
+        if self._started and isinstance(self._stepper, CompiledStep):
+            self._stepper.reset(self.reward_weights, self.safe_distance)
 
     # -- spaces -----------------------------------------------------------------------------------
-    def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Finite bounds of the state observation; observations are clipped into them."""
-        vol = self.scenario.flight_volume
-        lo, hi = np.asarray(vol.lower) - OBS_MARGIN, np.asarray(vol.upper) + OBS_MARGIN
-        span = hi - lo
-        parts = {
-            "position": (lo, hi), "velocity": (-MAX_OBS_SPEED, MAX_OBS_SPEED),
-            "quaternion": (-1.0, 1.0), "angular_velocity": (-MAX_OBS_RATE, MAX_OBS_RATE),
-            "partner_relative_position": (-span, span), "partner_relative_quaternion": (-1.0, 1.0),
-            "reference_relative_position": (-np.tile(span, 3), np.tile(span, 3)),
-            "reference_velocity": (-MAX_OBS_SPEED, MAX_OBS_SPEED), "reference_yaw": (-1.0, 1.0),
-        }
-        low, high = np.zeros(OBS_SIZE, np.float32), np.zeros(OBS_SIZE, np.float32)
-        for name, (a, b) in parts.items():
-            low[OBS_LAYOUT[name]], high[OBS_LAYOUT[name]] = a, b
-        return low, high
-
     def _make_observation_space(self) -> spaces.Space:
         state = spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
         cam = self.scenario.camera
@@ -359,6 +316,12 @@ class FlexRigParallelEnv(ParallelEnv):
         return self.sim.world
 
     @property
+    def sfm(self):
+        """The SfM pipeline of this episode (:class:`~flexrig_env.perception.pipeline.SfMPipeline`,
+        its map in ``env.sfm.map``) with ``perception="sfm"`` after a reset; else None."""
+        return None if self._sfm is None else self._sfm.pipeline
+
+    @property
     def intrinsics(self) -> np.ndarray:
         """Intrinsic matrix K (3, 3) of both onboard cameras (OpenCV convention)."""
         return self.sim.camera_model.K.copy()
@@ -384,67 +347,37 @@ class FlexRigParallelEnv(ParallelEnv):
         self._steps = 0
         self._started = True
         self._failures = dict.fromkeys(self.possible_agents)
-        if self._kernel is not None:
-            self._configure_kernel()
-        if self.perception == "sfm":
-            self.sfm = SfMPipeline(self.sim.camera_model.K, self.sim.camera_model.dist)
-            self._sfm_terms = {"coverage": 0.0, "match_overlap": 0.0}
-            self._map_info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
+        if isinstance(self._stepper, CompiledStep):
+            self._stepper.reset(self.reward_weights, self.safe_distance)
+        if self._sfm is not None:
+            self._sfm.reset()
         self._camera_tick()
         obs_array, info, _ = self._compute()
-        obs, _, infos = self._package(obs_array, info, {a: None for a in self.possible_agents})
+        obs, _, infos = self._package(obs_array, info, dict.fromkeys(self.possible_agents))
         return obs, infos
-
-    def _configure_kernel(self) -> None:
-        self._configure_rewards()
-        self._kernel.sync_warnings()
-
-    def _configure_rewards(self) -> None:
-        w = self.reward_weights
-        self._kernel.configure((w.formation, w.attitude, w.overlap, w.safety), self.safe_distance)
-        self._kernel_rewards = (w, self.safe_distance)  # what the kernel holds (a user may replace them)
 
     def step(self, actions: dict[str, Any]):
         if not self._started:
             raise RuntimeError("step() called before reset(); call env.reset() first")
         if not self.agents:
             raise RuntimeError("step() called after the episode ended (every agent is done); call env.reset()")
-        sim = self.sim
-        kernel = self._kernel
-        if kernel is not None:
-            self._stage(actions, kernel)  # raises before anything changes; writes the thrusts
-            if self.actuation.needs_rate_loop:  # the rate loop reads the body rates every substep
-                mujoco.mj_step(sim.model, sim.data)
-                for _ in range(self.substeps - 1):
-                    kernel.actuate()
-                    mujoco.mj_step(sim.model, sim.data)
-            else:
-                mujoco.mj_step(sim.model, sim.data, nstep=self.substeps)
-        else:
-            actions_array = self._validate(actions)  # raises before anything changes
-            if self.actuation.needs_rate_loop:
-                for _ in range(self.substeps):
-                    rates = sim.data.qvel[sim.qvel_index[:, 3:]]
-                    sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, rates))
-                    sim.step(1)
-            else:
-                sim.set_all_rotor_thrusts(self.actuation.rotor_thrusts(actions_array, None))
-                sim.step(self.substeps)
+        self._stepper.advance(actions, self.agents)  # raises before anything changes
         self._steps += 1
         if self._steps % self.camera_period == 0:
             self._camera_tick()
 
         obs_array, info, flags = self._compute()
+        sim = self.sim
         failed = False
         if flags or sim.data.ncon:
-            rows = info[:2 * STATE].reshape(2, STATE)
-            failures = sim.classify(flags, rows[:, :7], rows[:, 7:])
+            rows = info[_STATES].reshape(2, STATE_SIZE)
+            failures = sim.classify(flags, rows[:, :7], rows[:, 7:])  # qpos (position, quaternion), qvel
             failed = any(r is not None for r in failures.values())
         if failed:
             reasons = {a: failures[a] or "partner_terminated" for a in self.possible_agents}
             self._failures = dict(failures)
         else:
-            reasons = {a: None for a in self.possible_agents}
+            reasons = dict.fromkeys(self.possible_agents)
         obs, rewards, infos = self._package(obs_array, info, reasons)
         terminations = {a: failed for a in self.possible_agents}
         truncated = (not failed) and self._steps >= self.max_cycles
@@ -453,100 +386,30 @@ class FlexRigParallelEnv(ParallelEnv):
             self.agents = []
         return obs, rewards, terminations, truncations, infos
 
-    def _stage(self, actions: dict[str, Any], kernel: StepKernel) -> None:
-        """Put both actions into the kernel and write the rotor thrusts; raises on bad input (as
-        :meth:`_validate`) with nothing written."""
-        lead, follow = AGENTS
-        if type(actions) is dict and len(actions) == 2:  # fast path: two real-valued (4,) arrays
-            a0, a1 = actions.get(lead), actions.get(follow)
-            if (type(a0) is np.ndarray and type(a1) is np.ndarray and a0.shape == (4,) and a1.shape == (4,)
-                    and a0.dtype in _FAST_DTYPES and a1.dtype in _FAST_DTYPES):
-                staged = kernel.actions
-                staged[0] = a0
-                staged[1] = a1
-                if kernel.actuate():
-                    return
-        kernel.actions[:] = self._validate(actions)  # raises with the reason
-        if not kernel.actuate():
-            raise RuntimeError("the step kernel refused actions that passed validation")
+    def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """The state observations (2, 34) float32, the info vector (``layout.INFO_LAYOUT``) and the
+        failure flags, all fresh, by the compiled kernel or by the same arithmetic in Python."""
+        return self._stepper.observe(self._overlap_value, self.reward_weights, self.safe_distance)
 
-    def _validate(self, actions: dict[str, Any]) -> np.ndarray:
-        """The actions as a (2, 4) float64 array in agent order, clipped to [-1, 1]; raises on bad input."""
-        if not isinstance(actions, dict):
-            raise ValueError(f"actions must be a dict from agent to action, got {type(actions).__name__}")
-        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
-            unknown = [a for a in actions if a not in self.agents]
-            if unknown:
-                raise ValueError(f"actions for unknown or finished agent(s) {unknown}; active agents are {self.agents}")
-            missing = [a for a in self.agents if a not in actions]
-            raise ValueError(f"no action for agent(s) {missing}; every active agent must act each step")
-        raw = [actions[a] for a in self.agents]
-        ok = all(type(r) is np.ndarray and r.dtype in _FAST_DTYPES for r in raw)
-        if ok:  # fast path: arrays whose cast to float64 is exact or rounds (never overflows)
-            try:
-                stacked = np.array(raw, dtype=np.float64)
-                ok = stacked.shape == (len(self.agents), 4) and bool(np.isfinite(stacked).all())
-            except ValueError:  # ragged
-                ok = False
-        if not ok:
-            for agent in self.agents:
-                self._check_one(agent, actions[agent])
-            stacked = np.array([np.asarray(actions[a]) for a in self.agents], dtype=np.float64)
-        np.maximum(stacked, -1.0, out=stacked)
-        return np.minimum(stacked, 1.0, out=stacked)
-
-    @staticmethod
-    def _check_one(agent: str, raw: Any) -> None:
-        try:
-            a = np.asarray(raw)
-        except Exception as exc:  # ragged sequences and the like
-            raise ValueError(f"action for {agent!r} is not an array: {exc}") from None
-        if a.dtype.kind not in "fiu":
-            raise ValueError(f"action for {agent!r} has dtype {a.dtype}; expected a real number array")
-        if a.shape != (4,):
-            raise ValueError(f"action for {agent!r} has shape {a.shape}; expected (4,)")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
-        with np.errstate(over="ignore"):  # a longdouble beyond float64's range would become inf
-            if not np.isfinite(a.astype(np.float64)).all():
-                raise ValueError(f"action for {agent!r} holds values beyond float64's range: {a.tolist()}")
+    def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
+        task = self._sfm
+        return package(state_obs, info, reasons, self._failures, obs_type=self.obs_type, images=self._images,
+                       heading=self._path.heading, overlap=self._overlap_value, weights=self.reward_weights,
+                       map_terms=None if task is None else task.terms, map_info=None if task is None else task.info,
+                       time=self.sim.time)
 
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:
         tick = self._steps // self.camera_period
-        if self._kernel is not None and self.overlap is not None:
-            self._overlap_value = self._kernel.overlap_fraction()
-        elif self.overlap is not None:
-            self._overlap_value = self.overlap.fraction(self.sim.data, self.sim.camera_pose("leader"),
-                                                        self.sim.camera_pose("follower"))
-        if self.obs_type != "state" or self.sfm is not None:
+        if self.overlap is not None:
+            kernel = self._kernel
+            self._overlap_value = kernel.overlap_fraction() if kernel is not None else self.overlap.fraction(
+                self.sim.data, self.sim.camera_pose("leader"), self.sim.camera_pose("follower"))
+        if self.obs_type != "state" or self._sfm is not None:
             self._render_images(tick)
-        if self.sfm is not None:
-            self._sfm_step()
-
-    def _sfm_step(self) -> None:
-        """Run the SfM pipeline on this camera tick with odometry (the true camera poses; the baseline
-        length perturbed by ``odometry_noise``): the paper's external scale source, made explicit."""
-        lead, fol = self.sim.state("leader"), self.sim.state("follower")
-        slot = lead.position + self.scenario.formation_offset(self.sim.time)
-        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(SFM_MAX_ANGLE / 2)
-        if np.linalg.norm(fol.position - slot) > SFM_MAX_SLOT_ERROR or not aligned:
-            # The paper activates the sensor once the drones fly in formation with the same attitude.
-            self._sfm_terms = {"coverage": 0.0, "match_overlap": self._map_info["match_overlap"]}
-            self._map_info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
-            return
-        pl, pf = self.sim.camera_pose("leader"), self.sim.camera_pose("follower")
-        baseline = float(np.linalg.norm(pf.position - pl.position))
-        if self.odometry_noise > 0:
-            baseline = max(1e-3, baseline + float(self._np_random.normal(0.0, self.odometry_noise)))
-        res = self.sfm.process(self._images["leader"], self._images["follower"], pl, baseline, right_pose=pf)
-        coverage = min(1.0, res.new_voxels / COVERAGE_VOXELS) if res.keyframe else 0.0
-        if res.reconstruction is not None:
-            detected = max(1, self.sfm.n_features)
-            self._map_info["match_overlap"] = min(1.0, res.inliers / detected)
-        self._sfm_terms = {"coverage": coverage, "match_overlap": self._map_info["match_overlap"]}
-        self._map_info.update({"points": res.map_points, "keyframes": self.sfm.keyframes,
-                               "last_reason": res.reason, "keyframe": res.keyframe, "new_voxels": res.new_voxels})
+        if self._sfm is not None:
+            self._sfm.camera_tick(self.sim, self.scenario.formation_offset(self.sim.time), self._images,
+                                  self._np_random, self.odometry_noise)
 
     def _render_images(self, tick: int) -> None:
         self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
@@ -585,116 +448,6 @@ class FlexRigParallelEnv(ParallelEnv):
             s = self.sim.state(a)
             parts += [s.position, s.velocity, s.quaternion, s.angular_velocity]
         return np.concatenate(parts).astype(np.float32)
-
-    # -- observations, rewards, infos -------------------------------------------------------------
-    def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
-        """The state observations (2, 34) float32, the info vector (the kernel's layout, see
-        ``envs/kernel.py``) and the failure flags of :meth:`FlexRigSim.failure_flags`, all fresh,
-        by the compiled kernel or by the same arithmetic in Python."""
-        kernel = self._kernel
-        if kernel is None:
-            return self._compute_python()
-        if self._kernel_rewards[0] is not self.reward_weights or self._kernel_rewards[1] != self.safe_distance:
-            self._configure_rewards()
-        flags = kernel.observe(self._reference_table.address(self.sim.data.time), self._overlap_value)
-        return kernel.obs.copy(), kernel.info.copy(), flags
-
-    def _compute_python(self) -> tuple[np.ndarray, np.ndarray, int]:
-        """:meth:`_compute` in Python: the reference the compiled kernel is tested against.
-
-        Small vectors as Python floats (cheaper than NumPy calls on 3-vectors)."""
-        qpos, qvel = self.sim.states()
-        flags = self.sim.failure_flags(qpos, qvel)
-        t = self.sim.time
-        sc = self.scenario
-        (lx, ly, lz, *ql), (fx, fy, fz, *qf) = qpos.tolist()
-        (lvx, lvy, lvz, *lw), (fvx, fvy, fvz, *fw) = qvel.tolist()
-        euler = (euler_from_quat(ql), euler_from_quat(qf))
-        leader_yaw = euler[0][2]
-        heading = self._path.heading
-
-        path, path_vel, path_acc = self._path.sample(t, REFERENCE_HORIZONS)
-        px0, py0, pz0 = path[0]
-        lat = self._lateral
-        dys = [sc.baseline_at(t + h) for h in REFERENCE_HORIZONS] if sc.baseline_schedule \
-            else [sc.baseline] * len(REFERENCE_HORIZONS)
-        ref_l = path
-        ref_f = [[lx + x - px0 + dy * lat[0], ly + y - py0 + dy * lat[1], lz + z - pz0 + dy * lat[2]]
-                 for (x, y, z), dy in zip(path, dys)]
-        rows = []
-        for (x, y, z), q, vel, w, (ox, oy, oz), qo, ref, rvel, ryaw in (
-            ((lx, ly, lz), ql, (lvx, lvy, lvz), lw, (fx, fy, fz), qf, ref_l, path_vel, heading),
-            ((fx, fy, fz), qf, (fvx, fvy, fvz), fw, (lx, ly, lz), ql, ref_f, (lvx, lvy, lvz), leader_yaw),
-        ):
-            rel_ref = [c for (rx, ry, rz) in ref for c in (rx - x, ry - y, rz - z)]
-            rows.append([x, y, z, *vel, *q, *w, ox - x, oy - y, oz - z, *quat_conj_mul(q, qo), *rel_ref, *rvel,
-                         math.cos(ryaw), math.sin(ryaw)])
-        state_obs = np.array(rows, dtype=np.float32)
-        np.maximum(state_obs, self._obs_low2, out=state_obs)  # two ufuncs: cheaper than np.clip
-        np.minimum(state_obs, self._obs_high2, out=state_obs)
-
-        hq = self._heading_quat
-        cos_half = (abs(ql[0] * hq[0] + ql[1] * hq[1] + ql[2] * hq[2] + ql[3] * hq[3]),
-                    abs(qf[0] * ql[0] + qf[1] * ql[1] + qf[2] * ql[2] + qf[3] * ql[3]))
-        errors = (math.dist((lx, ly, lz), ref_l[0]), math.dist((fx, fy, fz), ref_f[0]))
-        distance = math.dist((lx, ly, lz), (fx, fy, fz))
-        safety = safety_term(False, distance, self.safe_distance)
-        scalars = []
-        for k in range(len(AGENTS)):
-            scalars += [formation_term(errors[k]), attitude_term(2.0 * math.acos(min(1.0, cos_half[k]))), safety]
-        weights, overlap = self.reward_weights, self._overlap_value
-        rewards = [weights.total({"formation": scalars[3 * k], "attitude": scalars[3 * k + 1], "overlap": overlap,
-                                  "safety": safety}) for k in range(len(AGENTS))]
-        info = np.array([*qpos[0].tolist(), *qvel[0].tolist(), *qpos[1].tolist(), *qvel[1].tolist(),
-                         *euler[0], *euler[1], *ref_l[0], *path_vel, *ref_f[0], lvx, lvy, lvz, *path_acc,
-                         *scalars, *rewards, distance, leader_yaw, dys[0]])
-        return state_obs, info, flags
-
-    def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
-        """The observation, reward and info dicts of both agents from :meth:`_compute`'s arrays.
-
-        The infos hold views of ``info`` (fresh every step, so safe to keep)."""
-        f0, a0, s0, f1, a1, s1, r0, r1, distance, leader_yaw, dy = info[TERMS:].tolist()
-        base = ((f0, a0, s0, r0), (f1, a1, s1, r1))
-        heading = self._path.heading
-        overlap = self._overlap_value
-        weights = self.reward_weights
-        sfm_terms = self._sfm_terms if self.sfm is not None else None
-        t = self.sim.time
-        accel = info[ACCEL:ACCEL + 3]
-        failures = self._failures
-        obs, rewards, infos = {}, {}, {}
-        for k, agent in enumerate(AGENTS):
-            if self.obs_type == "state":
-                obs[agent] = state_obs[k]
-            elif self.obs_type == "rgb":  # a copy: callers keep what they are given
-                obs[agent] = self._images[agent].copy()
-            else:
-                obs[agent] = {"state": state_obs[k], "rgb": self._images[agent].copy()}
-            reason = reasons[agent]
-            formation, attitude, safety, reward = base[k]
-            terms = {"formation": formation, "attitude": attitude, "overlap": overlap, "safety": safety}
-            if reason is not None and reason != "partner_terminated":
-                terms["safety"] = safety - 1.0  # safety_term(True, ...)
-                reward = None
-            if sfm_terms is not None:
-                terms.update(sfm_terms)
-                reward = None
-            rewards[agent] = weights.total(terms) if reward is None else reward
-            s, o, r = STATE * k, STATE * (1 - k), REFS + 6 * k
-            infos[agent] = {
-                "position": info[s:s + 3], "quaternion": info[s + 3:s + 7], "velocity": info[s + 7:s + 10],
-                "angular_velocity": info[s + 10:s + 13], "euler": info[EULER + 3 * k:EULER + 3 * k + 3],
-                "reference": {"position": info[r:r + 3], "velocity": info[r + 3:r + 6], "acceleration": accel,
-                              "yaw": heading if k == 0 else leader_yaw},
-                "partner": {"position": info[o:o + 3], "quaternion": info[o + 3:o + 7],
-                            "velocity": info[o + 7:o + 10], "angular_velocity": info[o + 10:o + 13]},
-                "reward_terms": terms, "termination_reason": reason, "failures": dict(failures),
-                "overlap": overlap, "baseline": distance, "baseline_reference": dy, "time": t,
-            }
-            if sfm_terms is not None:
-                infos[agent]["map"] = dict(self._map_info)
-        return obs, rewards, infos
 
 
 def parallel_env(**kwargs: Any) -> FlexRigParallelEnv:

@@ -2,8 +2,9 @@
 
 A state-only step spends most of its time in Python arithmetic on a few dozen numbers (thrusts,
 observations, rewards, failure checks), not in MuJoCo. The kernel does that arithmetic in one call
-before and one after the physics; the pure-Python path in ``formation_v0`` stays, as the reference
-that tests compare against and as the fallback where no C compiler exists.
+before and one after the physics (:class:`CompiledStep`); the pure-Python step beside it
+(``python_step.py``) stays, as the reference that tests compare against and as the fallback where
+no C compiler exists.
 
 The library is built on first use with the system compiler and cached (``$FLEXRIG_CACHE/kernel``,
 keyed by a hash of the source), like the MPC's generated solver.
@@ -17,19 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
+import mujoco
+
+from flexrig_env.envs.actions import fast_pair, validate_actions
+from flexrig_env.envs.layout import AGENTS_N, INFO_SIZE, OBS_SIZE, REF_LAYOUT, REF_SIZE, REFERENCE_HORIZONS, c_defines
 from flexrig_env.native import load_c_library
 
 SOURCE = Path(__file__).with_name("step_kernel.c")
-AGENTS_N = 2
-OBS_N = 34
-HORIZONS_N = 3
-REF_COLS = 19  # time, path positions (3 horizons x 3), path velocity, path acceleration, baselines (3)
-INFO_N = 58
+OBS_N, INFO_N, REF_COLS, HORIZONS_N = OBS_SIZE, INFO_SIZE, REF_SIZE, len(REFERENCE_HORIZONS)
+_TIME = REF_LAYOUT["time"].start
 MAX_WARNINGS = 8
 ACTION_CODES = {"thrust_torque": 0, "rotor_speeds": 1, "thrust_rates": 2}
-# Offsets in the info vector (step_kernel.c's header says the same).
-STATE = 13  # per drone: position 3, quaternion 4, velocity 3, body rates 3
-EULER, REFS, ACCEL, TERMS = 26, 32, 44, 47  # TERMS: the 11 scalars, see the C header
 
 
 class FrConfig(ctypes.Structure):
@@ -67,12 +66,13 @@ def load_library() -> tuple[ctypes.PyDLL | None, str]:
 
 
 def _build() -> tuple[ctypes.PyDLL | None, str]:
-    lib, status = load_c_library(SOURCE, "kernel", ["-O2", "-fno-fast-math"])  # IEEE arithmetic, as Python's
+    # IEEE arithmetic, as Python's; the layouts' offsets as macros
+    lib, status = load_c_library(SOURCE, "kernel", ["-O2", "-fno-fast-math", *c_defines()])
     if lib is None:
         return None, status
-    lib.fr_config_size.restype = ctypes.c_long
-    if lib.fr_config_size() != ctypes.sizeof(FrConfig):
-        return None, f"unavailable: the library does not match FrConfig ({status})"
+    mismatch = config_mismatch(lib)
+    if mismatch is not None:
+        return None, f"unavailable: the library does not match FrConfig: {mismatch} ({status})"
     ptr = ctypes.POINTER(FrConfig)
     lib.fr_actuate.argtypes, lib.fr_actuate.restype = [ptr], ctypes.c_int
     lib.fr_sync_warnings.argtypes, lib.fr_sync_warnings.restype = [ptr], None
@@ -83,6 +83,21 @@ def _build() -> tuple[ctypes.PyDLL | None, str]:
     lib.fr_overlap_targets.restype = i
     lib.fr_overlap_count.argtypes, lib.fr_overlap_count.restype = [vp, vp, vp, i, ctypes.c_double], i
     return lib, status
+
+
+def config_mismatch(lib: ctypes.PyDLL) -> str | None:
+    """Where the library's FrConfig differs from the ctypes mirror (its size, then every field's
+    offset, in declaration order), or None."""
+    lib.fr_config_size.restype = ctypes.c_long
+    lib.fr_config_offset.restype, lib.fr_config_offset.argtypes = ctypes.c_long, [ctypes.c_int]
+    if lib.fr_config_size() != ctypes.sizeof(FrConfig):
+        return f"size {lib.fr_config_size()} vs {ctypes.sizeof(FrConfig)}"
+    for i, (name, _) in enumerate(FrConfig._fields_):
+        if lib.fr_config_offset(i) != getattr(FrConfig, name).offset:
+            return f"field {name!r} at {lib.fr_config_offset(i)} vs {getattr(FrConfig, name).offset}"
+    if lib.fr_config_offset(len(FrConfig._fields_)) != -1:
+        return "the library has more fields"
+    return None
 
 
 def _address(array: np.ndarray) -> int:
@@ -233,7 +248,7 @@ class ReferenceTable:
     def address(self, time: float) -> int:
         """The address of the row for the clock reading ``time`` (a step after the last, or a new start)."""
         k = self._next
-        if k >= len(self._rows) or self._rows[k, 0] != time:
+        if k >= len(self._rows) or self._rows[k, _TIME] != time:
             self._fill(time)
             k = 0
         self._next = k + 1
@@ -247,10 +262,10 @@ class ReferenceTable:
         pos, _, _, _ = self.path(th)
         _, vel, acc, _ = self.path(times)
         rows = np.empty((len(times), REF_COLS))
-        rows[:, 0] = times
-        rows[:, 1:10] = pos.reshape(len(times), 9)
-        rows[:, 10:13], rows[:, 13:16] = vel, acc
-        rows[:, 16:19] = self.scenario.baselines_at(th)
+        rows[:, REF_LAYOUT["time"]] = times[:, None]
+        rows[:, REF_LAYOUT["path_position"]] = pos.reshape(len(times), -1)
+        rows[:, REF_LAYOUT["path_velocity"]], rows[:, REF_LAYOUT["path_acceleration"]] = vel, acc
+        rows[:, REF_LAYOUT["baseline"]] = self.scenario.baselines_at(th)
         self._rows = np.ascontiguousarray(rows)
         self._base = _address(self._rows)
         self._next = 0
@@ -261,3 +276,51 @@ class ReferenceTable:
         state["_rows"], state["_next"], state["_base"] = np.zeros((0, REF_COLS)), 0, 0
         return state
 
+
+
+class CompiledStep:
+    """What :class:`~flexrig_env.envs.python_step.PythonStep` does, through the compiled kernel:
+    :meth:`advance` (actions to thrusts, physics) and :meth:`observe` (the state to observations,
+    the info vector and failure flags), with the reference rows from a :class:`ReferenceTable`."""
+
+    def __init__(self, kernel: StepKernel, table: ReferenceTable, sim, needs_rate_loop: bool, substeps: int) -> None:
+        self.kernel, self.table, self.sim = kernel, table, sim
+        self.needs_rate_loop, self.substeps = needs_rate_loop, substeps
+        self._rewards: tuple = (None, None)  # the weights and safe distance the kernel holds
+
+    def reset(self, weights, safe_distance: float) -> None:
+        self._configure(weights, safe_distance)
+        self.kernel.sync_warnings()
+
+    def _configure(self, weights, safe_distance: float) -> None:
+        w = weights
+        self.kernel.configure((w.formation, w.attitude, w.overlap, w.safety), safe_distance)
+        self._rewards = (w, safe_distance)  # a user may replace them mid-episode
+
+    def advance(self, actions, agents: list[str]) -> None:
+        """Stage both actions and write the thrusts (raising on bad input with nothing written), then
+        step the physics."""
+        kernel, sim = self.kernel, self.sim
+        pair = fast_pair(actions, agents)
+        staged = kernel.actions
+        if pair is not None:  # the common case: the kernel checks finiteness itself
+            staged[0] = pair[0]
+            staged[1] = pair[1]
+        if pair is None or not kernel.actuate():
+            staged[:] = validate_actions(actions, agents)  # raises with the reason
+            if not kernel.actuate():
+                raise RuntimeError("the step kernel refused actions that passed validation")
+        if self.needs_rate_loop:  # the rate loop reads the body rates every substep
+            mujoco.mj_step(sim.model, sim.data)
+            for _ in range(self.substeps - 1):
+                kernel.actuate()
+                mujoco.mj_step(sim.model, sim.data)
+        else:
+            mujoco.mj_step(sim.model, sim.data, nstep=self.substeps)
+
+    def observe(self, overlap: float, weights, safe_distance: float) -> tuple[np.ndarray, np.ndarray, int]:
+        if self._rewards[0] is not weights or self._rewards[1] != safe_distance:
+            self._configure(weights, safe_distance)
+        kernel = self.kernel
+        flags = kernel.observe(self.table.address(self.sim.data.time), overlap)
+        return kernel.obs.copy(), kernel.info.copy(), flags

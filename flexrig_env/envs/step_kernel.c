@@ -6,23 +6,31 @@
  * this file holds no physical numbers. It reads and writes MjData's qpos, qvel, ctrl and warning
  * arrays through pointers that Python takes from the bound MjData, and calls no MuJoCo function.
  *
- * Layouts (kept in step with flexrig_env/envs/kernel.py):
- *   reference row: time, path position at the three horizons (9), path velocity (3), path
- *                  acceleration (3), baseline at the three horizons (3)
- *   info:          per drone k at 13 k: position (3), quaternion (4), velocity (3), body rates (3);
- *                  26: euler of both (6); 32: leader reference position, path velocity; 38: follower
- *                  reference position, leader velocity; 44: path acceleration; 47: formation,
- *                  attitude and proximity terms of both (6); 53: rewards (2); 55: distance; 56: yaw
- *                  of the leader; 57: the baseline now
+ * Layouts: every offset and size below is a macro (FR_OBS_*, FR_INFO_*, FR_REF_*, FR_STATE_*) that
+ * Python passes to the compiler, derived from flexrig_env/envs/layout.py, the one definition.
  */
 #include <math.h>
 
-#define FR_AGENTS 2
-#define FR_OBS 34
-#define FR_HORIZONS 3
-#define FR_REF_COLS 19
-#define FR_INFO 58
+#if !defined(FR_INFO) || !defined(FR_OBS) || !defined(FR_REF_COLS) || !defined(FR_STATE)
+#error "compile with the layout macros of flexrig_env.envs.layout.c_defines()"
+#endif
+/* What the loops below take for granted of the layouts. */
+#if FR_AGENTS != 2
+#error "the kernel flies two drones"
+#endif
+#if FR_STATE_QUATERNION != FR_STATE_POSITION + 3 || FR_STATE_ANGULAR_VELOCITY != FR_STATE_VELOCITY + 3
+#error "a drone's state: position and quaternion (qpos), velocity and body rates (qvel), each contiguous"
+#endif
+#if FR_INFO_FOLLOWER_EULER != FR_INFO_LEADER_EULER + 3 || FR_INFO_FOLLOWER_REWARD != FR_INFO_LEADER_REWARD + 1
+#error "the drones' euler angles and rewards side by side"
+#endif
+
 #define FR_MAX_WARNINGS 8
+/* A drone's block in the info vector, and its reward terms. */
+#define STATE_AT(k) ((k) == 0 ? FR_INFO_LEADER_STATE : FR_INFO_FOLLOWER_STATE)
+#define FORMATION_AT(k) ((k) == 0 ? FR_INFO_LEADER_FORMATION : FR_INFO_FOLLOWER_FORMATION)
+#define ATTITUDE_AT(k) ((k) == 0 ? FR_INFO_LEADER_ATTITUDE : FR_INFO_FOLLOWER_ATTITUDE)
+#define PROXIMITY_AT(k) ((k) == 0 ? FR_INFO_LEADER_PROXIMITY : FR_INFO_FOLLOWER_PROXIMITY)
 
 typedef struct {
     double *qpos, *qvel, *ctrl;
@@ -45,7 +53,28 @@ typedef struct {
     double info[FR_INFO];
 } FrConfig;
 
+#include <stddef.h>
+
 long fr_config_size(void) { return (long)sizeof(FrConfig); }
+
+/* The byte offset of FrConfig's i-th field (in declaration order), -1 past the last: Python checks
+ * its ctypes mirror against every one. */
+long fr_config_offset(int i) {
+    static const long offsets[] = {
+        offsetof(FrConfig, qpos), offsetof(FrConfig, qvel), offsetof(FrConfig, ctrl), offsetof(FrConfig, warnings),
+        offsetof(FrConfig, warning_stride), offsetof(FrConfig, nwarn), offsetof(FrConfig, warning_index),
+        offsetof(FrConfig, warning_last), offsetof(FrConfig, qadr), offsetof(FrConfig, vadr), offsetof(FrConfig, cadr),
+        offsetof(FrConfig, action_type), offsetof(FrConfig, actions), offsetof(FrConfig, W), offsetof(FrConfig, c),
+        offsetof(FrConfig, fmax), offsetof(FrConfig, omega_max), offsetof(FrConfig, thrust_coefficient),
+        offsetof(FrConfig, u_lo), offsetof(FrConfig, u_hi), offsetof(FrConfig, inertia), offsetof(FrConfig, rate_gain),
+        offsetof(FrConfig, max_rate), offsetof(FrConfig, mixer_inv), offsetof(FrConfig, obs_lo),
+        offsetof(FrConfig, obs_hi), offsetof(FrConfig, heading), offsetof(FrConfig, heading_quat),
+        offsetof(FrConfig, lateral), offsetof(FrConfig, vol_lo), offsetof(FrConfig, vol_hi),
+        offsetof(FrConfig, formation_scale), offsetof(FrConfig, attitude_scale), offsetof(FrConfig, safe_distance),
+        offsetof(FrConfig, weights), offsetof(FrConfig, obs), offsetof(FrConfig, info),
+    };
+    return i >= 0 && i < (int)(sizeof offsets / sizeof offsets[0]) ? offsets[i] : -1;
+}
 
 static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
@@ -121,18 +150,22 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
         cf->warning_last[i] = n;
     }
     for (int k = 0; k < FR_AGENTS; k++) {
-        double *s = inf + 13 * k;
-        for (int j = 0; j < 7; j++) s[j] = cf->qpos[cf->qadr[k] + j];
-        for (int j = 0; j < 6; j++) s[7 + j] = cf->qvel[cf->vadr[k] + j];
-        for (int j = 0; j < 13; j++)
+        double *s = inf + STATE_AT(k);
+        for (int j = 0; j < 7; j++) s[FR_STATE_POSITION + j] = cf->qpos[cf->qadr[k] + j];
+        for (int j = 0; j < 6; j++) s[FR_STATE_VELOCITY + j] = cf->qvel[cf->vadr[k] + j];
+        for (int j = 0; j < FR_STATE; j++)
             if (!isfinite(s[j])) flags |= 1;
         for (int j = 0; j < 3; j++)
-            if (!(cf->vol_lo[j] <= s[j] && s[j] <= cf->vol_hi[j])) flags |= 2 << k;
-        euler(s + 3, inf + 26 + 3 * k);
+            if (!(cf->vol_lo[j] <= s[FR_STATE_POSITION + j] && s[FR_STATE_POSITION + j] <= cf->vol_hi[j]))
+                flags |= 2 << k;
+        euler(s + FR_STATE_QUATERNION, inf + FR_INFO_LEADER_EULER + 3 * k);
     }
-    const double *lp = inf, *lq = inf + 3, *lv = inf + 7, *fp = inf + 13, *fq = inf + 16;
-    const double *path = ref + 1, *path_vel = ref + 10, *path_acc = ref + 13, *dys = ref + 16;
-    double leader_yaw = inf[28];
+    const double *lead = inf + FR_INFO_LEADER_STATE, *fol = inf + FR_INFO_FOLLOWER_STATE;
+    const double *lp = lead + FR_STATE_POSITION, *lq = lead + FR_STATE_QUATERNION, *lv = lead + FR_STATE_VELOCITY;
+    const double *fp = fol + FR_STATE_POSITION, *fq = fol + FR_STATE_QUATERNION;
+    const double *path = ref + FR_REF_PATH_POSITION, *path_vel = ref + FR_REF_PATH_VELOCITY;
+    const double *path_acc = ref + FR_REF_PATH_ACCELERATION, *dys = ref + FR_REF_BASELINE;
+    double leader_yaw = inf[FR_INFO_LEADER_EULER + 2];
     double ref_l[FR_HORIZONS * 3], ref_f[FR_HORIZONS * 3];
     for (int h = 0; h < FR_HORIZONS; h++)
         for (int j = 0; j < 3; j++) {
@@ -140,38 +173,40 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
             ref_f[3 * h + j] = lp[j] + path[3 * h + j] - path[j] + dys[h] * cf->lateral[j];
         }
     for (int j = 0; j < 3; j++) {
-        inf[32 + j] = ref_l[j];
-        inf[35 + j] = path_vel[j];
-        inf[38 + j] = ref_f[j];
-        inf[41 + j] = lv[j];
-        inf[44 + j] = path_acc[j];
+        inf[FR_INFO_LEADER_REFERENCE_POSITION + j] = ref_l[j];
+        inf[FR_INFO_PATH_VELOCITY + j] = path_vel[j];
+        inf[FR_INFO_FOLLOWER_REFERENCE_POSITION + j] = ref_f[j];
+        inf[FR_INFO_LEADER_VELOCITY + j] = lv[j];
+        inf[FR_INFO_PATH_ACCELERATION + j] = path_acc[j];
     }
 
     for (int k = 0; k < FR_AGENTS; k++) {
-        const double *s = inf + 13 * k, *o = inf + 13 * (1 - k);
-        const double *q = s + 3, *qo = o + 3;
+        const double *s = inf + STATE_AT(k), *o = inf + STATE_AT(1 - k);
+        const double *q = s + FR_STATE_QUATERNION, *qo = o + FR_STATE_QUATERNION;
         const double *rf = k == 0 ? ref_l : ref_f;
         const double *rvel = k == 0 ? path_vel : lv;
         double ryaw = k == 0 ? cf->heading : leader_yaw;
         double row[FR_OBS];
         for (int j = 0; j < 3; j++) {
-            row[j] = s[j];
-            row[3 + j] = s[7 + j];
-            row[10 + j] = s[10 + j];
-            row[13 + j] = o[j] - s[j];
-            row[29 + j] = rvel[j];
+            row[FR_OBS_POSITION + j] = s[FR_STATE_POSITION + j];
+            row[FR_OBS_VELOCITY + j] = s[FR_STATE_VELOCITY + j];
+            row[FR_OBS_ANGULAR_VELOCITY + j] = s[FR_STATE_ANGULAR_VELOCITY + j];
+            row[FR_OBS_PARTNER_RELATIVE_POSITION + j] = o[FR_STATE_POSITION + j] - s[FR_STATE_POSITION + j];
+            row[FR_OBS_REFERENCE_VELOCITY + j] = rvel[j];
         }
-        for (int j = 0; j < 4; j++) row[6 + j] = q[j];
+        for (int j = 0; j < 4; j++) row[FR_OBS_QUATERNION + j] = q[j];
         /* q* (x) qo */
         double aw = q[0], ax = -q[1], ay = -q[2], az = -q[3];
-        row[16] = aw * qo[0] - ax * qo[1] - ay * qo[2] - az * qo[3];
-        row[17] = aw * qo[1] + ax * qo[0] + ay * qo[3] - az * qo[2];
-        row[18] = aw * qo[2] - ax * qo[3] + ay * qo[0] + az * qo[1];
-        row[19] = aw * qo[3] + ax * qo[2] - ay * qo[1] + az * qo[0];
+        double *rq = row + FR_OBS_PARTNER_RELATIVE_QUATERNION;
+        rq[0] = aw * qo[0] - ax * qo[1] - ay * qo[2] - az * qo[3];
+        rq[1] = aw * qo[1] + ax * qo[0] + ay * qo[3] - az * qo[2];
+        rq[2] = aw * qo[2] - ax * qo[3] + ay * qo[0] + az * qo[1];
+        rq[3] = aw * qo[3] + ax * qo[2] - ay * qo[1] + az * qo[0];
         for (int h = 0; h < FR_HORIZONS; h++)
-            for (int j = 0; j < 3; j++) row[20 + 3 * h + j] = rf[3 * h + j] - s[j];
-        row[32] = cos(ryaw);
-        row[33] = sin(ryaw);
+            for (int j = 0; j < 3; j++)
+                row[FR_OBS_REFERENCE_RELATIVE_POSITION + 3 * h + j] = rf[3 * h + j] - s[FR_STATE_POSITION + j];
+        row[FR_OBS_REFERENCE_YAW] = cos(ryaw);
+        row[FR_OBS_REFERENCE_YAW + 1] = sin(ryaw);
         float *out = cf->obs + FR_OBS * k;
         for (int j = 0; j < FR_OBS; j++) {
             float v = (float)row[j];
@@ -188,15 +223,15 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
     for (int k = 0; k < FR_AGENTS; k++) {
         double formation = exp(-sq(errors[k] / cf->formation_scale));
         double attitude = exp(-sq(2.0 * acos(fmin(1.0, cos_half[k])) / cf->attitude_scale));
-        inf[47 + 3 * k] = formation;
-        inf[48 + 3 * k] = attitude;
-        inf[49 + 3 * k] = -proximity;
-        inf[53 + k] = cf->weights[0] * formation + cf->weights[1] * attitude + cf->weights[2] * overlap
-                      + cf->weights[3] * -proximity;
+        inf[FORMATION_AT(k)] = formation;
+        inf[ATTITUDE_AT(k)] = attitude;
+        inf[PROXIMITY_AT(k)] = -proximity;
+        inf[FR_INFO_LEADER_REWARD + k] = cf->weights[0] * formation + cf->weights[1] * attitude
+                                         + cf->weights[2] * overlap + cf->weights[3] * -proximity;
     }
-    inf[55] = distance;
-    inf[56] = leader_yaw;
-    inf[57] = dys[0];
+    inf[FR_INFO_DISTANCE] = distance;
+    inf[FR_INFO_LEADER_YAW] = leader_yaw;
+    inf[FR_INFO_BASELINE] = dys[0];
     return flags;
 }
 

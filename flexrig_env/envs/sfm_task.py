@@ -1,0 +1,65 @@
+"""The env's map terms: the SfM pipeline run on the onboard images, gated by the formation, turned into rewards.
+
+With ``perception="sfm"`` the env hands every camera tick to :meth:`SfMTask.camera_tick`. The
+pipeline runs once the drones fly in formation (the paper activates the sensor then) with odometry
+as the paper's external scale source, made explicit: the true camera poses, the baseline length
+perturbed by ``odometry_noise``. It yields the ``coverage`` and ``match_overlap`` reward terms and
+the ``infos[agent]["map"]`` summary.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.perception.pipeline import SfMPipeline
+
+# New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
+# adds about 480 on average (features and block matching, merged along rays), the first ones
+# several thousand.
+COVERAGE_VOXELS = 1000
+SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
+SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's
+MAP_TERMS = ("coverage", "match_overlap")
+
+
+class SfMTask:
+    """The SfM pipeline of one env (``pipeline``, new at every :meth:`reset`), its reward terms
+    (``terms``) and its map summary (``info``)."""
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray) -> None:
+        self.K, self.dist = K, dist
+        self.pipeline: SfMPipeline | None = None
+        self.terms = dict.fromkeys(MAP_TERMS, 0.0)
+        self.info: dict[str, Any] = {}
+
+    def reset(self) -> None:
+        self.pipeline = SfMPipeline(self.K, self.dist)
+        self.terms = dict.fromkeys(MAP_TERMS, 0.0)
+        self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
+
+    def camera_tick(self, sim, offset: np.ndarray, images: dict[str, np.ndarray], rng: np.random.Generator,
+                    odometry_noise: float) -> None:
+        """One camera tick: ``offset`` is the follower's slot relative to the leader now; ``rng``
+        draws the odometry noise (the env's generator, so that an episode repeats from its seed)."""
+        lead, fol = sim.state("leader"), sim.state("follower")
+        slot = lead.position + offset
+        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(SFM_MAX_ANGLE / 2)
+        if np.linalg.norm(fol.position - slot) > SFM_MAX_SLOT_ERROR or not aligned:
+            self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
+            self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
+            return
+        pl, pf = sim.camera_pose("leader"), sim.camera_pose("follower")
+        baseline = float(np.linalg.norm(pf.position - pl.position))
+        if odometry_noise > 0:
+            baseline = max(1e-3, baseline + float(rng.normal(0.0, odometry_noise)))
+        sfm = self.pipeline
+        res = sfm.process(images["leader"], images["follower"], pl, baseline, right_pose=pf)
+        coverage = min(1.0, res.new_voxels / COVERAGE_VOXELS) if res.keyframe else 0.0
+        if res.reconstruction is not None:
+            self.info["match_overlap"] = min(1.0, res.inliers / max(1, sfm.n_features))
+        self.terms = {"coverage": coverage, "match_overlap": self.info["match_overlap"]}
+        self.info.update({"points": res.map_points, "keyframes": sfm.keyframes, "last_reason": res.reason,
+                          "keyframe": res.keyframe, "new_voxels": res.new_voxels})

@@ -66,7 +66,7 @@ def test_bad_scenario_file_gives_the_documented_error(tmp_path, capsys):
     bad.write_text("[path]\namplitude = 'big'\n")
     assert main(["fly", "--scenario", str(bad), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "path.amplitude = 'big': expected a" in err and "bad.toml" in err
+    assert "path.amplitude = 'big': expected a number in [0, 10000] (m)" in err and "bad.toml" in err
     assert not (tmp_path / "x").exists()
 
 

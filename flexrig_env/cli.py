@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 
-from flexrig_env.run_folder import PERCEPTION_CHOICES, POLICY_CHOICES, policy_problem, run_options
+from flexrig_env.run_folder import PERCEPTION_CHOICES, POLICY_CHOICES, policy_problem, run_problems
 
 log = logging.getLogger("flexrig")
 
@@ -40,7 +40,8 @@ EXIT_USAGE, EXIT_CRASHED, EXIT_INTERRUPTED = 2, 3, 130
 # -- configuration ----------------------------------------------------------------------------------
 def _load_scenario(text: str):
     """A built-in name or a TOML file; a file's ``[run]`` table (written by ``fly``) is returned too, checked."""
-    from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, builtin_scenario, tomllib
+    from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, builtin_scenario, read_toml
+    from flexrig_env.validation import ConfigError, raise_if_any
 
     if text in BUILTIN_SCENARIOS:
         return builtin_scenario(text), {}
@@ -51,17 +52,15 @@ def _load_scenario(text: str):
     if not path.exists():
         raise ValueError(f"--scenario {text!r} is neither a built-in scenario {sorted(BUILTIN_SCENARIOS)} "
                          "nor an existing TOML file")
+    data = read_toml(path, "scenario file")
+    run = data.pop("run", {})
+    problems = run_problems(run)  # reported together with the scenario's own
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"scenario file {text!r} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"scenario file {text!r} is not valid TOML: {exc}") from None
-    run = run_options(data.pop("run", {}), f"scenario file {text!r}")
-    try:
-        return Scenario.from_dict(data), run
-    except ValueError as exc:
-        raise ValueError(f"scenario file {text!r}: {exc}") from None
+        scenario = Scenario.from_dict(data)
+    except ConfigError as exc:
+        problems = exc.problems + problems
+    raise_if_any(problems, f"scenario file {text!r}")
+    return scenario, dict(run)
 
 
 def _policy(env, agent: str, spec: str):

@@ -19,18 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.validation import Problem, is_integer, is_real, raise_if_any
+
 POLICY_CHOICES = ("mpc", "reference")
 PERCEPTION_CHOICES = ("geometric", "none", "sfm")
 STAGING = ".flexrig-new-"
 RETIRED = ".flexrig-old-"
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v: Any) -> bool:
-    return (_is_int(v) or isinstance(v, (float, np.floating))) and math.isfinite(v)
 
 
 def policy_problem(spec: Any) -> str | None:
@@ -42,30 +36,36 @@ def policy_problem(spec: Any) -> str | None:
 def _run_checks() -> dict[str, Any]:
     from flexrig_env.envs.actuation import ACTION_TYPES
 
+    number = lambda v: is_real(v) and math.isfinite(v)  # noqa: E731
     return {  # key -> what is expected, or None when the value is acceptable
-        "seed": lambda v: None if _is_int(v) and v >= 0 else "an integer >= 0",
+        "seed": lambda v: None if is_integer(v) and v >= 0 else "an integer >= 0",
         "leader": policy_problem, "follower": policy_problem,
         "perception": lambda v: None if v in PERCEPTION_CHOICES else f"one of {list(PERCEPTION_CHOICES)}",
         "action_type": lambda v: None if v in ACTION_TYPES else f"one of {list(ACTION_TYPES)}",
-        "control_rate": lambda v: None if _is_number(v) and v > 0 else "a positive number of Hz",
-        "physics_dt": lambda v: None if _is_number(v) and v > 0 else "a positive number of seconds",
+        "control_rate": lambda v: None if number(v) and v > 0 else "a positive number of Hz",
+        "physics_dt": lambda v: None if number(v) and v > 0 else "a positive number of seconds",
         "flexrig_env": lambda v: None if isinstance(v, str) else "a version string (the flexrig_env that wrote it)",
     }
 
 
-def run_options(run: Any, source: str) -> dict[str, Any]:
-    """A ``[run]`` table, checked: every unknown key and bad value named at once (``ValueError``)."""
+def run_problems(run: Any) -> list[Problem]:
+    """Every unknown key and bad value of a ``[run]`` table."""
     if not isinstance(run, dict):
-        raise ValueError(f"{source}: run = {run!r}: expected a [run] table")
+        return [Problem("run", run, "a [run] table")]
     checks = _run_checks()
     problems = []
     for key, value in run.items():
         if key not in checks:
-            problems.append(f"run.{key} = {value!r}: unknown key (the [run] table takes {', '.join(checks)})")
+            problems.append(Problem(f"run.{key}", value, "", text=(
+                f"run.{key} = {value!r}: unknown key (the [run] table takes {', '.join(checks)})")))
         elif (expected := checks[key](value)) is not None:
-            problems.append(f"run.{key} = {value!r}: expected {expected}")
-    if problems:
-        raise ValueError(f"{source}: " + "; ".join(problems))
+            problems.append(Problem(f"run.{key}", value, expected))
+    return problems
+
+
+def run_options(run: Any, source: str) -> dict[str, Any]:
+    """A ``[run]`` table, checked: every unknown key and bad value named at once (``ValueError``)."""
+    raise_if_any(run_problems(run), source)
     return dict(run)
 
 

@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from flexrig_env.formation import piecewise
 from flexrig_env.params import CameraParams, QuadrotorParams
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
@@ -294,12 +295,8 @@ class Scenario:
 
     def baselines_at(self, times: np.ndarray) -> np.ndarray:
         """:meth:`baseline_at` of every entry of ``times`` (an array of any shape)."""
-        times = np.asarray(times, dtype=float)
-        if not self.baseline_schedule:
-            return np.full(times.shape, float(self.baseline))
-        starts = np.array([t_k for t_k, _ in self.baseline_schedule])
-        values = np.array([float(self.baseline)] + [float(dy) for _, dy in self.baseline_schedule])
-        return values[np.searchsorted(starts, times, side="right")]
+        return piecewise(times, self.baseline, tuple(t for t, _ in self.baseline_schedule),
+                         tuple(dy for _, dy in self.baseline_schedule))
 
     @property
     def lateral_direction(self) -> np.ndarray:
@@ -309,7 +306,8 @@ class Scenario:
         return np.array([math.sin(h), -math.cos(h), 0.0])
 
     def formation_offset(self, t: float) -> np.ndarray:
-        """Desired follower position minus leader position (world frame, m) at time ``t``."""
+        """Desired follower position minus leader position (world frame, m) at time ``t``, as the
+        scenario schedules it (a flight's :class:`~flexrig_env.formation.Formation` starts there)."""
         return self.baseline_at(t) * self.lateral_direction
 
     def reference(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

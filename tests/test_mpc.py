@@ -278,3 +278,23 @@ def test_cascade_outer_loop_respects_its_bounds():
     np.testing.assert_allclose(R[:, 2], np.array([1.0, 0.0, 9.81]) / np.linalg.norm([1.0, 0.0, 9.81]), atol=1e-9)
     with pytest.raises(ValueError, match="max_accel"):
         CascadeConfig(max_accel=5.0)
+
+
+@pytest.mark.slow
+def test_the_mpc_follows_a_baseline_commanded_during_the_flight():
+    env = flexrig_env.parallel_env(scenario="paper_in_formation", max_cycles=700, perception=None)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    for p in pol.values():
+        p.reset(0)
+    times, baselines = [], []
+    for k in range(700):
+        if k == 200:  # t = 2 s: no schedule announced it
+            env.formation.set_baseline(1.8)
+        obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+        times.append(infos["leader"]["time"])
+        baselines.append(infos["leader"]["baseline"])
+    assert infos["leader"]["termination_reason"] is None
+    t, b = np.array(times), np.array(baselines)
+    assert np.abs(b[(t > 1.0) & (t <= 2.0)] - 1.0).max() < 0.02
+    assert np.abs(b[t > 5.5] - 1.8).max() < 0.02

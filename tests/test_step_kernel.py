@@ -293,3 +293,72 @@ def test_a_kernel_compiled_without_the_layout_macros_is_refused(tmp_path):
     src.write_text(kernel_module.SOURCE.read_text())
     failure = compile_shared(compiler, src, tmp_path / "k.so", ["-O0"])
     assert failure is not None and "layout macros" in failure
+
+
+def _fly(env, steps, at=None, set_by_hand=None):
+    """Hover actions for ``steps`` steps; ``set_by_hand(env)`` is called before the step ``at``."""
+    hover = {a: hover_action(env) for a in env.agents}
+    out = []
+    for k in range(steps):
+        if set_by_hand is not None and k == at:
+            set_by_hand(env)
+        obs, rewards, _, _, infos = env.step(hover)
+        out.append((obs, rewards, infos))
+    return out
+
+
+@pytest.mark.parametrize("kernel", ["c", "python"])
+def test_a_schedule_and_the_same_baselines_set_by_hand_fly_the_same_episode(kernel):
+    base = builtin_scenario("paper_in_formation")
+    scheduled = flexrig_env.parallel_env(step_kernel=kernel, perception=None,
+                                         scenario=base.replace(baseline_schedule=((0.5, 2.0), (1.2, 0.8))))
+    by_hand = flexrig_env.parallel_env(step_kernel=kernel, perception=None, scenario=base)
+    scheduled.reset(seed=5)
+    by_hand.reset(seed=5)
+    by_hand.formation.set_baseline(2.0, start=0.5)  # before the first step: the look-ahead sees it coming
+
+    def later(env):  # mid-episode (t = 0.15 s), more than the 1 s reference horizon ahead of the change
+        env.formation.set_baseline(0.8, start=1.2)
+
+    a, b = _fly(scheduled, 200), _fly(by_hand, 200, at=15, set_by_hand=later)
+    for (oa, ra, ia), (ob, rb, ib) in zip(a, b):
+        for agent in oa:
+            assert np.array_equal(oa[agent], ob[agent]) and ra[agent] == rb[agent]
+            assert ia[agent]["baseline_reference"] == ib[agent]["baseline_reference"]
+    seen = {info["follower"]["baseline_reference"] for _, _, info in b}
+    assert seen == {1.0, 2.0, 0.8}
+
+
+def test_the_kernels_agree_when_the_formation_changes_mid_episode():
+    c_env, py_env = _pair(scenario="paper_in_formation", perception=None)
+    for env in (c_env, py_env):
+        env.reset(seed=3)
+    hover = {a: hover_action(c_env) for a in c_env.agents}
+    for k in range(150):
+        if k == 40:  # from now on, then a later change replaced by an earlier one
+            for env in (c_env, py_env):
+                env.formation.set_baseline(1.7)
+                env.formation.set_baseline(0.9, start=env.sim.time + 0.75)
+                env.formation.set_baseline(2.5, start=env.sim.time + 0.25)
+        for env in (c_env, py_env):
+            env.step(hover)
+        _put_state(c_env, py_env.data.qpos, py_env.data.qvel, py_env.data.time)
+        _assert_same_outputs(c_env, py_env)
+    assert py_env.formation.schedule[-1] == (pytest.approx(0.4 + 0.25), 2.5)
+    assert py_env._compute()[1][INFO_LAYOUT["baseline"]] == 2.5
+    # a new episode starts from the scenario's formation again
+    c_env.reset(seed=3)
+    assert c_env.formation.baseline_at(100.0) == 1.0 and not c_env.formation.changes
+
+
+def test_set_baseline_refuses_what_cannot_be_flown():
+    env = flexrig_env.parallel_env(perception=None, scenario="paper_in_formation")
+    env.reset(seed=0)
+    env.step({a: hover_action(env) for a in env.agents})
+    for bad, match in ((0.4, r"baseline = 0\.4: expected a finite number more than 0\.5 m"),
+                       (float("nan"), "baseline = nan"), (True, "baseline = True")):
+        with pytest.raises(ValueError, match=match):
+            env.formation.set_baseline(bad)
+    with pytest.raises(ValueError, match=r"start = 0\.0: expected a time at or after now \(0\.01 s\)"):
+        env.formation.set_baseline(2.0, start=0.0)
+    assert env.formation.baseline_at(50.0) == 1.0 and env.formation.schedule == ()

@@ -89,6 +89,7 @@ def _bind(policy: Any, env: Any, config: MPCConfig | None) -> Any:
     policy.config = config or MPCConfig()
     policy.params = par.scenario.quadrotor
     policy.scenario = par.scenario
+    policy.formation = par.formation  # the slots it plans for: the env's, changeable during the flight
     policy.actuation = par.actuation
     policy.control_dt = par.control_dt
     policy.path = PathEvaluator(par.scenario)
@@ -149,11 +150,11 @@ class MPCPolicy:
             lp = np.asarray(partner["position"]) + (pos_ref - p0)
             lv = np.asarray(partner["velocity"]) + (vel_ref - v0)
             lq = np.tile(np.asarray(partner["quaternion"]), (len(times), 1))
-        offsets = np.array([self.scenario.formation_offset(s) for s in times])
+        offsets = np.array([self.formation.offset(s) for s in times])
         target = _governed(np.asarray(info["position"]), lp + offsets, MAX_REFERENCE_DISTANCE)
         if not self._vision:
             error = np.linalg.norm(np.asarray(info["position"]) - (np.asarray(partner["position"])
-                                                                    + self.scenario.formation_offset(t)))
+                                                                    + self.formation.offset(t)))
             self._vision = error < FORMATION_TOLERANCE
         if self._vision:
             return target, lv, lq, self.config.attitude_weight, np.ones(3)
@@ -264,9 +265,9 @@ class CentralizedMPC:
         times = t + self.config.dt * np.arange(1, self.config.horizon + 1)
         pos, vel, _, heading = self.path(times)
         quat = np.tile(yaw_quat(heading), (len(times), 1))
-        offsets = np.array([self.scenario.formation_offset(s) for s in times])
+        offsets = np.array([self.formation.offset(s) for s in times])
         if not self._vision:
-            self._vision = np.linalg.norm(xf[0:3] - (xl[0:3] + self.scenario.formation_offset(t))) < FORMATION_TOLERANCE
+            self._vision = np.linalg.norm(xf[0:3] - (xl[0:3] + self.formation.offset(t))) < FORMATION_TOLERANCE
         w_att = self.config.attitude_weight if self._vision else self.config.join_attitude_weight
         params = self.problem.pack(xl, xf, pos, vel, quat, offsets, self._f_prev["leader"], self._f_prev["follower"],
                                    w_att)

@@ -8,6 +8,7 @@ the map terms (``sfm_task.py``) and the packing of the returned dicts (``returns
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Literal
 
 import gymnasium
@@ -27,6 +28,7 @@ from flexrig_env.envs.python_step import PythonStep
 from flexrig_env.envs.returns import package
 from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights
 from flexrig_env.envs.sfm_task import SfMTask
+from flexrig_env.formation import Formation
 from flexrig_env.perception.overlap import GeometricOverlap
 from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
 
@@ -128,6 +130,15 @@ class FlexRigParallelEnv(ParallelEnv):
     drone), and ``infos[agent]["failures"]`` gives every drone's own failure (``{"leader": None,
     "follower": "crash_on_floor"}``: the follower ended the episode; both when both failed in the
     same step). Truncation after ``max_cycles`` steps (default: the scenario's duration).
+
+    ## Formation
+
+    ``env.formation`` (:class:`~flexrig_env.formation.Formation`) is where the follower's slot is
+    defined: the baseline Dy to the leader's right, piecewise constant in time. Every episode starts
+    from the scenario's ``baseline`` and ``baseline_schedule``; ``env.formation.set_baseline(dy,
+    start=None)`` flies ``dy`` from ``start`` (default: now) on, replacing what was scheduled from
+    then, for a policy, a rule or a script. The follower's reference observations, its formation
+    reward, the SfM gate and the MPC all read it; ``infos[agent]["baseline_reference"]`` is Dy now.
 
     ## Info
 
@@ -232,12 +243,14 @@ class FlexRigParallelEnv(ParallelEnv):
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
+        self.formation = Formation.of(self.scenario, clock=functools.partial(getattr, self.sim, "time"))
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
 
     def _bind_step(self) -> None:
         """The step's arithmetic: compiled when asked for (``"c"``) or available (``"auto"``), else Python."""
-        python = PythonStep(self.sim, self.actuation, self._path, self._obs_low, self._obs_high, self.substeps)
+        python = PythonStep(self.sim, self.actuation, self._path, self.formation, self._obs_low, self._obs_high,
+                            self.substeps)
         self._stepper: CompiledStep | PythonStep = python
         if self._step_kernel_request == "python":
             self.step_kernel, self.step_kernel_status = "python", "python (requested)"
@@ -249,8 +262,8 @@ class FlexRigParallelEnv(ParallelEnv):
             self.step_kernel, self.step_kernel_status = "python", f"python (the compiled kernel is {status})"
             return
         kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
-                            self.scenario.lateral_direction, (FORMATION_SCALE, ATTITUDE_SCALE))
-        table = ReferenceTable(self._path, self.scenario, REFERENCE_HORIZONS, self.sim.physics_dt, self.substeps)
+                            self.formation.lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
+        table = ReferenceTable(self._path, self.formation, REFERENCE_HORIZONS, self.sim.physics_dt, self.substeps)
         if self.overlap is not None:
             kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
         self._stepper = CompiledStep(kernel, table, self.sim, self.actuation.needs_rate_loop, self.substeps)
@@ -343,6 +356,7 @@ class FlexRigParallelEnv(ParallelEnv):
         if seed is not None or self._np_random is None:
             self._np_random, self._np_random_seed = seeding.np_random(seed)
         self.sim.reset(self._np_random)
+        self.formation.reset()
         self.agents = list(self.possible_agents)
         self._steps = 0
         self._started = True
@@ -408,7 +422,7 @@ class FlexRigParallelEnv(ParallelEnv):
         if self.obs_type != "state" or self._sfm is not None:
             self._render_images(tick)
         if self._sfm is not None:
-            self._sfm.camera_tick(self.sim, self.scenario.formation_offset(self.sim.time), self._images,
+            self._sfm.camera_tick(self.sim, self.formation.offset(self.sim.time), self._images,
                                   self._np_random, self.odometry_noise)
 
     def _render_images(self, tick: int) -> None:

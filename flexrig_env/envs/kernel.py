@@ -231,14 +231,16 @@ class ReferenceTable:
     Row ``k`` holds the leader path at ``t_k + h`` for each horizon, its velocity and acceleration
     at ``t_k`` and the baseline at ``t_k + h``, where ``t_k`` is the time MuJoCo's clock shows after
     ``k`` more steps (accumulated substep by substep, as MuJoCo does). A clock that shows anything
-    else (someone set ``data.time``) rebuilds the table from it.
+    else (someone set ``data.time``), or a formation changed since the rows were made (its
+    ``version``), rebuilds the table from now.
     """
 
-    def __init__(self, path, scenario, horizons: tuple[float, ...], physics_dt: float, substeps: int,
+    def __init__(self, path, formation, horizons: tuple[float, ...], physics_dt: float, substeps: int,
                  block: int = 512) -> None:
         if len(horizons) != HORIZONS_N:
             raise ValueError(f"the step kernel takes {HORIZONS_N} reference horizons, got {len(horizons)}")
-        self.path, self.scenario, self.horizons = path, scenario, np.asarray(horizons, dtype=float)
+        self.path, self.formation, self.horizons = path, formation, np.asarray(horizons, dtype=float)
+        self._version = -1  # the formation's version the rows hold
         self.physics_dt, self.substeps, self.block = physics_dt, substeps, block
         self._rows = np.zeros((0, REF_COLS))
         self._base = 0
@@ -248,7 +250,7 @@ class ReferenceTable:
     def address(self, time: float) -> int:
         """The address of the row for the clock reading ``time`` (a step after the last, or a new start)."""
         k = self._next
-        if k >= len(self._rows) or self._rows[k, _TIME] != time:
+        if k >= len(self._rows) or self._rows[k, _TIME] != time or self.formation.version != self._version:
             self._fill(time)
             k = 0
         self._next = k + 1
@@ -265,7 +267,8 @@ class ReferenceTable:
         rows[:, REF_LAYOUT["time"]] = times[:, None]
         rows[:, REF_LAYOUT["path_position"]] = pos.reshape(len(times), -1)
         rows[:, REF_LAYOUT["path_velocity"]], rows[:, REF_LAYOUT["path_acceleration"]] = vel, acc
-        rows[:, REF_LAYOUT["baseline"]] = self.scenario.baselines_at(th)
+        rows[:, REF_LAYOUT["baseline"]] = self.formation.baselines_at(th)
+        self._version = self.formation.version
         self._rows = np.ascontiguousarray(rows)
         self._base = _address(self._rows)
         self._next = 0

@@ -21,12 +21,12 @@ from flexrig_env.rotations import euler_from_quat, quat_conj_mul, yaw_quat
 
 class PythonStep:
     """One simulation's step in Python. ``sim``: the FlexRigSim; ``actuation``: its Actuation;
-    ``path``: the scenario's PathEvaluator; ``obs_low``/``obs_high``: the state observation's bounds."""
+    ``path``: the scenario's PathEvaluator; ``formation``: the env's Formation (read at every step);
+    ``obs_low``/``obs_high``: the state observation's bounds."""
 
-    def __init__(self, sim, actuation, path, obs_low: np.ndarray, obs_high: np.ndarray, substeps: int) -> None:
-        self.sim, self.actuation, self.path, self.substeps = sim, actuation, path, substeps
-        self.scenario = sim.scenario
-        self.lateral = self.scenario.lateral_direction
+    def __init__(self, sim, actuation, path, formation, obs_low: np.ndarray, obs_high: np.ndarray,
+                 substeps: int) -> None:
+        self.sim, self.actuation, self.path, self.formation, self.substeps = sim, actuation, path, formation, substeps
         self.heading_quat = yaw_quat(path.heading)
         self.obs_low = np.tile(obs_low, (AGENTS_N, 1))
         self.obs_high = np.tile(obs_high, (AGENTS_N, 1))
@@ -48,7 +48,7 @@ class PythonStep:
                                                                                               int]:
         """The state observations (2, OBS_SIZE) float32, the info vector and the failure flags of
         :meth:`FlexRigSim.failure_flags`, all fresh."""
-        sim, sc = self.sim, self.scenario
+        sim, formation = self.sim, self.formation
         qpos, qvel = sim.states()
         flags = sim.failure_flags(qpos, qvel)
         t = sim.time
@@ -60,9 +60,9 @@ class PythonStep:
 
         path, path_vel, path_acc = self.path.sample(t, REFERENCE_HORIZONS)
         px0, py0, pz0 = path[0]
-        lat = self.lateral
-        dys = [sc.baseline_at(t + h) for h in REFERENCE_HORIZONS] if sc.baseline_schedule \
-            else [sc.baseline] * len(REFERENCE_HORIZONS)
+        lat = formation._lateral_list
+        dys = [formation.baseline_at(t + h) for h in REFERENCE_HORIZONS] if formation.changes \
+            else [formation.base] * len(REFERENCE_HORIZONS)
         ref_l = path
         ref_f = [[lx + x - px0 + dy * lat[0], ly + y - py0 + dy * lat[1], lz + z - pz0 + dy * lat[2]]
                  for (x, y, z), dy in zip(path, dys)]

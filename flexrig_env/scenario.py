@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,12 +28,12 @@ import numpy as np
 
 from flexrig_env.formation import piecewise
 from flexrig_env.params import CameraParams, QuadrotorParams
+from flexrig_env.paths import PathEvaluator
+from flexrig_env.toml_io import dump_toml, read_toml, tomllib
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
+__all__ = ["BUILTIN_SCENARIOS", "DronePose", "FlightVolume", "InitialConditions", "PathEvaluator", "PathSpec",
+           "Scenario", "WorldSpec", "builtin_scenario", "dump_toml", "read_toml", "resolve_scenario", "tomllib"]
 
 MAX_DURATION = 86400.0  # s: a day of flight; more is a unit mistake
 MAX_COLUMN_HEIGHT = 100  # cubes
@@ -351,84 +350,6 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-class PathEvaluator:
-    """The leader's reference path of one scenario, with its constants computed once (hot path)."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        p = scenario.path
-        self.kind = p.kind
-        self.heading = p.heading
-        self.start = np.asarray(scenario.initial.leader.position, dtype=float)
-        self.forward = np.array([math.cos(p.heading), math.sin(p.heading), 0.0])
-        self.left = np.array([-math.sin(p.heading), math.cos(p.heading), 0.0])
-        self.side = self.left if p.axis == "lateral" else np.array([0.0, 0.0, 1.0])
-        self.speed, self.amplitude = p.speed, p.amplitude
-        self.omega = 2.0 * math.pi / p.period
-        self.radius = p.radius
-        self._constants = (tuple(self.start.tolist()), tuple(self.forward.tolist()), tuple(self.side.tolist()))
-        if p.kind in ("waypoints", "lawnmower"):
-            if p.kind == "waypoints":
-                offsets = [np.asarray(w, dtype=float) for w in p.waypoints]
-            else:
-                offsets, at = [], np.zeros(3)
-                for lane in range(p.lanes):
-                    at = at + (1 if lane % 2 == 0 else -1) * p.lane_length * self.forward
-                    offsets.append(at.copy())
-                    if lane < p.lanes - 1:
-                        at = at - p.lane_spacing * self.left
-                        offsets.append(at.copy())
-            self._nodes = np.vstack([self.start] + [self.start + o for o in offsets])
-            seg = np.diff(self._nodes, axis=0)
-            self._seg_len = np.linalg.norm(seg, axis=1)
-            self._seg_dir = seg / np.maximum(self._seg_len[:, None], 1e-12)
-            self._seg_t = np.concatenate([[0.0], np.cumsum(self._seg_len / max(p.speed, 1e-12))])
-
-    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        tt = np.asarray(t, dtype=float)[..., None]
-        if self.kind == "circle":
-            w = self.speed / self.radius
-            s, c = np.sin(w * tt), np.cos(w * tt)
-            r, f, left = self.radius, self.forward, self.left
-            pos = self.start + r * left + r * (f * s - left * c)
-            vel = r * w * (f * c + left * s)
-            acc = r * w * w * (-f * s + left * c)
-            return pos, vel, acc, self.heading
-        if self.kind in ("waypoints", "lawnmower"):
-            flat = np.asarray(t, dtype=float).ravel()  # times of any shape, one per row
-            k = np.clip(np.searchsorted(self._seg_t, flat, side="right") - 1, 0, len(self._seg_len) - 1)
-            done = flat >= self._seg_t[-1]
-            along = np.minimum(flat - self._seg_t[k], self._seg_len[k] / max(self.speed, 1e-12)) * self.speed
-            pos = self._nodes[k] + self._seg_dir[k] * along[:, None]
-            pos[done] = self._nodes[-1]
-            vel = self._seg_dir[k] * self.speed
-            vel[done] = 0.0
-            acc = np.zeros_like(pos)
-            shape = np.shape(t) + (3,)
-            return pos.reshape(shape), vel.reshape(shape), acc.reshape(shape), self.heading
-        s, c = np.sin(self.omega * tt), np.cos(self.omega * tt)
-        a, w = self.amplitude, self.omega
-        pos = self.start + self.forward * (self.speed * tt) + self.side * (a * s)
-        vel = self.forward * self.speed + self.side * (a * w * c)
-        acc = self.side * (-a * w * w * s)
-        return pos, vel, acc, self.heading
-
-    def sample(self, t: float, horizons: tuple[float, ...]) -> tuple[list[list[float]], list[float], list[float]]:
-        """Pure-Python evaluation for the env's hot path: positions at ``t + h`` for each horizon,
-        and the velocity and acceleration at ``t``, as lists."""
-        if self.kind != "sinusoid":
-            pos, vel, acc, _ = self(t + np.asarray(horizons))
-            return pos.tolist(), vel[0].tolist(), acc[0].tolist()
-        (sx, sy, sz), (fx, fy, fz), (ux, uy, uz) = self._constants
-        v, a, w = self.speed, self.amplitude, self.omega
-        positions = []
-        for h in horizons:
-            th = t + h
-            d, o = v * th, a * math.sin(w * th)
-            positions.append([sx + fx * d + ux * o, sy + fy * d + uy * o, sz + fz * d + uz * o])
-        c, sn = a * w * math.cos(w * t), -a * w * w * math.sin(w * t)
-        return positions, [fx * v + ux * c, fy * v + uy * c, fz * v + uz * c], [ux * sn, uy * sn, uz * sn]
-
-
 # -- built-in scenarios ---------------------------------------------------------------------------
 def _paper_sinusoid() -> Scenario:
     return Scenario()
@@ -479,52 +400,3 @@ def resolve_scenario(scenario: Scenario | str | Path | None) -> Scenario:
             return Scenario.from_toml(text)
         raise ValueError(f"scenario {text!r} is neither a built-in name {sorted(BUILTIN_SCENARIOS)} nor a .toml file")
     raise ValueError(f"scenario must be a Scenario, a name or a .toml path, got {type(scenario).__name__}")
-
-
-# -- helpers --------------------------------------------------------------------------------------
-def read_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
-    """The tables of a TOML file; ``ValueError`` naming the file when it is missing, a directory,
-    unreadable, not UTF-8 or not TOML."""
-    path = Path(path)
-    name = str(path)
-    if path.is_dir():
-        raise ValueError(f"{what} {name!r} is a directory, not a file")
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{what} {name!r} does not exist") from None
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{what} {name!r} is not UTF-8 text: {exc}") from None
-    except OSError as exc:
-        raise ValueError(f"{what} {name!r} cannot be read: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{what} {name!r} is not valid TOML: {exc}") from None
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if math.isnan(f):
-            return "nan"
-        if math.isinf(f):
-            return "inf" if f > 0 else "-inf"
-        return repr(f)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
-    """Write nested dicts of scalars and arrays as TOML (what :func:`tomllib.loads` reads back)."""
-    scalars = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    chunks = ["\n".join(([f"[{prefix}]"] if prefix else []) + scalars)] if (prefix or scalars) else []
-    for k, v in data.items():
-        if isinstance(v, dict):
-            chunks.append(dump_toml(v, f"{prefix}.{k}" if prefix else k).rstrip("\n"))
-    return "\n\n".join(chunks) + "\n"

@@ -132,7 +132,7 @@ def warn_of_hazards(sc: Scenario) -> None:
 
 def _sampled(sc: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times over the duration and, at each, the leader's reference and the follower's slot."""
-    from flexrig_env.scenario import PathEvaluator
+    from flexrig_env.paths import PathEvaluator
 
     dt = min(SAMPLE_DT, sc.path.period / 20.0) if sc.path.kind == "sinusoid" else SAMPLE_DT
     n = min(MAX_SAMPLES, int(math.ceil(sc.duration / dt)) + 1)

@@ -30,7 +30,8 @@ from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE, RewardWeig
 from flexrig_env.envs.sfm_task import SfMTask
 from flexrig_env.formation import Formation
 from flexrig_env.perception.overlap import GeometricOverlap
-from flexrig_env.scenario import PathEvaluator, Scenario, resolve_scenario
+from flexrig_env.paths import PathEvaluator
+from flexrig_env.scenario import Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
 _STATES = slice(INFO_LAYOUT["leader_state"].start, INFO_LAYOUT["follower_state"].stop)  # both drones', in order

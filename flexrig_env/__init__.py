@@ -22,11 +22,13 @@ __all__ = ["CameraParams", "FlexRigParallelEnv", "QuadrotorParams", "Scenario", 
 
 
 def _register() -> None:
+    from flexrig_env.envs.config import EnvConfig
+
+    steps = EnvConfig.default_episode_steps()  # the env truncates itself at its scenario's duration too
     for name, entry in (("Follower-v0", "FollowerEnv"), ("Pair-v0", "PairEnv")):
         env_id = f"FlexRig/{name}"
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=f"flexrig_env.envs.gym_views:{entry}",
-                               max_episode_steps=4000)
+            gymnasium.register(id=env_id, entry_point=f"flexrig_env.envs.gym_views:{entry}", max_episode_steps=steps)
 
 
 _register()

@@ -1,8 +1,8 @@
 """Physical parameters: the single source of every number that describes a drone or a camera.
 
 The MuJoCo model (``flexrig_env.assets.drone``), the actuation maps (``flexrig_env.envs.actuation``),
-the reference controller and, later, the MPC's CasADi model all read these dataclasses; none of
-them carries a copy of the numbers.
+the reference controller and the MPC's CasADi model (``flexrig_env.controllers.dynamics``) all read
+these dataclasses; none of them carries a copy of the numbers.
 
 Values follow Table I of Kanellakis, Mansouri and Nikolakopoulos, "Dynamic visual sensing based on
 MPC controlled UAVs", MED 2017 (the AscTec Hummingbird), except where ``docs/decisions.md`` says
@@ -21,6 +21,9 @@ from flexrig_env.validation import Problem, Rule, validate
 
 GRAVITY = 9.81
 """Gravitational acceleration (m/s^2), the same constant MuJoCo is given."""
+
+PHYSICS_DT = 0.005
+"""MuJoCo's time step by default (s): the env's, the scene builder's and the exported scene's."""
 
 MAX_SPEED = 30.0
 """The fastest a drone or its reference may move (m/s): the speed bound of the env's observations."""
@@ -125,11 +128,6 @@ class QuadrotorParams:
     def hover_thrust(self) -> float:
         """Total thrust that balances gravity (N)."""
         return self.mass * GRAVITY
-
-    @property
-    def hover_rotor_speed(self) -> float:
-        """Rotor speed at hover (rad/s)."""
-        return math.sqrt(self.hover_thrust / (4.0 * self.thrust_coefficient))
 
     @property
     def rotor_positions(self) -> np.ndarray:

@@ -12,28 +12,9 @@ def _mul(aw, ax, ay, az, bw, bx, by, bz) -> tuple[float, float, float, float]:
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b``."""
-    return np.array(_mul(*a, *b))
-
-
 def quat_conj_mul(a, b) -> tuple[float, float, float, float]:
     """``a* ⊗ b`` on plain sequences, as a tuple (pure Python: the env's hot path)."""
     return _mul(a[0], -a[1], -a[2], -a[3], *b)
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def quat_relative(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
-    """``q_from* ⊗ q_to``: the rotation from frame ``q_from`` to frame ``q_to``, in ``q_from``'s axes."""
-    return quat_mul(quat_conj(q_from), q_to)
-
-
-def quat_angle(q: np.ndarray) -> float:
-    """Rotation angle (rad, in [0, pi]) of a unit quaternion."""
-    return 2.0 * math.acos(min(1.0, abs(float(q[0]))))
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -57,11 +38,6 @@ def euler_from_quat(q) -> tuple[float, float, float]:
     return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
             math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
             math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def quat_to_euler(q: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (rad), ZYX convention."""
-    return np.array(euler_from_quat(q))
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:

@@ -15,13 +15,14 @@ import mujoco
 import numpy as np
 
 from flexrig_env.assets.world import build_scene
+from flexrig_env.params import PHYSICS_DT
 from flexrig_env.runs import atomic_write_text, save_png
 from flexrig_env.scenario import Scenario
 
 TEXTURE_FOLDER = "textures"
 
 
-def export_scene(scenario: Scenario, folder: str | Path, physics_dt: float = 0.005) -> Path:
+def export_scene(scenario: Scenario, folder: str | Path, physics_dt: float = PHYSICS_DT) -> Path:
     """Write ``folder/scene.xml`` and ``folder/textures/*.png``; returns the XML's path."""
     folder = Path(folder)
     spec = build_scene(scenario, physics_dt=physics_dt)

@@ -19,7 +19,7 @@ import numpy as np
 
 from flexrig_env.assets.drone import build_drone
 from flexrig_env.assets.textures import cube_texture, noise_texture
-from flexrig_env.params import GRAVITY
+from flexrig_env.params import GRAVITY, PHYSICS_DT
 from flexrig_env.scenario import Scenario
 
 AGENTS = ("leader", "follower")
@@ -29,7 +29,7 @@ CUBE_PREFIX = "cube"
 DRONE_RGBA = {"leader": (0.85, 0.2, 0.15, 1.0), "follower": (0.15, 0.35, 0.85, 1.0)}
 
 
-def build_scene(scenario: Scenario, physics_dt: float = 0.0025) -> mujoco.MjSpec:
+def build_scene(scenario: Scenario, physics_dt: float = PHYSICS_DT) -> mujoco.MjSpec:
     """The full scene (world and both drones) for ``scenario`` as an uncompiled spec."""
     spec = mujoco.MjSpec()
     spec.modelname = f"flexrig_{scenario.name}"

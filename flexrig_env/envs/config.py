@@ -15,6 +15,7 @@ from typing import Literal
 
 from flexrig_env.envs.actuation import ACTION_TYPES
 from flexrig_env.envs.rewards import RewardWeights
+from flexrig_env.params import PHYSICS_DT
 from flexrig_env.scenario import Scenario
 from flexrig_env.validation import Problem, Rule, validate
 
@@ -37,7 +38,7 @@ class EnvConfig:
     obs_type: Literal["state", "rgb", "state_rgb"] = "state"
     action_type: Literal["thrust_torque", "rotor_speeds", "thrust_rates"] = "thrust_torque"
     control_rate: float = 100.0
-    physics_dt: float = 0.005
+    physics_dt: float = PHYSICS_DT
     max_cycles: int | None = None
     render_mode: Literal["rgb_array"] | None = None
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
@@ -83,6 +84,12 @@ class EnvConfig:
                 f"a scenario duration of at least one control period ({1.0 / self.control_rate:g} s at "
                 f"control_rate = {self.control_rate:g} Hz)")))
         return problems
+
+    @classmethod
+    def default_episode_steps(cls) -> int:
+        """Steps of the default scenario at the default control rate (the Gymnasium registration's
+        ``max_episode_steps``)."""
+        return int(round(Scenario().duration * cls.__dataclass_fields__["control_rate"].default))
 
     @property
     def substeps(self) -> int:

@@ -8,17 +8,14 @@ cameras, and tells when a drone has crashed, left the flight volume or diverged.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
-if "MUJOCO_GL" not in os.environ:  # offscreen rendering on the CPU with no set-up by the user
-    os.environ["MUJOCO_GL"] = "egl"
-
-import mujoco
+import mujoco  # MUJOCO_GL is defaulted by the package's __init__, which runs before this module
 import numpy as np
 
 from flexrig_env.assets.drone import ROTORS, rest_height
 from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
+from flexrig_env.params import PHYSICS_DT
 from flexrig_env.perception.camera import CameraModel, CameraPose
 from flexrig_env.scenario import Scenario
 
@@ -58,7 +55,7 @@ class DroneState:
 class FlexRigSim:
     """Two drones, their cameras and the world of one scenario."""
 
-    def __init__(self, scenario: Scenario, physics_dt: float = 0.005) -> None:
+    def __init__(self, scenario: Scenario, physics_dt: float = PHYSICS_DT) -> None:
         self.scenario = scenario
         self.physics_dt = physics_dt
         self.model = build_scene(scenario, physics_dt=physics_dt).compile()
@@ -176,16 +173,6 @@ class FlexRigSim:
     def _warning_counts(self) -> list[int]:
         return self.data.warning.number[self.warning_index].tolist()
 
-    def failures(self, qpos: np.ndarray | None = None, qvel: np.ndarray | None = None) -> dict[str, str | None]:
-        """Why each drone must stop now (``"diverged"``, ``"collision_with_partner"``,
-        ``"collision_with_world"``, ``"crash_on_floor"``, ``"out_of_bounds"``), or None.
-
-        ``qpos``/``qvel``: the rows of :meth:`states` when the caller already has them.
-        """
-        if qpos is None or qvel is None:
-            qpos, qvel = self.states()
-        return self.classify(self.failure_flags(qpos, qvel), qpos, qvel)
-
     def failure_flags(self, qpos: np.ndarray, qvel: np.ndarray) -> int:
         """The checks that need no contacts, as bits: 1 diverged (a MuJoCo warning counter rose since
         the last call, or the state is not finite), ``2 << k`` drone ``k`` outside the flight volume.
@@ -204,7 +191,8 @@ class FlexRigSim:
         return flags
 
     def classify(self, flags: int, qpos: np.ndarray, qvel: np.ndarray) -> dict[str, str | None]:
-        """The failure of each drone (see :meth:`failures`) from :meth:`failure_flags`' bits and the
+        """The failure of each drone (``"diverged"``, ``"collision_with_partner"``, ``"collision_with_world"``,
+        ``"crash_on_floor"``, ``"out_of_bounds"``, or None) from :meth:`failure_flags`' bits and the
         contacts now; a drone's own contact outranks leaving the volume."""
         if flags & 1:
             return {a: "diverged" for a in AGENTS}

@@ -30,6 +30,7 @@ from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE, RewardWeig
 from flexrig_env.envs.sfm_task import SfMTask
 from flexrig_env.formation import Formation
 from flexrig_env.perception.overlap import GeometricOverlap
+from flexrig_env.params import PHYSICS_DT
 from flexrig_env.paths import PathEvaluator
 from flexrig_env.scenario import Scenario, resolve_scenario
 
@@ -198,7 +199,7 @@ class FlexRigParallelEnv(ParallelEnv):
         obs_type: ObsType = "state",
         action_type: ActionType = "thrust_torque",
         control_rate: float = 100.0,
-        physics_dt: float = 0.005,
+        physics_dt: float = PHYSICS_DT,
         max_cycles: int | None = None,
         render_mode: str | None = None,
         reward_weights: RewardWeights | dict[str, float] | None = None,

@@ -73,3 +73,19 @@ def test_same_seed_same_training_data():
         return np.array(out)
 
     np.testing.assert_array_equal(run(), run())
+
+
+def test_attribute_access_and_methods_reach_each_parallel_env_once():
+    venv = SharedPolicyVecEnv(2, **KW)
+    venv.seed(1)
+    venv.reset()
+    assert venv.get_attr("control_rate") == [100.0] * 4
+    venv.set_attr("safe_distance", 0.7, indices=[2, 3])  # the second parallel env's drones
+    assert venv.get_attr("safe_distance") == [0.4, 0.4, 0.7, 0.7]
+    calls = []
+    for env in venv.envs:
+        env.count_call = lambda env=env: calls.append(env) or len(calls)
+    assert venv.env_method("count_call") == [1, 1, 2, 2]  # once per parallel env, its result for both drones
+    assert calls == venv.envs
+    assert venv.env_method("count_call", indices=[3]) == [3]
+    assert venv.env_is_wrapped(object) == [False] * 4

@@ -18,22 +18,32 @@ Episodes: both drones of a parallel env end together (the env terminates or trun
 at once); the env is then reset, the terminal observation is in ``infos[i]["terminal_observation"]``
 and ``infos[i]["TimeLimit.truncated"]`` tells truncation from termination, as SB3 expects.
 ``infos[i]["episode"]`` (``r``, ``l``, ``t``: the agent's return, length, wall time) is set at
-episode end, as SB3's ``Monitor`` does, so that SB3 logs ``rollout/ep_rew_mean``.
+episode end by SB3's own ``VecMonitor``, which :class:`SharedPolicyVecEnv` is, so that SB3 logs
+``rollout/ep_rew_mean``.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.vec_env import VecMonitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from flexrig_env.envs.formation_v0 import FlexRigParallelEnv
 
 
-class SharedPolicyVecEnv(VecEnv):
-    """``n_envs`` :class:`FlexRigParallelEnv` with ``obs_type="state"``; keyword arguments go to each."""
+class SharedPolicyVecEnv(VecMonitor):
+    """``n_envs`` :class:`FlexRigParallelEnv` with ``obs_type="state"``, their drones as sub-environments,
+    with SB3's episode statistics; keyword arguments go to each parallel env."""
+
+    def __init__(self, n_envs: int = 1, **env_kwargs: Any) -> None:
+        super().__init__(DroneVecEnv(n_envs, **env_kwargs))
+
+
+class DroneVecEnv(VecEnv):
+    """The drones of ``n_envs`` :class:`FlexRigParallelEnv` as one ``VecEnv`` (no episode statistics:
+    :class:`SharedPolicyVecEnv` adds them)."""
 
     def __init__(self, n_envs: int = 1, **env_kwargs: Any) -> None:
         if not (isinstance(n_envs, int) and n_envs >= 1):
@@ -49,9 +59,6 @@ class SharedPolicyVecEnv(VecEnv):
             raise ValueError("a shared policy needs every agent to have the same observation and action spaces")
         super().__init__(n_envs * len(self.agents), spaces_[0], first.action_space(self.agents[0]))
         self._actions: np.ndarray | None = None
-        self._returns = np.zeros(self.num_envs)
-        self._lengths = np.zeros(self.num_envs, dtype=int)
-        self._starts = [time.perf_counter()] * n_envs
 
     # sub-environment i is agent i % n_agents of parallel env i // n_agents
     def _slot(self, j: int, k: int) -> int:
@@ -59,12 +66,7 @@ class SharedPolicyVecEnv(VecEnv):
 
     def _reset_one(self, j: int) -> tuple[np.ndarray, dict]:
         seed = self._seeds[self._slot(j, 0)]
-        obs, infos = self.envs[j].reset(seed=seed, options=self._options[self._slot(j, 0)] or None)
-        self._starts[j] = time.perf_counter()
-        for k in range(len(self.agents)):
-            self._returns[self._slot(j, k)] = 0.0
-            self._lengths[self._slot(j, k)] = 0
-        return obs, infos
+        return self.envs[j].reset(seed=seed, options=self._options[self._slot(j, 0)] or None)
 
     def reset(self) -> np.ndarray:
         out = np.zeros((self.num_envs, *self.observation_space.shape), dtype=np.float32)
@@ -99,15 +101,11 @@ class SharedPolicyVecEnv(VecEnv):
                 i = self._slot(j, k)
                 obs_out[i] = obs[agent]
                 rewards[i] = rew[agent]
-                self._returns[i] += rew[agent]
-                self._lengths[i] += 1
                 infos[i] = dict(inf[agent])
                 dones[i] = done
                 if done:
                     infos[i]["terminal_observation"] = obs[agent]
                     infos[i]["TimeLimit.truncated"] = bool(truncs[agent] and not terms[agent])
-                    infos[i]["episode"] = {"r": float(self._returns[i]), "l": int(self._lengths[i]),
-                                           "t": round(time.perf_counter() - self._starts[j], 6)}
             if done:
                 new_obs, _ = self._reset_one(j)
                 for k, agent in enumerate(self.agents):
@@ -134,8 +132,11 @@ class SharedPolicyVecEnv(VecEnv):
             setattr(self.envs[j], attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        return [getattr(self.envs[i // len(self.agents)], method_name)(*method_args, **method_kwargs)
-                for i in self._targets(indices)]
+        """Calls the method once per parallel env (both its drones are one env), one result per index."""
+        results: dict[int, Any] = {}
+        for j in dict.fromkeys(i // len(self.agents) for i in self._targets(indices)):
+            results[j] = getattr(self.envs[j], method_name)(*method_args, **method_kwargs)
+        return [results[i // len(self.agents)] for i in self._targets(indices)]
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._targets(indices)]

@@ -16,6 +16,19 @@ from collections.abc import Callable
 
 import numpy as np
 
+# What "in formation" means, defined once (docs/decisions.md, "In formation"). Two questions, two answers:
+# - Is the follower in formation now? Within IN_FORMATION_DISTANCE of its slot: the MPC then switches its
+#   vision constraints on (the paper's Eq. 13, full attitude weighting), and the SfM gate opens the
+#   pipeline once the two attitudes also agree to IN_FORMATION_ANGLE (the paper activates the sensor there).
+# - When was the formation reached (the metrics' time_to_formation, from which the paper's attitude
+#   figures are taken)? The follower within FORMATION_REACHED_DISTANCE of its reference and the yaws within
+#   FORMATION_REACHED_YAW of each other, held for FORMATION_REACHED_HOLD: a stricter, settled test.
+IN_FORMATION_DISTANCE = 0.1  # m: follower to its slot
+IN_FORMATION_ANGLE = 0.05  # rad: rotation between the leader's and the follower's attitudes (the SfM gate)
+FORMATION_REACHED_DISTANCE = 0.05  # m: follower to its reference position
+FORMATION_REACHED_YAW = 0.05  # rad: |yaw_leader - yaw_follower|
+FORMATION_REACHED_HOLD = 1.0  # s: both must hold this long
+
 
 def piecewise(times: np.ndarray, base: float, starts: tuple[float, ...], values: tuple[float, ...]) -> np.ndarray:
     """``values[k]`` from ``starts[k]`` on (strictly increasing starts), ``base`` before the first."""

@@ -13,11 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.formation import FORMATION_REACHED_DISTANCE, FORMATION_REACHED_HOLD, FORMATION_REACHED_YAW
 from flexrig_env.rotations import wrap_angle
-
-FORMATION_TOLERANCE = 0.05  # m: follower position error under which the formation counts as reached
-FORMATION_YAW_TOLERANCE = 0.05  # rad
-FORMATION_HOLD = 1.0  # s: the tolerances must hold this long
 
 
 @dataclass
@@ -51,9 +48,11 @@ class FlightRecorder:
 
 
 def time_to_formation(t: np.ndarray, follower_error: np.ndarray, yaw_difference: np.ndarray,
-                      hold: float = FORMATION_HOLD) -> float | None:
-    """First time from which the follower stays within the formation tolerances for ``hold`` s."""
-    ok = (follower_error < FORMATION_TOLERANCE) & (np.abs(yaw_difference) < FORMATION_YAW_TOLERANCE)
+                      hold: float = FORMATION_REACHED_HOLD) -> float | None:
+    """First time from which the follower stays within the formation-reached tolerances for ``hold`` s
+    (:data:`~flexrig_env.formation.FORMATION_REACHED_DISTANCE` of its reference, yaws within
+    :data:`~flexrig_env.formation.FORMATION_REACHED_YAW`)."""
+    ok = (follower_error < FORMATION_REACHED_DISTANCE) & (np.abs(yaw_difference) < FORMATION_REACHED_YAW)
     if len(t) < 2:
         return None
     dt = float(np.median(np.diff(t)))

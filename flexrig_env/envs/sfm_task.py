@@ -14,14 +14,13 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.formation import IN_FORMATION_ANGLE, IN_FORMATION_DISTANCE
 from flexrig_env.perception.pipeline import SfMPipeline
 
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
 # adds about 480 on average (features and block matching, merged along rays), the first ones
 # several thousand.
 COVERAGE_VOXELS = 1000
-SFM_MAX_SLOT_ERROR = 0.1  # m: the SfM pipeline runs once the follower is this close to its slot
-SFM_MAX_ANGLE = 0.05  # rad: and its attitude this close to the leader's
 MAP_TERMS = ("coverage", "match_overlap")
 
 
@@ -46,8 +45,9 @@ class SfMTask:
         draws the odometry noise (the env's generator, so that an episode repeats from its seed)."""
         lead, fol = sim.state("leader"), sim.state("follower")
         slot = lead.position + offset
-        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(SFM_MAX_ANGLE / 2)
-        if np.linalg.norm(fol.position - slot) > SFM_MAX_SLOT_ERROR or not aligned:
+        # the gate: in formation (flexrig_env.formation): near the slot, attitudes aligned
+        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(IN_FORMATION_ANGLE / 2)
+        if np.linalg.norm(fol.position - slot) > IN_FORMATION_DISTANCE or not aligned:
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
             return

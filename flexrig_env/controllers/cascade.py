@@ -35,9 +35,8 @@ import numpy as np
 from flexrig_env.controllers.dynamics import QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCResult
 from flexrig_env.controllers.mpc_policy import MPCPolicy, Plan
+from flexrig_env.params import GRAVITY
 from flexrig_env.rotations import euler_from_quat
-
-GRAVITY = 9.81
 
 
 @dataclass(frozen=True)
@@ -148,10 +147,9 @@ class OuterProblem:
         lbx[:ns] = ubx[:ns] = s0
         b = -np.tile(self._drift, n)
         start = time.perf_counter()
-        try:
-            sol = self.solver(h=self.H, g=g, a=self.A, lba=b, uba=b, lbx=lbx, ubx=ubx)
-        except RuntimeError as exc:
-            return False, f"exception: {exc}", None, None, None, time.perf_counter() - start
+        if not (np.isfinite(s0).all() and np.isfinite(g).all()):  # CasADi refuses non-finite bounds (raises)
+            return False, "non-finite state or references: not solved", None, None, None, time.perf_counter() - start
+        sol = self.solver(h=self.H, g=g, a=self.A, lba=b, uba=b, lbx=lbx, ubx=ubx)
         elapsed = time.perf_counter() - start
         w = np.asarray(sol["x"]).ravel()
         stats = self.solver.stats()
@@ -201,7 +199,6 @@ class CascadeMPCPolicy(MPCPolicy):
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._outer_plan: Plan | None = None
-        self._outer_accel: np.ndarray | None = None
         self._next_outer = -math.inf
         self._a_prev = np.array([0.0, 0.0, GRAVITY])
         self._outer_info = {"outer_status": "not started", "outer_solve_time": 0.0}
@@ -226,8 +223,7 @@ class CascadeMPCPolicy(MPCPolicy):
         states = np.zeros((len(ps), 13))
         states[:, 0:3], states[:, VEL], states[:, QUAT] = ps, vs, quats
         states[0, QUAT] = info["quaternion"]
-        self._outer_plan = Plan(t, c.dt, states, np.tile(acc[:, :1], (1, 4)))
-        self._outer_accel = (t, acc)
+        self._outer_plan = Plan(t, c.dt, states, acc)  # its inputs: the thrust accelerations (m/s²)
         self._a_prev = acc[0].copy()
         if self.agent == "leader":
             self.board.plans["leader"] = self._outer_plan
@@ -243,7 +239,7 @@ class CascadeMPCPolicy(MPCPolicy):
             pos = np.tile(info["position"], (len(inner_times), 1))
             return pos, np.zeros_like(pos), np.tile(info["quaternion"], (len(inner_times), 1)), 0.0, np.ones(3)
         states = np.array([plan.state_at(s) for s in inner_times])
-        t0, acc = self._outer_accel
+        t0, acc = plan.t0, plan.inputs
         idx = np.clip(((inner_times - t0) / self.cascade.dt).astype(int), 0, len(acc) - 1)
         quats = np.array([plan.states[min(i + 1, len(plan.states) - 1), QUAT] for i in idx])
         states[:, RATE] = 0.0

@@ -6,8 +6,9 @@ and the desired body z axis; the reference yaw completes the desired attitude ``
 ``-kR e_R - kw e_w + w x I w`` with ``e_R = vee(R_d^T R - R^T R_d) / 2``.
 
 It reads the drone's state and reference from ``infos[agent]`` (position, quaternion, velocity,
-angular_velocity, reference) and the parameters from the env, so it flies either agent in any
-pairing of policies, with any of the env's action types.
+angular_velocity, reference) and the drone's parameters and action type from the env's public
+description (``env.description``), so it flies either agent in any pairing of policies, with any of
+the env's action types.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.controllers.commands import ActionEncoder
+from flexrig_env.envs.description import EnvDescription
 from flexrig_env.params import GRAVITY
 from flexrig_env.rotations import quat_to_mat
 
@@ -24,17 +27,12 @@ def _vee(m: np.ndarray) -> np.ndarray:
     return np.array([m[2, 1], m[0, 2], m[1, 0]])
 
 
-def _parallel_env(env: Any) -> Any:
-    """The parallel env behind ``env`` (itself, or the one a Gymnasium view wraps)."""
-    inner = getattr(env, "unwrapped", env)
-    return getattr(inner, "parallel_env", inner)
-
-
 class ReferenceController:
     """Tracks ``infos[agent]["reference"]`` (position, velocity, acceleration, yaw).
 
     Args:
-        env: the parallel env (or a Gymnasium view of it) whose drone this controller flies.
+        env: the env whose drone this controller flies: the parallel env, a Gymnasium view of it, or
+            its ``env.description``.
         agent: ``"leader"`` or ``"follower"``.
         position_gain, velocity_gain: kp (1/s^2) and kv (1/s), per unit mass.
         attitude_frequency: natural frequency (rad/s) of the attitude loop, critically damped.
@@ -46,12 +44,10 @@ class ReferenceController:
     def __init__(self, env: Any, agent: str, *, position_gain: float = 4.0, velocity_gain: float = 3.2,
                  attitude_frequency: float = 14.0, max_position_error: float = 1.5,
                  max_tilt_acceleration: float = 5.0) -> None:
-        par = _parallel_env(env)
-        if agent not in par.possible_agents:
-            raise ValueError(f"unknown agent {agent!r}; agents are {par.possible_agents}")
-        self.agent = agent
-        self.params = par.scenario.quadrotor
-        self.actuation = par.actuation
+        description = EnvDescription.of(env)
+        self.agent = description.check_agent(agent)
+        self.params = description.quadrotor
+        self.encoder = ActionEncoder(description.quadrotor, description.action_type)
         self.kp, self.kv = float(position_gain), float(velocity_gain)
         inertia = np.array([self.params.ixx, self.params.iyy, self.params.izz])
         self._inertia = inertia
@@ -95,13 +91,4 @@ class ReferenceController:
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         """The normalised action for the env's action type."""
         u, rates = self.inputs(info)
-        kind = self.actuation.action_type
-        if kind == "thrust_torque":
-            action = self.actuation.action_from_inputs(u)
-        elif kind == "rotor_speeds":
-            omega = np.sqrt(self.actuation.thrusts_from_inputs(u) / self.params.thrust_coefficient)
-            action = 2.0 * omega / self.params.max_rotor_speed - 1.0
-        else:
-            action = np.concatenate([self.actuation.action_from_inputs(u)[:1],
-                                     np.clip(rates / self.params.max_body_rate, -1.0, 1.0)])
-        return action.astype(np.float32)
+        return self.encoder.from_inputs(u, rates)

@@ -22,6 +22,7 @@ from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actuation import ActionType, Actuation
 from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
+from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.envs.kernel import CompiledStep, ReferenceTable, StepKernel, load_library
 from flexrig_env.envs.layout import INFO_LAYOUT, OBS_LAYOUT, REFERENCE_HORIZONS, STATE_SIZE, state_bounds
 from flexrig_env.envs.python_step import PythonStep
@@ -246,6 +247,8 @@ class FlexRigParallelEnv(ParallelEnv):
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
         self.formation = Formation.of(self.scenario, clock=functools.partial(getattr, self.sim, "time"))
+        self._description = EnvDescription(tuple(self.possible_agents), cfg.action_type, self.control_rate,
+                                           self.scenario.quadrotor, self._path, self.formation, PlanBoard())
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
 
@@ -314,6 +317,17 @@ class FlexRigParallelEnv(ParallelEnv):
         if agent not in AGENTS:
             raise ValueError(f"unknown agent {agent!r}; agents are {list(AGENTS)}")
         return agent
+
+    @property
+    def description(self) -> EnvDescription:
+        """What policies are built from (:class:`~flexrig_env.envs.description.EnvDescription`): the agents,
+        action type, control rate, the drone's parameters, the path, ``formation`` and the plan board."""
+        return self._description
+
+    def applied_inputs(self, agent: str) -> np.ndarray:
+        """(u1, u2, u3, u4): the total thrust (N) and body torques (N m) the agent's rotors applied in the
+        last physics step (after clipping and, for ``thrust_rates``, the rate loop)."""
+        return self.scenario.quadrotor.mixer @ self.sim.data.ctrl[self.sim.handles[self._known(agent)].actuators]
 
     @property
     def model(self):

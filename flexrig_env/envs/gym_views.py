@@ -25,6 +25,11 @@ class _View(gymnasium.Env):
         self.render_mode = self.parallel_env.render_mode
         self.metadata = {**self.metadata, "render_fps": self.parallel_env.metadata["render_fps"]}
 
+    @property
+    def description(self):
+        """The parallel env's :class:`~flexrig_env.envs.description.EnvDescription` (what policies are built from)."""
+        return self.parallel_env.description
+
     def render(self):
         return self.parallel_env.render()
 

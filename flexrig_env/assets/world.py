@@ -12,6 +12,7 @@ against group 0 see the world and nothing else.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import mujoco
@@ -54,18 +55,34 @@ def build_scene(scenario: Scenario, physics_dt: float = PHYSICS_DT) -> mujoco.Mj
     return spec
 
 
+FLOOR_TEXTURE_SIZE = 1024
+
+
+@functools.lru_cache(maxsize=2)
+def world_textures(seed: int, texture_size: int, cubes: int) -> tuple[bytes, tuple[bytes, ...]]:
+    """The floor's texture and each cube's (RGB bytes), drawn from ``seed`` in the world's order.
+
+    Cached (the last two worlds, about 32 MB each for the paper's): the textures are most of the
+    time an env takes to build (1.5 of 1.8 s), and envs of one world are often built many times
+    in a process (vectorised training, tests). The bytes are immutable, so envs cannot share a change.
+    """
+    rng = np.random.default_rng(seed)
+    floor = noise_texture(rng, FLOOR_TEXTURE_SIZE, levels=6, octaves=6, tileable=True).tobytes()
+    return floor, tuple(cube_texture(rng, texture_size).tobytes() for _ in range(cubes))
+
+
 def _add_world(spec: mujoco.MjSpec, scenario: Scenario) -> None:
     world = scenario.world
-    rng = np.random.default_rng(world.seed)
+    layout = world.column_layout()
+    floor_bytes, cube_bytes = world_textures(world.seed, world.texture_size, sum(h for _, _, h in layout))
 
     sky = spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
                            builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=256, height=256,
                            rgb1=[0.55, 0.7, 0.9], rgb2=[0.95, 0.97, 1.0])
     del sky
 
-    floor_tex_size = 1024
-    _add_buffer_texture(spec, "floor_tex", mujoco.mjtTexture.mjTEXTURE_2D,
-                        noise_texture(rng, floor_tex_size, levels=6, octaves=6, tileable=True))
+    _add_buffer_texture(spec, "floor_tex", mujoco.mjtTexture.mjTEXTURE_2D, floor_bytes,
+                        FLOOR_TEXTURE_SIZE, FLOOR_TEXTURE_SIZE)
     repeat = 1.0 / world.floor_texture_tile  # texture repeats per metre
     floor_mat = spec.add_material(name="floor_mat", texuniform=True, texrepeat=[repeat, repeat])
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_tex"
@@ -74,11 +91,12 @@ def _add_world(spec: mujoco.MjSpec, scenario: Scenario) -> None:
                             material="floor_mat", group=WORLD_GROUP)
 
     half = world.cube_size / 2.0
-    for c, (x, y, height) in enumerate(world.column_layout()):
+    textures = iter(cube_bytes)
+    for c, (x, y, height) in enumerate(layout):
         for k in range(height):
             name = f"{CUBE_PREFIX}{c}_{k}"
-            _add_buffer_texture(spec, f"{name}_tex", mujoco.mjtTexture.mjTEXTURE_CUBE,
-                                cube_texture(rng, world.texture_size))
+            _add_buffer_texture(spec, f"{name}_tex", mujoco.mjtTexture.mjTEXTURE_CUBE, next(textures),
+                                world.texture_size, 6 * world.texture_size)
             mat = spec.add_material(name=f"{name}_mat")
             mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_tex"
             spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[half, half, half],
@@ -90,9 +108,10 @@ def _add_world(spec: mujoco.MjSpec, scenario: Scenario) -> None:
                              diffuse=[0.6, 0.6, 0.6], specular=[0.0, 0.0, 0.0])
 
 
-def _add_buffer_texture(spec: mujoco.MjSpec, name: str, kind: mujoco.mjtTexture, image: np.ndarray) -> None:
-    tex = spec.add_texture(name=name, type=kind, width=image.shape[1], height=image.shape[0], nchannel=3)
-    tex.data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+def _add_buffer_texture(spec: mujoco.MjSpec, name: str, kind: mujoco.mjtTexture, rgb: bytes, width: int,
+                        height: int) -> None:
+    tex = spec.add_texture(name=name, type=kind, width=width, height=height, nchannel=3)
+    tex.data = rgb
 
 
 @dataclass(frozen=True)

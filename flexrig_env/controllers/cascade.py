@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
+import mujoco
 import numpy as np
 
 from flexrig_env.controllers.dynamics import QUAT, RATE, VEL
@@ -166,22 +167,9 @@ def attitude_for(accel: np.ndarray, yaw: float) -> np.ndarray:
     yb = np.cross(zb, xc)
     yb /= max(np.linalg.norm(yb), 1e-9)
     xb = np.cross(yb, zb)
-    R = np.column_stack([xb, yb, zb])
-    # rotation matrix -> quaternion (Shepperd's method, trace branch is enough away from 180 degrees)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-12))
-        q = np.zeros(4)
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.column_stack([xb, yb, zb]).ravel())  # unit length, row-major matrix
+    return q if q[0] >= 0 else -q
 
 
 class CascadeMPCPolicy(MPCPolicy):

@@ -106,6 +106,7 @@ def test_distortion_moves_a_point_where_the_model_says():
         assert np.linalg.norm(measured - shift) < 0.6, (k, measured, shift)
 
 
+@pytest.mark.slow
 def test_env_renders_distorted_frames_when_d_is_set():
     sc = Scenario().replace(camera=CameraParams(distortion=(-0.2, 0.05, 0, 0, 0)))
     env = flexrig_env.parallel_env(scenario=sc)
@@ -122,6 +123,7 @@ def test_env_renders_distorted_frames_when_d_is_set():
     assert np.abs(distorted[c].astype(int) - ideal[c].astype(int)).mean() < 20
 
 
+@pytest.mark.slow
 def test_images_only_rendered_at_the_camera_rate():
     env = flexrig_env.parallel_env(obs_type="rgb")
     obs, _ = env.reset(seed=0)

@@ -27,6 +27,7 @@ def _rollout(seed, steps=200, images=False, env=None, kernel="auto"):
     return np.array(states), frames, env
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", ["c", "python"])
 def test_same_seed_bitwise_identical_states_and_images(kernel):
     s1, f1, e1 = _rollout(11, images=True, kernel=kernel)
@@ -59,6 +60,7 @@ def test_reset_without_seed_continues_the_stream():
     assert not np.array_equal(a, b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", ["c", "python"])
 def test_pickle_round_trip_continues_identically(kernel):
     env = flexrig_env.parallel_env(step_kernel=kernel)

@@ -11,6 +11,7 @@ from flexrig_env.envs.gym_views import FollowerEnv, PairEnv
 IDS = ["FlexRig/Follower-v0", "FlexRig/Pair-v0"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", IDS)
 @pytest.mark.parametrize("obs_type", ["state", "state_rgb"])
 def test_gymnasium_check_env(env_id, obs_type):

@@ -96,6 +96,7 @@ def test_hover_is_stable():
         assert drift.max() < 0.03, (agent, drift.max())
 
 
+@pytest.mark.slow
 def test_paper_experiment_short_beats_the_paper():
     env = flexrig_env.parallel_env(max_cycles=800)
     pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
@@ -112,6 +113,7 @@ def test_paper_experiment_short_beats_the_paper():
     assert diag[-1]["follower"]["vision_active"] and diag[-1]["follower"]["success"]
 
 
+@pytest.mark.slow
 def test_follower_mpc_beside_a_non_mpc_leader():
     env = flexrig_env.parallel_env(max_cycles=500, perception=None)
     pol = {"leader": ReferenceController(env, "leader"), "follower": MPCPolicy(env, "follower")}
@@ -205,6 +207,7 @@ def test_sqp_ends_early_when_its_step_is_small():
         MPCConfig(hpipm_mode="fast")
 
 
+@pytest.mark.slow
 def test_varying_baseline_schedule_is_followed():
     sc = flexrig_env.builtin_scenario("paper_sinusoid").replace(baseline_schedule=((5.0, 2.0),))
     env = flexrig_env.parallel_env(scenario=sc, max_cycles=900, perception=None)
@@ -218,6 +221,7 @@ def test_varying_baseline_schedule_is_followed():
     assert np.abs(baseline[t > 7.5] - 2.0).max() < 0.02
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("action_type", ["rotor_speeds", "thrust_rates"])
 def test_mpc_flies_the_other_action_types(action_type):
     env = flexrig_env.parallel_env(scenario="hover", action_type=action_type, perception=None, max_cycles=300)
@@ -229,6 +233,7 @@ def test_mpc_flies_the_other_action_types(action_type):
         assert drift.max() < 0.05, (agent, action_type, drift.max())
 
 
+@pytest.mark.slow
 def test_centralized_mpc_holds_the_formation_with_coupled_attitudes():
     from flexrig_env.controllers import CentralizedMPC
 
@@ -244,6 +249,7 @@ def test_centralized_mpc_holds_the_formation_with_coupled_attitudes():
     assert diag[-1]["leader"]["success"] and diag[-1]["leader"] == diag[-1]["follower"]  # one solve for both
 
 
+@pytest.mark.slow
 def test_cascade_reproduces_the_paper_structure_and_beats_its_attitude_figures():
     """The paper's inner/outer loops with Np = 4 each: take off, join, hold the formation."""
     env = flexrig_env.parallel_env(max_cycles=1200, perception="geometric")

@@ -20,6 +20,7 @@ def test_aec_api_checks_observations_in_spaces(action_type):
     api_test(parallel_to_aec(flexrig_env.parallel_env(action_type=action_type)), num_cycles=200)
 
 
+@pytest.mark.slow
 def test_aec_api_rgb():
     api_test(flexrig_env.env(obs_type="rgb", max_cycles=30), num_cycles=30)
 

@@ -27,6 +27,7 @@ def tiny_model(tmp_path_factory):
     return model, path
 
 
+@pytest.mark.slow
 def test_sb3_policy_round_trip_acts_identically(tiny_model):
     model, path = tiny_model
     loaded = SB3Policy.load(path)
@@ -51,6 +52,7 @@ def test_sb3_load_errors(tmp_path):
         SB3Policy.load(bogus)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pairing", ["mpc+sb3", "sb3+sb3", "reference+random"])
 def test_policies_swap_in_the_parallel_loop(tiny_model, pairing):
     model, _ = tiny_model
@@ -109,6 +111,7 @@ def test_rollout_needs_every_agent():
         rollout(env, {"leader": ReferenceController(env, "leader")}, seeds=[0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml", "sac_shared.toml",
                                     "ppo_follower_rgb.toml"])
 def test_training_script_smoke(tmp_path, config):
@@ -131,6 +134,7 @@ def test_training_script_smoke(tmp_path, config):
         assert action.shape == (4,) and np.isfinite(action).all()
 
 
+@pytest.mark.slow
 def test_benchmark_script_writes_table_json_and_plots(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "benchmark.py"), "--episodes", "1",
                            "--duration", "3", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
@@ -153,6 +157,7 @@ def fly_shipped(name: str) -> list[dict]:
                    seeds=[2000, 2001])
 
 
+@pytest.mark.slow
 def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
     """The issue's targets for the learned follower, on seeds it was not trained on (shortened flights)."""
     for r in fly_shipped("ppo_follower"):
@@ -161,6 +166,7 @@ def test_shipped_ppo_follower_holds_the_formation_on_held_out_seeds():
         assert max(r["roll_mad"], r["pitch_mad"], r["yaw_mad"]) <= 0.05
 
 
+@pytest.mark.slow
 def test_shipped_sac_follower_flies_without_crashing():
     """The shipped SAC follower as the README reports it: it does not meet the follower targets
     (outside the 5 cm formation tolerance for the first 27 s of each flight), but it never crashes

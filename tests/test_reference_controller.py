@@ -12,6 +12,7 @@ def _errors(log, agent):
     return np.array([np.linalg.norm(i[agent]["position"] - i[agent]["reference"]["position"]) for i in log])
 
 
+@pytest.mark.slow
 def test_hover_within_5cm_for_10s():
     env = flexrig_env.parallel_env(scenario="hover", perception=None)
     pol = {a: ReferenceController(env, a) for a in env.possible_agents}
@@ -23,6 +24,7 @@ def test_hover_within_5cm_for_10s():
         assert drift.max() < 0.05, (agent, drift.max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("action_type", ["thrust_torque", "rotor_speeds", "thrust_rates"])
 def test_tracks_the_paper_sinusoid_in_formation(action_type):
     env = flexrig_env.parallel_env(action_type=action_type, perception=None, max_cycles=1500)

@@ -46,6 +46,7 @@ def run(env, frames, **kwargs):
     return pipe, merged, np.array(errors)
 
 
+@pytest.mark.slow
 def test_fusion_beats_two_view_rotation_despite_biased_odometry(flight):
     env, frames = flight
     pipe, merged, errors = run(env, frames)
@@ -59,6 +60,7 @@ def test_fusion_beats_two_view_rotation_despite_biased_odometry(flight):
             < 0.6 * map_accuracy(alone.map.points, env.world)["median"])
 
 
+@pytest.mark.slow
 def test_without_fusion_the_images_alone_give_the_rotation(flight):
     env, frames = flight
     pipe, merged, errors = run(env, frames[:200], rotation_window=0)
@@ -67,6 +69,7 @@ def test_without_fusion_the_images_alone_give_the_rotation(flight):
     assert np.median(errors[:, 0]) < 0.3  # images only: neither odometry's bias nor its help
 
 
+@pytest.mark.slow
 def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
     from flexrig_env.perception.bundle import rotation_vector
 
@@ -81,6 +84,7 @@ def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
     assert np.median(errors[:, 0]) < 0.8 * np.median(images_errors[:, 0])
 
 
+@pytest.mark.slow
 def test_block_matching_fills_the_cells_the_features_leave_empty(flight):
     from flexrig_env.perception.evaluation import completeness, stereo_seen_cells, surface_cells
 

@@ -103,6 +103,7 @@ def test_world_layout_from_seed_and_geometry():
     assert d[2] == pytest.approx(0.4)  # inside: distance to the nearest face
 
 
+@pytest.mark.slow
 def test_exported_scene_reloads_as_the_simulated_model(tmp_path):
     import mujoco
 

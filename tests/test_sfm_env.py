@@ -18,6 +18,7 @@ def flown():
     return env, log
 
 
+@pytest.mark.slow
 def test_map_grows_once_in_formation_and_is_near_the_true_surfaces(flown):
     env, log = flown
     reasons = [entry["leader"]["map"]["last_reason"] for entry in log]
@@ -29,6 +30,7 @@ def test_map_grows_once_in_formation_and_is_near_the_true_surfaces(flown):
     assert log[-1]["leader"]["map"]["points"] == len(env.sfm.map)
 
 
+@pytest.mark.slow
 def test_map_terms_are_in_the_reward(flown):
     env, log = flown
     gained = False
@@ -121,6 +123,7 @@ def test_icp_recovers_a_known_offset():
     np.testing.assert_allclose(pose[:3, :3], np.eye(3), atol=5e-3)
 
 
+@pytest.mark.slow
 def test_rollout_reports_the_map_with_perception_on():
     from flexrig_env.policies import rollout
 

@@ -2,10 +2,11 @@
 
 Runs each property (``env.step`` with arbitrary actions on both step kernels and all three action
 types, ``step`` before ``reset``, ``Scenario.from_dict`` on arbitrary TOML-like dicts) under the
-``large`` Hypothesis profile of tests/conftest.py, with a fixed seed and no example database, and
-records per property the examples asked for, the examples that ran to completion, what they
-exercised (steps accepted, refused, refused after the end or before reset; scenarios accepted or
-refused) and every failure with Hypothesis's shrunk falsifying example.
+``large`` Hypothesis profile of tests/conftest.py, with a fixed seed (each step configuration its
+own: ``1000 * seed + index``) and no example database, and records per property the examples
+asked for, the examples that ran to completion, what they exercised (steps accepted, refused,
+refused after the end or before reset; scenarios accepted or refused) and every failure with
+Hypothesis's shrunk falsifying example.
 
     python benchmarks/fuzz.py [--step-examples 600] [--reset-examples 200] [--scenario-examples 3000]
                               [--seed 0] [--out benchmarks/results/fuzz.json]
@@ -97,12 +98,12 @@ def main() -> None:
 
     t0 = time.perf_counter()
     results = []
-    for kernel in props.KERNELS:
-        for action_type in props.ACTION_TYPES:
-            results.append(run_property("step", "test_step_refuses_bad_actions_and_flies_good_ones",
-                                        args.step_examples, args.seed, kernel=kernel, action_type=action_type))
-            results.append(run_property("step_before_reset", "test_step_before_reset_is_refused",
-                                        args.reset_examples, args.seed, kernel=kernel, action_type=action_type))
+    for i, (kernel, action_type) in enumerate((k, a) for k in props.KERNELS for a in props.ACTION_TYPES):
+        seed = 1000 * args.seed + i  # each configuration its own examples
+        results.append(run_property("step", "test_step_refuses_bad_actions_and_flies_good_ones",
+                                    args.step_examples, seed, kernel=kernel, action_type=action_type))
+        results.append(run_property("step_before_reset", "test_step_before_reset_is_refused",
+                                    args.reset_examples, seed, kernel=kernel, action_type=action_type))
     results.append(run_property("scenario_from_dict", "test_scenario_from_arbitrary_dicts_is_valid_or_names_a_key",
                                 args.scenario_examples, args.seed, factor=props.SCENARIO_FACTOR))
     totals: dict[str, int] = {}

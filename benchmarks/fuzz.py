@@ -8,7 +8,7 @@ asked for, the examples that ran to completion, what they exercised (steps accep
 refused after the end or before reset; scenarios accepted or refused) and every failure with
 Hypothesis's shrunk falsifying example.
 
-    python benchmarks/fuzz.py [--step-examples 600] [--reset-examples 200] [--scenario-examples 3000]
+    python benchmarks/fuzz.py [--step-examples 700] [--reset-examples 200] [--scenario-examples 3000]
                               [--seed 0] [--out benchmarks/results/fuzz.json]
 
 Exits 1 when a property failed (after running all of them).
@@ -89,7 +89,7 @@ def code_version() -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--step-examples", type=int, default=600, help="per step kernel and action type")
+    parser.add_argument("--step-examples", type=int, default=700, help="per step kernel and action type")
     parser.add_argument("--reset-examples", type=int, default=200, help="per step kernel and action type")
     parser.add_argument("--scenario-examples", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=0)

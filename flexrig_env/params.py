@@ -29,8 +29,9 @@ MAX_SPEED = 30.0
 """The fastest a drone or its reference may move (m/s): the speed bound of the env's observations."""
 
 
-def _positive(v: float) -> bool:
-    return v > 0
+def _up_to(hi: float):
+    """The rule ``0 < v <= hi``."""
+    return lambda v: 0 < v <= hi
 
 
 @dataclass(frozen=True)
@@ -71,11 +72,16 @@ class QuadrotorParams:
     body_half_extents: tuple[float, float, float] = (0.06, 0.06, 0.03)
     rotor_radius: float = 0.08
 
+    # Upper bounds: far beyond any multirotor (a 1e308 rotor speed overflowed b Omega^2), not physics.
+    _LIMITS: typing.ClassVar[dict[str, tuple[float, str]]] = {
+        "mass": (1e3, "kg"), "ixx": (1e3, "kg m^2"), "iyy": (1e3, "kg m^2"), "izz": (1e3, "kg m^2"),
+        "thrust_coefficient": (1.0, "N s^2"), "drag_coefficient": (1.0, "N m s^2"), "arm_length": (10.0, "m"),
+        "max_rotor_speed": (1e5, "rad/s"), "max_body_rate": (1e3, "rad/s"), "rate_gain": (1e4, "1/s"),
+        "rotor_radius": (10.0, "m"),
+    }
     _RULES: typing.ClassVar[dict[str, Rule]] = {
-        **{name: (_positive, "a positive finite number") for name in (
-            "mass", "ixx", "iyy", "izz", "thrust_coefficient", "drag_coefficient", "arm_length", "max_rotor_speed",
-            "max_body_rate", "rate_gain", "rotor_radius")},
-        "body_half_extents": (lambda h: all(v > 0 for v in h), "3 positive finite numbers (m)"),
+        **{name: (_up_to(hi), f"a number in (0, {hi:g}] ({unit})") for name, (hi, unit) in _LIMITS.items()},
+        "body_half_extents": (lambda h: all(0 < v <= 10.0 for v in h), "3 numbers in (0, 10] (m)"),
     }
 
     def __post_init__(self) -> None:

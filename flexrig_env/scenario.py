@@ -27,7 +27,7 @@ from typing import Any, Literal
 import numpy as np
 
 from flexrig_env.formation import piecewise
-from flexrig_env.params import CameraParams, QuadrotorParams
+from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
 from flexrig_env.toml_io import dump_toml, read_toml, tomllib
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
@@ -154,7 +154,7 @@ class PathSpec:
     lane_spacing: float = 1.0
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
-        "speed": (_non_negative, "a finite speed >= 0 (m/s)"),
+        "speed": (lambda v: 0 <= v <= MAX_SPEED, f"a speed in [0, {MAX_SPEED:g}] m/s"),
         "amplitude": (lambda v: 0 <= v <= MAX_COORDINATE, f"a number in [0, {MAX_COORDINATE:g}] (m)"),
         "period": (_positive, "a finite number > 0 (s)"),
         "heading": (None, "a finite angle in radians"),

@@ -80,7 +80,7 @@ def _path_problems(sc: Scenario) -> list[Problem]:
         w = 2.0 * math.pi / p.period
         speed, accel = math.hypot(p.speed, p.amplitude * w), p.amplitude * w * w
     elif p.kind == "circle":
-        speed, accel = p.speed, p.speed**2 / p.radius
+        speed, accel = p.speed, p.speed * p.speed / p.radius
     else:
         speed, accel = p.speed, 0.0
     problems = []

@@ -37,10 +37,13 @@ NAN, INF = math.nan, math.inf
         ({"initial": {"position_noise": INF}}, r"initial\.position_noise = inf: expected a standard deviation"),
         ({"flight_volume": {"upper": [14.0, 6.0, INF]}}, r"flight_volume\.upper = .*inf.*: expected 3 finite numbers"),
         ({"quadrotor": {"body_half_extents": [NAN, 0.06, 0.03]}}, r"quadrotor\.body_half_extents = .*: expected 3 "
-                                                                  r"positive finite"),
+                                                                  r"numbers in \(0, 10\]"),
         ({"quadrotor": {"body_half_extents": [-0.06, 0.06, 0.03]}}, r"quadrotor\.body_half_extents = .*: expected 3 "
-                                                                    r"positive finite"),
+                                                                    r"numbers in \(0, 10\]"),
         ({"world": {"seed": -1}}, r"world\.seed = -1: expected an integer >= 0"),
+        ({"quadrotor": {"max_rotor_speed": 1e308}}, r"quadrotor\.max_rotor_speed = 1e\+308: expected a number in "
+                                                    r"\(0, 100000\] \(rad/s\)"),  # was a bare OverflowError
+        ({"path": {"kind": "circle", "speed": 1e200}}, r"path\.speed = 1e\+200: expected a speed in \[0, 30\] m/s"),
         ({"baseline": 0.0}, r"baseline = 0\.0: expected a finite number > 0"),
         ({"baseline": 0.3}, r"baseline = 0\.3: expected more than 0\.5 m: two drones' rotor discs"),
         ({"baseline": 20.0}, r"baseline = 20\.0: the follower's formation slot leaves the flight volume"),

@@ -23,7 +23,7 @@ def test_toml_round_trip(tmp_path):
     "text, match",
     [
         ("duration = 10.0\n[path]\nsped = 1.0\n", r"unknown key 'path.sped'; expected one of \['amplitude'"),
-        ("[path]\nspeed = 'fast'\n", r"path.speed = 'fast': expected a finite speed >= 0"),
+        ("[path]\nspeed = 'fast'\n", r"path.speed = 'fast': expected a speed in \[0, 30\] m/s"),
         ("[path]\naxis = 'diagonal'\n", r"path.axis = 'diagonal': expected one of \['lateral', 'vertical'\]"),
         ("[camera]\nwidth = 640.5\n", r"camera.width = 640.5: expected an integer"),
         ("[initial.leader]\nposition = [0.0, 1.0]\n",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import platform
 
 from flexrig_env.runs import write_json
 
@@ -20,15 +19,10 @@ def pin_to_one_core() -> int | None:
 
 
 def machine() -> dict:
+    """The machine a benchmark ran on (the run folders' provenance) and the versions that set its speed."""
     import mujoco
     import numpy
 
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "mujoco": mujoco.__version__, "numpy": numpy.__version__, "platform": platform.platform(),
-            "mujoco_gl": os.environ.get("MUJOCO_GL")}
+    from flexrig_env.provenance import machine as run_machine
+
+    return {**run_machine(), "mujoco": mujoco.__version__, "numpy": numpy.__version__}

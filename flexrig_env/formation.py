@@ -30,6 +30,15 @@ FORMATION_REACHED_YAW = 0.05  # rad: |yaw_leader - yaw_follower|
 FORMATION_REACHED_HOLD = 1.0  # s: both must hold this long
 
 
+def value_at(t: float, base: float, schedule: tuple[tuple[float, float], ...]) -> float:
+    """The scheduled value at ``t``: ``dy_k`` from ``t_k`` on, ``base`` before the first entry."""
+    value = base
+    for t_k, v_k in schedule:
+        if t >= t_k:
+            value = v_k
+    return float(value)
+
+
 def piecewise(times: np.ndarray, base: float, starts: tuple[float, ...], values: tuple[float, ...]) -> np.ndarray:
     """``values[k]`` from ``starts[k]`` on (strictly increasing starts), ``base`` before the first."""
     times = np.asarray(times, dtype=float)
@@ -104,11 +113,7 @@ class Formation:
 
     def baseline_at(self, t: float) -> float:
         """Dy (m) at time ``t``."""
-        dy = self.base
-        for t_k, dy_k in self.schedule:
-            if t >= t_k:
-                dy = dy_k
-        return float(dy)
+        return value_at(t, self.base, self.schedule)
 
     def baselines_at(self, times: np.ndarray) -> np.ndarray:
         """:meth:`baseline_at` of every entry of ``times`` (an array of any shape)."""

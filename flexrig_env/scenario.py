@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from flexrig_env.formation import piecewise
+from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
 from flexrig_env.toml_io import dump_toml, read_toml, tomllib
@@ -286,11 +286,7 @@ class Scenario:
     # -- mission geometry -------------------------------------------------------------------------
     def baseline_at(self, t: float) -> float:
         """Desired baseline Dy (m) at time ``t``."""
-        dy = self.baseline
-        for t_k, dy_k in self.baseline_schedule:
-            if t >= t_k:
-                dy = dy_k
-        return float(dy)
+        return value_at(t, self.baseline, self.baseline_schedule)
 
     def baselines_at(self, times: np.ndarray) -> np.ndarray:
         """:meth:`baseline_at` of every entry of ``times`` (an array of any shape)."""

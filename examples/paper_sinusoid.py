@@ -24,6 +24,7 @@ import numpy as np
 import flexrig_env
 from flexrig_env.controllers import CascadeMPCPolicy, MPCConfig, MPCPolicy, ReferenceController
 from flexrig_env.metrics import FlightRecorder, formation_metrics
+from flexrig_env.policies import episode
 from flexrig_env.runs import save_png, write_csv, write_json
 from flexrig_env.viz import save_flight_figures
 
@@ -73,13 +74,12 @@ def main() -> None:
     out = Path(args.out)
     recorder = FlightRecorder()
     wall = time.perf_counter()
-    obs, infos = env.reset(seed=args.seed)
-    recorder.record(infos)
     snapshot = False
-    while env.agents:
-        actions = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
-        obs, rewards, terminations, truncations, infos = env.step(actions)
-        recorder.record(infos, rewards)
+    for step in episode(env, policies, args.seed):
+        infos = step.infos
+        recorder.record(infos, step.rewards)
+        if step.index == 0:
+            continue
         for agent, pol in policies.items():
             diag = getattr(pol, "last_info", None)
             if diag is not None and diag["solve"] != seen[agent]:  # a new solve happened this step

@@ -33,11 +33,11 @@ def start_folder(path: Path, env, scenario, args, seed, leader, follower, percep
     from flexrig_env.scenario import dump_toml
 
     run_table = {"seed": seed, "leader": leader, "follower": follower, "perception": perception,
-                 "action_type": action_type, "control_rate": env.control_rate, "physics_dt": env.sim.physics_dt,
+                 "action_type": action_type, "control_rate": env.control_rate, "physics_dt": env.config.physics_dt,
                  "flexrig_env": flexrig_env.__version__}
     config = dump_toml({**scenario.to_dict(), "run": run_table})
     atomic_write_text(path / "config.toml", config)
-    export_scene(scenario, path, physics_dt=env.sim.physics_dt)
+    export_scene(scenario, path, physics_dt=env.config.physics_dt)
     setup = {"config_sha256": hashlib.sha256(config.encode()).hexdigest(), "video": None, "recording": None}
     if args.video:
         setup["video"] = VideoWriter(path / "cameras.mp4", env.scenario.camera)
@@ -51,6 +51,7 @@ def start_folder(path: Path, env, scenario, args, seed, leader, follower, percep
 def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) -> dict[str, Any]:
     """Fly the episode; write trajectory, metrics and figures whatever happens; swap the folder in."""
     from flexrig_env.metrics import FlightRecorder
+    from flexrig_env.policies import episode
     from flexrig_env.provenance import SolveTimes
 
     scenario = env.scenario
@@ -62,9 +63,8 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     wall = time.perf_counter()
     try:
-        obs, infos = env.reset(seed=seed)
-        for pol in policies.values():
-            pol.reset(seed)
+        steps = episode(env, policies, seed)
+        infos = next(steps).infos  # the reset
         recorder.record(infos, None, mixer_inputs)
         if recording is not None:
             recording.log(0, infos)
@@ -73,17 +73,13 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
 
             bar = tqdm(total=round(scenario.duration, 2), unit="sim s", bar_format="{l_bar}{bar}| {n:.1f}/{total} "
                        "sim s [{elapsed}<{remaining}{postfix}]")
-        ticks = 0
-        while env.agents:
-            actions = {}
-            for a in env.agents:
-                actions[a] = policies[a].act(obs[a], infos[a])
+        for step in steps:
+            infos, ticks = step.infos, step.index
+            for a in step.actions:
                 solves.observe(a, policies[a])
-            obs, rewards, _, _, infos = env.step(actions)
             for a in env.possible_agents:
-                mixer_inputs[a] = env.scenario.quadrotor.mixer @ env.data.ctrl[env.sim.handles[a].actuators]
-            recorder.record(infos, rewards, mixer_inputs)
-            ticks += 1
+                mixer_inputs[a] = env.applied_inputs(a)
+            recorder.record(infos, step.rewards, mixer_inputs)
             if "map" in infos["leader"] and infos["leader"]["map"]["keyframes"] > len(keyframe_poses):
                 keyframe_poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
             if video is not None and ticks % env.camera_period == 0:

@@ -1,15 +1,23 @@
-"""One policy interface for every agent, and ``rollout`` to compare policies on the same seeds.
+"""One policy interface for every agent, the one episode loop (:func:`episode`), and ``rollout`` to compare policies.
 
 A policy has ``reset(seed=None)`` and ``act(observation, info) -> action``. Implementations:
 :class:`~flexrig_env.controllers.MPCPolicy` (the reference policy),
 :class:`~flexrig_env.controllers.ReferenceController` (geometric tracking), :class:`RandomPolicy`
 and :class:`SB3Policy` (a trained Stable-Baselines3 model). Any agent can be flown by any of them
-in the same loop; everything a policy needs arrives through ``(observation, info)``.
+in the same loop. A policy is built from the env's public description (``env.description``: agents,
+action type, control rate, the drone's parameters, the path, the formation, the plan board) or its
+action space, and acts on ``(observation, info)`` alone.
+
+:func:`episode` is the loop every flight runs (``rollout``, ``flexrig fly``, the examples, the
+tests): reset the env and the policies with one seed, then ask each agent's policy for its action
+and step, yielding each :class:`EpisodeStep`.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -18,7 +26,8 @@ import numpy as np
 from flexrig_env.controllers import MPCPolicy, ReferenceController
 from flexrig_env.metrics import FlightRecorder, formation_metrics
 
-__all__ = ["MPCPolicy", "Policy", "RandomPolicy", "ReferenceController", "SB3Policy", "rollout"]
+__all__ = ["EpisodeStep", "MPCPolicy", "Policy", "RandomPolicy", "ReferenceController", "SB3Policy", "episode",
+           "rollout"]
 
 
 class Policy(Protocol):
@@ -77,6 +86,52 @@ class SB3Policy:
         return np.asarray(action, dtype=np.float32)
 
 
+@dataclass
+class EpisodeStep:
+    """One point of an episode: after the reset (``index`` 0, ``rewards`` and ``actions`` None) or
+    after the ``index``-th step. ``compute_s``: the seconds each agent's policy took to choose its action."""
+
+    index: int
+    observations: dict[str, Any]
+    infos: dict[str, dict[str, Any]]
+    rewards: dict[str, float] | None = None
+    terminations: dict[str, bool] | None = None
+    truncations: dict[str, bool] | None = None
+    actions: dict[str, np.ndarray] | None = None
+    compute_s: dict[str, float] = field(default_factory=dict)
+
+
+def episode(env: Any, policies: dict[str, Any], seed: int | None, max_steps: int | None = None
+            ) -> Iterator[EpisodeStep]:
+    """Fly one episode of the parallel ``env`` with ``policies`` (agent -> policy), seeded by ``seed``.
+
+    Resets the env, then every policy, with ``seed``; yields the start, then each step until every
+    agent is done or ``max_steps`` steps were flown. Each agent still flying is asked for its action
+    with its own observation and info. Raises ``ValueError`` at once when an agent has no policy.
+    """
+    missing = [a for a in env.possible_agents if a not in policies]
+    if missing:
+        raise ValueError(f"no policy for agent(s) {missing}")
+    return _episode(env, policies, seed, max_steps)
+
+
+def _episode(env: Any, policies: dict[str, Any], seed: int | None, max_steps: int | None) -> Iterator[EpisodeStep]:
+    obs, infos = env.reset(seed=seed)
+    for p in policies.values():
+        p.reset(seed)
+    yield EpisodeStep(0, obs, infos)
+    steps = 0
+    while env.agents and (max_steps is None or steps < max_steps):
+        actions, compute = {}, {}
+        for a in env.agents:
+            start = time.perf_counter()
+            actions[a] = policies[a].act(obs[a], infos[a])
+            compute[a] = time.perf_counter() - start
+        obs, rewards, terminations, truncations, infos = env.step(actions)
+        steps += 1
+        yield EpisodeStep(steps, obs, infos, rewards, terminations, truncations, actions, compute)
+
+
 def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | None = None) -> list[dict[str, Any]]:
     """Fly one episode per seed with ``policies`` (agent -> policy); per-episode metrics.
 
@@ -95,29 +150,24 @@ def rollout(env: Any, policies: dict[str, Any], seeds: Any, max_steps: int | Non
         raise ValueError(f"no policy for agent(s) {missing}")
     results = []
     for seed in seeds:
-        obs, infos = env.reset(seed=int(seed))
-        for p in policies.values():
-            p.reset(int(seed))
         rec = FlightRecorder()
-        rec.record(infos)
         returns = {a: 0.0 for a in env.possible_agents}
         terms = {a: {} for a in env.possible_agents}
         compute = {a: 0.0 for a in env.possible_agents}
         steps, truncated = 0, False
-        while env.agents and (max_steps is None or steps < max_steps):
-            actions = {}
-            for a in env.agents:
-                start = time.perf_counter()
-                actions[a] = policies[a].act(obs[a], infos[a])
-                compute[a] += time.perf_counter() - start
-            obs, rewards, _, truncs, infos = env.step(actions)
-            steps += 1
-            rec.record(infos, rewards)
+        for step in episode(env, policies, int(seed), max_steps):
+            infos = step.infos
+            rec.record(infos, step.rewards)
+            if step.index == 0:
+                continue
+            steps = step.index
+            for a, seconds in step.compute_s.items():
+                compute[a] += seconds
             for a in env.possible_agents:
-                returns[a] += rewards[a]
+                returns[a] += step.rewards[a]
                 for k, v in infos[a]["reward_terms"].items():
                     terms[a][k] = terms[a].get(k, 0.0) + v
-            truncated = any(truncs.values())
+            truncated = any(step.truncations.values())
         failures = dict(infos["leader"].get("failures") or dict.fromkeys(env.possible_agents))
         ended_by = [a for a, r in failures.items() if r]
         outcome = "crashed" if ended_by else ("stopped" if env.agents else "completed")

@@ -9,20 +9,16 @@ def hover_action(env) -> np.ndarray:
 
 
 def fly(env, policies, steps, seed=0, recorder=None):
-    """Run ``policies`` (agent -> object with act) for up to ``steps`` steps; return the infos per
-    step. A ``FlightRecorder`` given as ``recorder`` records the start and every step too."""
-    obs, infos = env.reset(seed=seed)
-    for p in policies.values():
-        p.reset(seed)
-    if recorder is not None:
-        recorder.record(infos)
+    """Run ``policies`` (agent -> object with act) for up to ``steps`` steps (the package's one episode
+    loop, :func:`flexrig_env.policies.episode`); return the infos per step, each with the policies'
+    ``last_info`` under ``"policies"``. A ``FlightRecorder`` given as ``recorder`` records the start and
+    every step too."""
+    from flexrig_env.policies import episode  # imported here: the other helpers need no CasADi
+
     log = []
-    for _ in range(steps):
-        if not env.agents:
-            break
-        act = {a: policies[a].act(obs[a], infos[a]) for a in env.agents}
-        obs, rewards, _, _, infos = env.step(act)
+    for step in episode(env, policies, seed, max_steps=steps):
         if recorder is not None:
-            recorder.record(infos, rewards)
-        log.append({**infos, "policies": {a: dict(getattr(policies[a], "last_info", {})) for a in policies}})
+            recorder.record(step.infos, step.rewards)
+        if step.index:
+            log.append({**step.infos, "policies": {a: dict(getattr(policies[a], "last_info", {})) for a in policies}})
     return log

@@ -142,6 +142,15 @@ class FlexRigParallelEnv(ParallelEnv):
     start=None)`` flies ``dy`` from ``start`` (default: now) on, replacing what was scheduled from
     then, for a policy, a rule or a script. The follower's reference observations, its formation
     reward, the SfM gate and the MPC all read it; ``infos[agent]["baseline_reference"]`` is Dy now.
+    The follower is *in formation* within 0.1 m of its slot (the MPC's vision constraints switch on;
+    the SfM gate also wants the attitudes within 0.05 rad); the metrics count the formation as
+    *reached* once it stays within 0.05 m and 0.05 rad of yaw for 1 s. Both are defined once, in
+    :mod:`flexrig_env.formation`.
+
+    Policies are built from ``env.description`` (:class:`~flexrig_env.envs.description.EnvDescription`:
+    agents, action type, control rate, drone parameters, path, formation, the plan board the leader's
+    MPC shares its plan on) and act on ``(observation, info)``; ``env.applied_inputs(agent)`` gives
+    the (u1, u2, u3, u4) the rotors applied in the last physics step.
 
     ## Info
 

@@ -1,7 +1,8 @@
 """PettingZoo parallel environment: two camera drones forming a flexible stereo rig.
 
 The class docstring is the specification. The plumbing lives beside it: the arguments
-(``config.py``), the layouts (``layout.py``), the simulation (``core.py``), the actions
+(``config.py``), the accessors and step binding (``base.py``), the layouts (``layout.py``), the
+simulation (``core.py``), the actions
 (``actions.py``), the step's arithmetic compiled (``kernel.py``) and in Python (``python_step.py``),
 the map terms (``sfm_task.py``) and the packing of the returned dicts (``returns.py``).
 """
@@ -11,7 +12,6 @@ from __future__ import annotations
 import functools
 from typing import Any, Literal
 
-import gymnasium
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -20,14 +20,14 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actuation import ActionType, Actuation
+from flexrig_env.envs.base import RigEnvBase
 from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
 from flexrig_env.envs.description import EnvDescription, PlanBoard
-from flexrig_env.envs.kernel import CompiledStep, ReferenceTable, StepKernel, load_library
-from flexrig_env.envs.layout import INFO_LAYOUT, OBS_LAYOUT, REFERENCE_HORIZONS, STATE_SIZE, state_bounds
-from flexrig_env.envs.python_step import PythonStep
+from flexrig_env.envs.kernel import CompiledStep
+from flexrig_env.envs.layout import INFO_LAYOUT, OBS_LAYOUT, STATE_SIZE, state_bounds
 from flexrig_env.envs.returns import package
-from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE, RewardWeights
+from flexrig_env.envs.rewards import RewardWeights
 from flexrig_env.envs.sfm_task import SfMTask
 from flexrig_env.formation import Formation
 from flexrig_env.perception.overlap import GeometricOverlap
@@ -39,7 +39,7 @@ ObsType = Literal["state", "rgb", "state_rgb"]
 _STATES = slice(INFO_LAYOUT["leader_state"].start, INFO_LAYOUT["follower_state"].stop)  # both drones', in order
 
 
-class FlexRigParallelEnv(ParallelEnv):
+class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     """Two quadrotors whose monocular cameras form one stereo rig with a variable baseline.
 
     ## Description
@@ -261,50 +261,6 @@ class FlexRigParallelEnv(ParallelEnv):
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
 
-    def _bind_step(self) -> None:
-        """The step's arithmetic: compiled when asked for (``"c"``) or available (``"auto"``), else Python."""
-        python = PythonStep(self.sim, self.actuation, self._path, self.formation, self._obs_low, self._obs_high,
-                            self.substeps)
-        self._stepper: CompiledStep | PythonStep = python
-        if self._step_kernel_request == "python":
-            self.step_kernel, self.step_kernel_status = "python", "python (requested)"
-            return
-        lib, status = load_library()
-        if lib is None:
-            if self._step_kernel_request == "c":
-                raise RuntimeError(f"step_kernel='c' but the compiled step kernel is {status}")
-            self.step_kernel, self.step_kernel_status = "python", f"python (the compiled kernel is {status})"
-            return
-        kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
-                            self.formation.lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
-        table = ReferenceTable(self._path, self.formation, REFERENCE_HORIZONS, self.sim.physics_dt, self.substeps)
-        if self.overlap is not None:
-            kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
-        self._stepper = CompiledStep(kernel, table, self.sim, self.actuation.needs_rate_loop, self.substeps)
-        self.step_kernel, self.step_kernel_status = "c", status
-
-    @property
-    def _kernel(self) -> StepKernel | None:
-        return self._stepper.kernel if isinstance(self._stepper, CompiledStep) else None
-
-    @property
-    def _reference_table(self) -> ReferenceTable | None:
-        return self._stepper.table if isinstance(self._stepper, CompiledStep) else None
-
-    # -- pickling: the compiled step holds pointers into this process's MjData --------------------
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_stepper"] = None
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        if self.step_kernel == "c":
-            self._step_kernel_request = "auto"  # a machine without a compiler falls back to Python
-        self._bind_step()
-        if self._started and isinstance(self._stepper, CompiledStep):
-            self._stepper.reset(self.reward_weights, self.safe_distance)
-
     # -- spaces -----------------------------------------------------------------------------------
     def _make_observation_space(self) -> spaces.Space:
         state = spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
@@ -321,59 +277,6 @@ class FlexRigParallelEnv(ParallelEnv):
 
     def action_space(self, agent: str) -> spaces.Space:
         return self._action_spaces[self._known(agent)]
-
-    def _known(self, agent: str) -> str:
-        if agent not in AGENTS:
-            raise ValueError(f"unknown agent {agent!r}; agents are {list(AGENTS)}")
-        return agent
-
-    @property
-    def description(self) -> EnvDescription:
-        """What policies are built from (:class:`~flexrig_env.envs.description.EnvDescription`): the agents,
-        action type, control rate, the drone's parameters, the path, ``formation`` and the plan board."""
-        return self._description
-
-    def applied_inputs(self, agent: str) -> np.ndarray:
-        """(u1, u2, u3, u4): the total thrust (N) and body torques (N m) the agent's rotors applied in the
-        last physics step (after clipping and, for ``thrust_rates``, the rate loop)."""
-        return self.scenario.quadrotor.mixer @ self.sim.data.ctrl[self.sim.handles[self._known(agent)].actuators]
-
-    @property
-    def model(self):
-        """The ``mujoco.MjModel`` being simulated."""
-        return self.sim.model
-
-    @property
-    def data(self):
-        """The ``mujoco.MjData`` being simulated."""
-        return self.sim.data
-
-    @property
-    def world(self):
-        """Ground-truth geometry of the world (:class:`~flexrig_env.assets.world.WorldGeometry`)."""
-        return self.sim.world
-
-    @property
-    def sfm(self):
-        """The SfM pipeline of this episode (:class:`~flexrig_env.perception.pipeline.SfMPipeline`,
-        its map in ``env.sfm.map``) with ``perception="sfm"`` after a reset; else None."""
-        return None if self._sfm is None else self._sfm.pipeline
-
-    @property
-    def intrinsics(self) -> np.ndarray:
-        """Intrinsic matrix K (3, 3) of both onboard cameras (OpenCV convention)."""
-        return self.sim.camera_model.K.copy()
-
-    @property
-    def distortion(self) -> np.ndarray:
-        """Distortion coefficients d (k1, k2, p1, p2, k3) of both onboard cameras."""
-        return self.sim.camera_model.dist.copy()
-
-    @property
-    def np_random(self) -> np.random.Generator:
-        if self._np_random is None:
-            self._np_random, self._np_random_seed = seeding.np_random()
-        return self._np_random
 
     # -- episode ----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -467,26 +370,6 @@ class FlexRigParallelEnv(ParallelEnv):
     def camera_images(self) -> dict[str, np.ndarray]:
         return {a: self.camera_image(a) for a in self.possible_agents}
 
-    def camera_pose(self, agent: str):
-        """The agent's camera pose now (:class:`~flexrig_env.perception.camera.CameraPose`, OpenCV axes)."""
-        return self.sim.camera_pose(self._known(agent))
-
-    def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
-            return None
-        return self.sim.render_chase()
-
-    def close(self) -> None:
-        self.sim.close()
-
-    def state(self) -> np.ndarray:
-        """Global state: for each drone position, velocity, quaternion, body rates (26,)."""
-        parts = []
-        for a in self.possible_agents:
-            s = self.sim.state(a)
-            parts += [s.position, s.velocity, s.quaternion, s.angular_velocity]
-        return np.concatenate(parts).astype(np.float32)
 
 
 def parallel_env(**kwargs: Any) -> FlexRigParallelEnv:

@@ -1,0 +1,344 @@
+"""The SfM's map predicted without rendering: which 25 cm cells it would fill, and how far off.
+
+At an emulated keyframe (the pipeline only maps keyframes: :meth:`PredictedMap.tick`), the surface
+cells (:func:`~.evaluation.surface_cells`) that both cameras see, in their images, within range and
+unoccluded (rays cast with ``mj_multiRay`` as :mod:`.overlap` does) each get
+
+- the probability that the pipeline puts a point there: block matching inside its depth window
+  (the same window and disparity limits as :mod:`.dense`), fading at grazing incidence, beside
+  matched ORB features whose number grows with the cell's footprint in pixels;
+- that point's error normal to the surface from the closed-form stereo model
+  (:func:`stereo_error`): range, the parallax between the two rays, the incidence, pixel noise and
+  the relative-rotation uncertainty, plus a floor and a fraction of outliers.
+
+"Predicted within 5 cm" is a probability, not a threshold: a keyframe fills a cell with
+``p_point * P(|e| <= 5 cm)`` under a zero-mean normal ``e``; keyframes are independent draws (each
+has its own rotation error), so a cell stays empty with the product of the complements. Completeness
+is the expected fraction of the cells seen that are filled; a cell counts as covered once that
+probability reaches one half. The parameters are fitted to real SfM flights (``CALIBRATED``);
+docs/decisions.md, "The predicted map", says what the model ignores.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from flexrig_env.assets.world import WorldGeometry
+from flexrig_env.perception.camera import CameraModel, CameraPose
+from flexrig_env.perception.evaluation import surface_cells
+
+TOLERANCE = 0.05  # m: a point "within 5 cm" of the surface, as completeness counts it
+RAY_TOLERANCE = 0.02  # m: as evaluation's visibility test
+# The pipeline's settings that shape what it maps (flexrig_env.perception.pipeline / dense defaults).
+MAX_DEPTH = 12.0  # m: the pipeline's max_depth, and the stereo-seen cells' max_range
+DENSE_MAX_DEPTH, DENSE_MIN_DEPTH, SEARCH_BEYOND, MAX_DISPARITIES = 8.0, 3.0, 1.5, 256
+KEYFRAME_RATIO, MAX_INTERVAL = 0.6, 20
+TRACKED = 200  # cells standing in for the tracked corners between keyframes
+SETTLED = 0.01  # a cell whose chances of a first point and of a good point are both below this is skipped
+ERROR_BINS = np.geomspace(1e-3, 3.0, 64)  # m: the predicted errors' histogram (for the median)
+_BIN_STEP = math.log(ERROR_BINS[1] / ERROR_BINS[0])
+
+
+@dataclass(frozen=True)
+class StereoErrorParams:
+    """The model's parameters (see :func:`stereo_error` and :meth:`PredictedMap.observe`).
+
+    Attributes:
+        pixel_sigma: matching noise per ray (px).
+        rotation_sigma_deg: relative-rotation uncertainty of a keyframe pair (degrees).
+        floor_sigma: error floor (m): the map's 5 cm voxels, rendering, discretisation.
+        outlier_fraction: points placed anywhere within a metre (mismatches).
+        dense_fill_floor, dense_fill_cube: chance that block matching fills an in-window cell seen
+            face on (texture: the floor's noise, the cubes' patterns).
+        incidence_cos: cosine of the incidence (the worse of the two views) at which block
+            matching's chance halves; it fades over ``incidence_width``.
+        feature_density: matched ORB features per pixel of a cell's footprint.
+        min_shared_cells: a keyframe whose two views share fewer cells fails (too few matches).
+    """
+
+    pixel_sigma: float = 0.5
+    rotation_sigma_deg: float = 0.02
+    floor_sigma: float = 0.01
+    outlier_fraction: float = 0.02
+    dense_fill_floor: float = 0.9
+    dense_fill_cube: float = 0.9
+    incidence_cos: float = 0.25
+    incidence_width: float = 0.05
+    feature_density: float = 0.003
+    min_shared_cells: int = 10
+
+
+CALIBRATED = StereoErrorParams()
+
+
+def stereo_error(range_left, range_right, parallax, cos_incidence, focal: float,
+                 params: StereoErrorParams = CALIBRATED) -> np.ndarray:
+    """Standard deviation (m) of a triangulated point's distance to its surface.
+
+    A right ray off by ``dphi`` (radians) moves the intersection along the left ray by
+    ``range_right * dphi / sin(parallax)``; ``dphi`` is the two rays' pixel noise and the pair's
+    rotation error, ``sqrt(2 (pixel_sigma / f)^2 + rotation_sigma^2)``. Seen face on with the
+    baseline across the rays this is the textbook ``z^2 sigma / (f b)``. Normal to the surface it
+    is scaled by the cosine of the left ray's incidence, and added in quadrature to the floor.
+    """
+    dphi = math.sqrt(2.0 * (params.pixel_sigma / focal) ** 2 + math.radians(params.rotation_sigma_deg) ** 2)
+    along = np.asarray(range_right) * dphi / np.maximum(np.sin(parallax), 1e-9)
+    return np.sqrt(params.floor_sigma ** 2 + (along * np.asarray(cos_incidence)) ** 2)
+
+
+def within_probability(sigma, params: StereoErrorParams = CALIBRATED, tol: float = TOLERANCE) -> np.ndarray:
+    """P(|e| <= tol) for the error model: a normal of ``sigma`` but for the outliers."""
+    from scipy.special import erf
+
+    return (1.0 - params.outlier_fraction) * erf(tol / (math.sqrt(2.0) * np.asarray(sigma)))
+
+
+def dense_window(focal: float, baseline: float, nearest: float) -> tuple[float, float]:
+    """Depths (m, along the left axis) that :func:`.dense.dense_points` can return for a keyframe:
+    the pipeline's range (from the nearest features' depth) cut by the disparity search."""
+    z_lo = max(0.5, min(DENSE_MIN_DEPTH, 0.9 * nearest))
+    fb = focal * baseline
+    lo = max(0, math.floor(fb / (SEARCH_BEYOND * DENSE_MAX_DEPTH)))
+    span = min(MAX_DISPARITIES, 16 * math.ceil((fb / z_lo - lo + 1) / 16.0))
+    return max(z_lo, fb / max(lo + span - 1.5, 1e-9)), min(DENSE_MAX_DEPTH, fb / (lo + 0.5))
+
+
+@dataclass
+class KeyframeObservation:
+    """The cells both cameras of one keyframe see (indices into ``PredictedMap.cells``) and, per
+    cell, the chance of a point, its error's standard deviation and the chance it is within 5 cm;
+    ``ok`` False: the keyframe fails (too few shared cells)."""
+
+    cells: np.ndarray
+    p_point: np.ndarray
+    sigma: np.ndarray
+    p_within: np.ndarray
+    ok: bool
+    features: dict[str, np.ndarray]
+
+
+def cell_normals(world: WorldGeometry, centres: np.ndarray) -> np.ndarray:
+    """Outward unit normal (N, 3) of each surface cell: the face of the box it lies on, else +z."""
+    normals = np.tile([0.0, 0.0, 1.0], (len(centres), 1))
+    for box in world.boxes:
+        local = (centres - box.center) @ box.rotation
+        gap = np.abs(np.abs(local) - box.half_extents)
+        axis = np.argmin(gap, axis=1)
+        on = (gap[np.arange(len(local)), axis] < 1e-6) & np.all(np.abs(local) <= box.half_extents + 1e-6, axis=1)
+        sign = np.sign(local[np.arange(len(local)), axis])
+        normals[on] = box.rotation[:, axis[on]].T * sign[on, None]
+    return normals
+
+
+class PredictedMap:
+    """The predicted map of one episode over ``world``'s surface cells.
+
+    Args:
+        model: the compiled scene (its world geoms, group 0, are cast against).
+        camera: both onboard cameras' model (intrinsics, image size).
+        world: the ground truth (boxes and floor).
+        params: the error and coverage model (the fitted one by default).
+        cell_size: the cells' edge (m), as the ground-truth evaluation's.
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera: CameraModel, world: WorldGeometry,
+                 params: StereoErrorParams = CALIBRATED, cell_size: float = 0.25) -> None:
+        self.model, self.camera, self.world, self.params = model, camera, world, params
+        self.cells = surface_cells(world, cell_size)
+        self.normals = cell_normals(world, self.cells)
+        self.is_floor = (np.abs(self.cells[:, 2] - world.floor_height) < 1e-9) & (self.normals[:, 2] > 0.5)
+        self.cell_size = cell_size
+        K = camera.K
+        self.focal = float(K[0, 0])
+        self._K = K
+        # Tiles of about 1 m (a cube face, a floor square): culled against both frusta before cells.
+        key = np.floor(self.cells + 1e-6).astype(np.int64)
+        key = np.column_stack([key, np.argmax(np.abs(self.normals), axis=1) * 2 + (self.normals.sum(1) > 0)])
+        _, tile, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        order = np.argsort(tile, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        members = np.full((len(counts), counts.max()), -1, dtype=np.int64)
+        rank = np.arange(len(order)) - starts[tile[order]]
+        members[tile[order], rank] = order
+        self._tile_members = members
+        self._tile_centre = np.vstack([self.cells[tile == t].mean(axis=0) for t in range(len(counts))])
+        spread = np.linalg.norm(self.cells - self._tile_centre[tile], axis=1)
+        self._tile_radius = np.zeros(len(counts))
+        np.maximum.at(self._tile_radius, tile, spread)
+        self._tile_radius += 1e-6
+        self._half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])
+        self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+        self._group[0] = 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: nothing seen, nothing mapped."""
+        n = len(self.cells)
+        self.seen = np.zeros(n, dtype=bool)
+        self.empty = np.ones(n)  # P(no point yet)
+        self.uncovered = np.ones(n)  # P(no point within 5 cm yet)
+        self.error_weights = np.zeros(len(ERROR_BINS))
+        self.keyframes = self.failed_keyframes = 0
+        self.last_gain = 0.0  # expected newly covered cells of the last keyframe
+        self._track: np.ndarray | None = None
+        self._track_start = 0
+        self._since = 0
+
+    # -- keyframes ----------------------------------------------------------------------------------
+    def tick(self, data: mujoco.MjData, left: CameraPose, right: CameraPose) -> KeyframeObservation | None:
+        """One frame pair seen by the pipeline: a keyframe (observed and integrated) when the tracked
+        cells fall below the pipeline's keyframe ratio or after its longest interval, else None."""
+        self._since += 1
+        if self._track is not None and self._since < MAX_INTERVAL:
+            pc = (self._track - left.position) @ left.rotation
+            inside = (pc[:, 2] > 0.1) & np.all(np.abs(pc[:, :2]) < pc[:, 2:3] * self._half_tan, axis=1)
+            self._track = self._track[inside]
+            if len(self._track) >= KEYFRAME_RATIO * self._track_start:
+                return None
+        obs = self.observe(data, left, right)
+        self._since = 0
+        self.last_gain = self.integrate(obs)
+        return obs
+
+    def observe(self, data: mujoco.MjData, left: CameraPose, right: CameraPose) -> KeyframeObservation:
+        """The cells both cameras see from ``left`` and ``right`` now, with the model's predictions
+        (cells whose outcome is already settled are left out; the seen ones stay seen)."""
+        params = self.params
+        cand = self._in_view(left, right)
+        delta_l = self.cells[cand] - left.position
+        pc = delta_l @ left.rotation
+        left_in = self._in_image(pc)
+        # the tracked corners until the next keyframe: cells in the left image, occlusion aside
+        in_left = cand[left_in]
+        self._track = self.cells[in_left[:: max(1, len(in_left) // TRACKED)]]
+        self._track_start = len(self._track)
+        pr = (self.cells[cand] - right.position) @ right.rotation
+        both = left_in & self._in_image(pr)
+        # the dense search reaches the nearest features (as the pipeline: a low percentile)
+        nearest = float(np.percentile(pc[both, 2], 2)) if both.any() else DENSE_MIN_DEPTH
+        shared = int(both.sum())
+        active = ~self.seen[cand] | (np.maximum(self.empty[cand], self.uncovered[cand]) > SETTLED)
+        sel = np.flatnonzero(both & active)
+        cand, delta_l, pc = cand[sel], delta_l[sel], pc[sel]
+        r_l = np.linalg.norm(delta_l, axis=1)
+        keep = self._unoccluded(data, left.position, delta_l, r_l)
+        cand, delta_l, pc, r_l = cand[keep], delta_l[keep], pc[keep], r_l[keep]
+        delta_r = self.cells[cand] - right.position
+        r_r = np.linalg.norm(delta_r, axis=1)
+        keep = self._unoccluded(data, right.position, delta_r, r_r)
+        cand, delta_l, delta_r, pc, r_l, r_r = cand[keep], delta_l[keep], delta_r[keep], pc[keep], r_l[keep], r_r[keep]
+        n = self.normals[cand]
+        cos_l = np.abs((delta_l * n).sum(axis=1)) / r_l
+        cos_r = np.abs((delta_r * n).sum(axis=1)) / r_r
+        parallax = np.arccos(np.clip((delta_l * delta_r).sum(axis=1) / (r_l * r_r), -1.0, 1.0))
+        z = pc[:, 2]
+        baseline = float(np.linalg.norm(right.position - left.position))
+        z_lo, z_hi = dense_window(self.focal, baseline, nearest)
+        footprint = (self.focal * self.cell_size / r_l) ** 2 * cos_l  # px
+        features = {"z": z, "range_left": r_l, "range_right": r_r, "parallax": parallax, "cos_left": cos_l,
+                    "cos_right": cos_r, "footprint": footprint, "floor": self.is_floor[cand],
+                    "window": (z >= z_lo) & (z <= z_hi)}
+        p_point = point_probability(features, params)
+        sigma = stereo_error(r_l, r_r, parallax, cos_l, self.focal, params)
+        ok = shared >= params.min_shared_cells
+        return KeyframeObservation(cand, p_point, sigma, within_probability(sigma, params), ok, features)
+
+    def integrate(self, obs: KeyframeObservation) -> float:
+        """Merge one keyframe's prediction; returns the expected number of newly covered cells."""
+        self.seen[obs.cells] = True  # seen by both cameras of a keyframe, whether it maps or not
+        if not obs.ok:
+            self.failed_keyframes += 1
+            return 0.0
+        self.keyframes += 1
+        idx = obs.cells
+        before = self.uncovered[idx].copy()
+        # The voxels' errors: each keyframe's points of a cell, in proportion to their chance.
+        bins = np.clip(np.rint(np.log(obs.sigma / ERROR_BINS[0]) / _BIN_STEP), 0, len(ERROR_BINS) - 1).astype(int)
+        self.error_weights += np.bincount(bins, weights=obs.p_point, minlength=len(ERROR_BINS))
+        self.empty[idx] *= 1.0 - obs.p_point
+        self.uncovered[idx] = before * (1.0 - obs.p_point * obs.p_within)
+        return float((before - self.uncovered[idx]).sum())
+
+    # -- summaries ----------------------------------------------------------------------------------
+    @property
+    def covered(self) -> np.ndarray:
+        """Mask of the cells covered with a probability of at least one half."""
+        return self.seen & (self.uncovered <= 0.5)
+
+    def completeness(self) -> float | None:
+        """Expected fraction of the cells seen by both cameras of a keyframe that hold a point within 5 cm."""
+        if not self.seen.any():
+            return None
+        return float((1.0 - self.uncovered[self.seen]).mean())
+
+    def median_error(self) -> float | None:
+        """Median predicted distance (m) of the map's points to the true surface (None: no points)."""
+        return mixture_median(self.error_weights, self.params)
+
+    # -- geometry -----------------------------------------------------------------------------------
+    def _in_view(self, left: CameraPose, right: CameraPose) -> np.ndarray:
+        """Indices of the cells of the tiles that may lie in both frusta within range."""
+        keep = np.ones(len(self._tile_centre), dtype=bool)
+        slack = self._tile_radius * np.sqrt(1.0 + self._half_tan.max() ** 2)
+        for pose in (left, right):
+            pc = (self._tile_centre - pose.position) @ pose.rotation
+            keep &= (pc[:, 2] > -self._tile_radius) & (np.sqrt((pc * pc).sum(axis=1)) <= MAX_DEPTH + self._tile_radius)
+            keep &= np.all(np.abs(pc[:, :2]) <= pc[:, 2:3] * self._half_tan + slack[:, None], axis=1)
+        idx = self._tile_members[keep].ravel()
+        return idx[idx >= 0]
+
+    def _in_image(self, pc: np.ndarray) -> np.ndarray:
+        """As evaluation's visibility test: in front, inside the image, within range."""
+        K, z = self._K, pc[:, 2]
+        front = z > 0.1
+        zs = np.where(front, z, 1.0)
+        u = pc[:, 0] / zs * K[0, 0] + K[0, 2]
+        v = pc[:, 1] / zs * K[1, 1] + K[1, 2]
+        return (front & (u >= 0) & (u < self.camera.width) & (v >= 0) & (v < self.camera.height)
+                & ((pc * pc).sum(axis=1) <= MAX_DEPTH ** 2))
+
+    def _unoccluded(self, data: mujoco.MjData, origin: np.ndarray, delta: np.ndarray, rng: np.ndarray) -> np.ndarray:
+        n = len(delta)
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        geomid = np.empty(n, dtype=np.int32)
+        dist = np.empty(n)
+        dirs = np.ascontiguousarray(delta / rng[:, None])
+        mujoco.mj_multiRay(self.model, data, np.asarray(origin, dtype=float), dirs.ravel(), self._group, 1, -1,
+                           geomid, dist, None, n, mujoco.mjMAXVAL)
+        return (geomid >= 0) & (dist >= rng - RAY_TOLERANCE)
+
+
+def point_probability(f: dict[str, np.ndarray], params: StereoErrorParams = CALIBRATED) -> np.ndarray:
+    """Chance that a keyframe puts a point in each cell: block matching in its window, fading
+    with the worse view's incidence, or a matched feature (Poisson in the cell's footprint)."""
+    fill = np.where(f["floor"], params.dense_fill_floor, params.dense_fill_cube)
+    worse = np.minimum(f["cos_left"], f["cos_right"])
+    slant = 1.0 / (1.0 + np.exp(-(worse - params.incidence_cos) / params.incidence_width))
+    dense = fill * slant * f["window"]
+    feature = 1.0 - np.exp(-params.feature_density * f["footprint"])
+    return 1.0 - (1.0 - dense) * (1.0 - feature)
+
+
+def mixture_median(weights: np.ndarray, params: StereoErrorParams = CALIBRATED) -> float | None:
+    """Median of |e| over the mixture of the histogram's errors (``ERROR_BINS`` sigmas) and outliers."""
+    from scipy.special import erf
+
+    total = float(weights.sum())
+    if total <= 0:
+        return None
+    w = weights / total
+    eps = params.outlier_fraction
+
+    def cdf(m: float) -> float:
+        return float((w * ((1 - eps) * erf(m / (math.sqrt(2.0) * ERROR_BINS)) + eps * min(1.0, m))).sum())
+
+    lo, hi = 0.0, 3.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < 0.5 else (lo, mid)
+    return 0.5 * (lo + hi)

@@ -40,7 +40,8 @@ EXIT_USAGE, EXIT_CRASHED, EXIT_INTERRUPTED = 2, 3, 130
 # -- configuration ----------------------------------------------------------------------------------
 def _load_scenario(text: str):
     """A built-in name or a TOML file; a file's ``[run]`` table (written by ``fly``) is returned too, checked."""
-    from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, builtin_scenario, read_toml
+    from flexrig_env.missions import BUILTIN_SCENARIOS
+    from flexrig_env.scenario import Scenario, builtin_scenario, read_toml
     from flexrig_env.validation import ConfigError, raise_if_any
 
     if text in BUILTIN_SCENARIOS:
@@ -187,7 +188,7 @@ def bench(args: argparse.Namespace) -> int:
 
 
 def scenarios(args: argparse.Namespace) -> int:
-    from flexrig_env.scenario import BUILTIN_SCENARIOS
+    from flexrig_env.missions import BUILTIN_SCENARIOS
 
     for name, (_, description) in BUILTIN_SCENARIOS.items():
         print(f"{name:16s} {description}")

@@ -1,9 +1,10 @@
 """The formation as state: where the follower should be relative to the leader, settable during a flight.
 
 For two drones the slot is the baseline Dy along the path's lateral direction (the follower on the
-leader's right), piecewise constant in time. A scenario's ``baseline`` and ``baseline_schedule``
-start every episode; :meth:`Formation.set_baseline` changes it from a given time on (now, by
-default), from a policy, a rule or a script. Everything that needs the slot asks this one object:
+leader's right). A scenario's ``baseline`` and ``baseline_schedule`` (steps) start every episode;
+:meth:`Formation.set_baseline` steps it from a given time on (now, by default), and
+:meth:`Formation.command_baseline` moves it toward a target at a limited rate (the env's
+``baseline_control``), from a policy, a rule or a script. Everything that needs the slot asks this one object:
 the reference observations and rewards (both step implementations), the SfM gate, the MPC's
 predicted slots; its :attr:`version` tells cached tables (the compiled kernel's reference rows)
 when to refill.
@@ -11,8 +12,10 @@ when to refill.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -48,8 +51,21 @@ def piecewise(times: np.ndarray, base: float, starts: tuple[float, ...], values:
     return table[np.searchsorted(np.asarray(starts, dtype=float), times, side="right")]
 
 
+def ramp(start_value: float, target: float, rate: float, elapsed: float) -> float:
+    """The value ``elapsed`` s after ``start_value`` began moving toward ``target`` at ``rate``
+    (units/s; ``inf``: at the target at once)."""
+    if elapsed <= 0.0 or rate == math.inf:
+        return target if rate == math.inf else start_value
+    step = rate * elapsed
+    return min(target, start_value + step) if target >= start_value else max(target, start_value - step)
+
+
 class Formation:
     """The follower's slot relative to the leader over time (world frame, m).
+
+    The baseline is a sequence of segments: before the first, ``base``; from each segment's start
+    on, a move toward its target, at once (a scheduled step, :meth:`set_baseline`) or at a rate (a
+    commanded ramp, :meth:`command_baseline`).
 
     Args:
         baseline: Dy before the first scheduled change (m).
@@ -64,7 +80,7 @@ class Formation:
         self.lateral = np.asarray(lateral, dtype=float)
         self._lateral_list = self.lateral.tolist()
         self.min_baseline = float(min_baseline)
-        self._initial = (float(baseline), tuple((float(t), float(dy)) for t, dy in schedule))
+        self._initial = (float(baseline), tuple((float(t), float(dy), math.inf) for t, dy in schedule))
         self._clock = clock
         self.version = 0
         self.reset()
@@ -77,48 +93,118 @@ class Formation:
 
     def reset(self) -> None:
         """Back to the scenario's baseline and schedule (every episode starts there)."""
-        base, schedule = self._initial
-        self._set(base, schedule)
+        base, segments = self._initial
+        self._set(base, segments)
 
-    def _set(self, base: float, schedule: tuple[tuple[float, float], ...]) -> None:
+    def _set(self, base: float, segments: tuple[tuple[float, float, float], ...]) -> None:
+        """``segments``: (start, target, rate) with strictly increasing starts; rate inf for a step."""
         self.base = base
-        self.schedule = schedule
-        self._starts = tuple(t for t, _ in schedule)
-        self._values = tuple(dy for _, dy in schedule)
+        self._segments = segments
+        self._starts = tuple(t for t, _, _ in segments)
+        self._values = tuple(dy for _, dy, _ in segments)
+        self._ramps = any(r != math.inf for _, _, r in segments)
+        # the value each segment starts from: where the one before had got to by then
+        begins, value, prev = [], base, None
+        for t, dy, r in segments:
+            if prev is not None:
+                value = ramp(value, prev[1], prev[2], t - prev[0])
+            begins.append(value)
+            prev = (t, dy, r)
+        self._begins = tuple(begins)
+        self._pairs = tuple(zip(self._starts, self._values))
+        self._arrays = None  # the segments as arrays, for baselines_at (made on first use)
         self.version += 1
+
+    @property
+    def schedule(self) -> tuple[tuple[float, float], ...]:
+        """``((t_k, target_k), ...)``: each segment's start and target."""
+        return self._pairs
 
     @property
     def changes(self) -> bool:
         """Whether the baseline changes at all (else every query is ``base``)."""
-        return bool(self.schedule)
+        return bool(self._segments)
+
+    def _check_baseline(self, baseline: Any) -> float:
+        if not (_is_number(baseline) and math.isfinite(baseline) and baseline > self.min_baseline):
+            raise ValueError(f"baseline = {baseline!r}: expected a finite number more than {self.min_baseline:g} m "
+                             "(closer, the rotor discs touch)")
+        return float(baseline)
+
+    def _check_start(self, start: Any) -> float:
+        now = float(self._clock())
+        start = now if start is None else start
+        if not (_is_number(start) and math.isfinite(start) and start >= now):
+            raise ValueError(f"start = {start!r}: expected a time at or after now ({now:g} s)")
+        return float(start)
 
     def set_baseline(self, baseline: float, start: float | None = None) -> None:
         """Fly at ``baseline`` (m) from ``start`` (s, simulation time; default now) on, replacing
         whatever was scheduled from then. Raises ``ValueError`` for a baseline that is not finite or
         at which the rotors touch, or a start in the past."""
-        now = float(self._clock())
-        start = now if start is None else start
-        if not (isinstance(baseline, (int, float, np.integer, np.floating)) and not isinstance(baseline, bool)
-                and math.isfinite(baseline) and baseline > self.min_baseline):
-            raise ValueError(f"baseline = {baseline!r}: expected a finite number more than {self.min_baseline:g} m "
-                             "(closer, the rotor discs touch)")
-        if not (isinstance(start, (int, float, np.integer, np.floating)) and math.isfinite(start) and start >= now):
-            raise ValueError(f"start = {start!r}: expected a time at or after now ({now:g} s)")
-        start, baseline = float(start), float(baseline)
-        kept = tuple((t, dy) for t, dy in self.schedule if t < start)
+        baseline, start = self._check_baseline(baseline), self._check_start(start)
+        kept = tuple(s for s in self._segments if s[0] < start)
         if not kept and start <= 0.0:
             self._set(baseline, ())
         else:
-            self._set(self.base, (*kept, (start, baseline)))
+            self._set(self.base, (*kept, (start, baseline, math.inf)))
+
+    def command_baseline(self, baseline: float, rate: float, start: float | None = None) -> None:
+        """Move toward ``baseline`` (m) at ``rate`` (m/s) from ``start`` (default now) on, from
+        wherever the baseline is then, replacing whatever was scheduled from then; a command equal
+        to the one in force changes nothing. Segments over before ``start`` are forgotten: queries
+        of earlier times get the value the oldest segment kept started from."""
+        baseline, start = self._check_baseline(baseline), self._check_start(start)
+        if not (_is_number(rate) and rate > 0 and math.isfinite(rate)):
+            raise ValueError(f"rate = {rate!r}: expected a finite rate > 0 (m/s)")
+        rate = float(rate)
+        segments = self._segments
+        k = bisect.bisect_right(self._starts, start) - 1  # the segment in force at start
+        if k >= 0 and k == len(segments) - 1 and segments[k][1:] == (baseline, rate):
+            return
+        if k < 0:
+            self._set(self.base, ((start, baseline, rate),))
+            return
+        t_k, dy_k, r_k = segments[k]
+        kept = ((t_k, dy_k, r_k),) if t_k < start else ()
+        self._set(self._begins[k], (*kept, (start, baseline, rate)))
+
+    def target_at(self, t: float) -> float:
+        """The baseline the segment in force at ``t`` moves toward (m)."""
+        k = bisect.bisect_right(self._starts, t) - 1
+        return self.base if k < 0 else self._values[k]
 
     def baseline_at(self, t: float) -> float:
         """Dy (m) at time ``t``."""
-        return value_at(t, self.base, self.schedule)
+        if not self._ramps:
+            return value_at(t, self.base, self._pairs)
+        k = bisect.bisect_right(self._starts, t) - 1
+        if k < 0:
+            return self.base
+        t_k, dy_k, r_k = self._segments[k]
+        return ramp(self._begins[k], dy_k, r_k, t - t_k)
 
     def baselines_at(self, times: np.ndarray) -> np.ndarray:
         """:meth:`baseline_at` of every entry of ``times`` (an array of any shape)."""
-        return piecewise(times, self.base, self._starts, self._values)
+        if not self._ramps:
+            return piecewise(times, self.base, self._starts, self._values)
+        times = np.asarray(times, dtype=float)
+        if self._arrays is None:
+            self._arrays = tuple(np.array(v, dtype=float) for v in (
+                self._starts, self._values, [r for _, _, r in self._segments], self._begins))
+        starts, targets, rates, begins = self._arrays
+        k = np.searchsorted(starts, times, side="right") - 1
+        i = np.maximum(k, 0)
+        s0, target, rate = begins[i], targets[i], rates[i]
+        with np.errstate(invalid="ignore"):  # inf * 0 at a step's own start: replaced below
+            step = rate * (times - starts[i])
+            moved = np.where(target >= s0, np.minimum(target, s0 + step), np.maximum(target, s0 - step))
+        return np.where(k < 0, self.base, np.where(rate == np.inf, target, moved))
 
     def offset(self, t: float) -> np.ndarray:
         """The slot minus the leader's position (world frame, m) at time ``t``."""
         return self.baseline_at(t) * self.lateral
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)

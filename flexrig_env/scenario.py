@@ -32,7 +32,7 @@ from flexrig_env.paths import PathEvaluator
 from flexrig_env.toml_io import dump_toml, read_toml, tomllib
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
-__all__ = ["BUILTIN_SCENARIOS", "DronePose", "FlightVolume", "InitialConditions", "PathEvaluator", "PathSpec",
+__all__ = ["DronePose", "FlightVolume", "InitialConditions", "PathEvaluator", "PathSpec",
            "Scenario", "WorldSpec", "builtin_scenario", "dump_toml", "read_toml", "resolve_scenario", "tomllib"]
 
 MAX_DURATION = 86400.0  # s: a day of flight; more is a unit mistake
@@ -249,6 +249,9 @@ class Scenario:
     structure-from-motion pipeline takes from odometry as its scale (the paper's external source).
     ``baseline_schedule`` optionally changes it during flight: ``((t0, dy0), (t1, dy1), ...)`` holds
     ``dy_k`` from ``t_k`` on (piecewise constant), ``baseline`` before the first entry.
+    ``baseline_range`` (m) and ``baseline_rate`` (m/s) bound a baseline that the leader commands
+    during the flight (the env's ``baseline_control``): the action's fifth component maps [-1, 1]
+    onto the range, and the slot moves toward it at most at the rate.
 
     Construction refuses what cannot be flown (:mod:`flexrig_env.scenario_checks`): a baseline at
     which the rotors touch, a start outside the flight volume, inside a cube or on the partner, a
@@ -261,6 +264,8 @@ class Scenario:
     baseline: float = 1.0
     odometry_noise: float = 0.0
     baseline_schedule: tuple[tuple[float, float], ...] = ()
+    baseline_range: tuple[float, float] = (0.6, 4.0)
+    baseline_rate: float = 0.5
     world: WorldSpec = field(default_factory=WorldSpec)
     path: PathSpec = field(default_factory=PathSpec)
     initial: InitialConditions = field(default_factory=InitialConditions)
@@ -275,6 +280,8 @@ class Scenario:
         "odometry_noise": (_non_negative, "a finite number >= 0 metres"),
         "baseline_schedule": (lambda s: all(dy > 0 and t >= 0 for t, dy in s),
                               "(time >= 0 s, baseline > 0 m) pairs of finite numbers"),
+        "baseline_range": (lambda r: 0 < r[0] < r[1], "(lowest, highest): 2 finite numbers, 0 < lowest < highest (m)"),
+        "baseline_rate": (lambda v: 0 < v <= MAX_SPEED, f"a finite rate in (0, {MAX_SPEED:g}] m/s"),
     }
 
     def __post_init__(self) -> None:
@@ -346,36 +353,11 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-# -- built-in scenarios ---------------------------------------------------------------------------
-def _paper_sinusoid() -> Scenario:
-    return Scenario()
-
-
-def _hover() -> Scenario:
-    return Scenario(
-        name="hover",
-        duration=20.0,
-        path=PathSpec(speed=0.0, amplitude=0.0),
-        initial=InitialConditions(follower=DronePose((0.0, -1.0, 2.0), 0.0)),
-    )
-
-
-def _paper_in_formation() -> Scenario:
-    return Scenario(name="paper_in_formation",
-                    initial=InitialConditions(follower=DronePose((0.0, -1.0, 2.0), 0.0)))
-
-
-BUILTIN_SCENARIOS = {
-    "paper_sinusoid": (_paper_sinusoid, "The paper's experiment: sinusoidal leader path, Dy = 1 m, "
-                                        "follower taking off 4 m behind with yaw pi/2."),
-    "paper_in_formation": (_paper_in_formation, "The paper's path with both drones starting in formation "
-                                                "(the RL baselines' training task: no take-off and join)."),
-    "hover": (_hover, "Both drones hovering in formation at the start; no path motion."),
-}
-
-
+# -- built-in scenarios (flexrig_env.missions) --------------------------------------------------
 def builtin_scenario(name: str) -> Scenario:
-    """A built-in scenario by name (see :data:`BUILTIN_SCENARIOS`)."""
+    """A built-in scenario by name (see :data:`flexrig_env.missions.BUILTIN_SCENARIOS`)."""
+    from flexrig_env.missions import BUILTIN_SCENARIOS
+
     try:
         return BUILTIN_SCENARIOS[name][0]()
     except KeyError:
@@ -384,8 +366,10 @@ def builtin_scenario(name: str) -> Scenario:
 
 def resolve_scenario(scenario: Scenario | str | Path | None) -> Scenario:
     """Accept a Scenario, a built-in name, a TOML path, or None (the paper's scenario)."""
+    from flexrig_env.missions import BUILTIN_SCENARIOS
+
     if scenario is None:
-        return _paper_sinusoid()
+        return Scenario()
     if isinstance(scenario, Scenario):
         return scenario
     if isinstance(scenario, (str, Path)):
@@ -396,3 +380,11 @@ def resolve_scenario(scenario: Scenario | str | Path | None) -> Scenario:
             return Scenario.from_toml(text)
         raise ValueError(f"scenario {text!r} is neither a built-in name {sorted(BUILTIN_SCENARIOS)} nor a .toml file")
     raise ValueError(f"scenario must be a Scenario, a name or a .toml path, got {type(scenario).__name__}")
+
+
+def __getattr__(name: str) -> Any:
+    if name == "BUILTIN_SCENARIOS":  # kept importable from here; defined with the missions
+        from flexrig_env.missions import BUILTIN_SCENARIOS
+
+        return BUILTIN_SCENARIOS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -46,6 +46,9 @@ def _baseline_problems(sc: Scenario) -> list[Problem]:
         if dy <= span:
             problems.append(Problem(f"baseline_schedule[{i}]", (t, dy), f"a baseline {expected}"))
         last = t
+    lowest = sc.baseline_range[0]
+    if lowest <= span:
+        problems.append(Problem("baseline_range", sc.baseline_range, f"a lowest baseline {expected}"))
     return problems
 
 

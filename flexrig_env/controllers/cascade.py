@@ -179,9 +179,10 @@ class CascadeMPCPolicy(MPCPolicy):
     that fails keeps the previous outer plan; the inner loop falls back as :class:`MPCPolicy` does.
     """
 
-    def __init__(self, env: Any, agent: str, config: CascadeConfig | None = None, board=None) -> None:
+    def __init__(self, env: Any, agent: str, config: CascadeConfig | None = None, board=None,
+                 baseline: Any = None) -> None:
         self.cascade = config or CascadeConfig()
-        super().__init__(env, agent, config=self.cascade.inner, board=board)
+        super().__init__(env, agent, config=self.cascade.inner, board=board, baseline=baseline)
         self.outer = OuterProblem(self.cascade)
 
     def reset(self, seed: int | None = None) -> None:

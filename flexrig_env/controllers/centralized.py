@@ -94,10 +94,12 @@ class CentralizedMPC(MPCBase):
     MPC period solves for both, from its own state and its partner's (``info["partner"]``).
     ``env`` as for :class:`~flexrig_env.controllers.MPCPolicy`: the env, a view or its description.
     A failed solve flies the rest of both previous plans, else hovers (``last_info["fallback"]``).
+    ``baseline``: the leader's commanded baseline in an env made with ``baseline_control=True``, as
+    for :class:`~flexrig_env.controllers.MPCPolicy`.
     """
 
-    def __init__(self, env: Any, config: MPCConfig | None = None) -> None:
-        super().__init__(env, config)
+    def __init__(self, env: Any, config: MPCConfig | None = None, baseline: Any = None) -> None:
+        super().__init__(env, config, None, baseline)
         self.problem = CentralizedMPCProblem(self.params, self.config)
         self.reset()
 
@@ -111,6 +113,7 @@ class CentralizedMPC(MPCBase):
         self._f_prev = {a: self._hover.copy() for a in ("leader", "follower")}
         self._vision = False
         self.solves = 0
+        self.baseline.reset()
         self.last_info: dict[str, Any] = {"status": "not started", "success": False, "solve_time": 0.0,
                                           "iterations": 0, "fallback": None, "vision_active": False, "solve": 0}
 
@@ -169,4 +172,5 @@ class _CentralHandle:
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         o = self.owner
         thrusts = o.thrusts(self.agent, info)
-        return o._action(thrusts, o.plans.get(self.agent), float(info["time"]))
+        action = o._action(thrusts, o.plans.get(self.agent), float(info["time"]))
+        return o.baseline.append(action, observation, info) if self.agent == o.description.agents[0] else action

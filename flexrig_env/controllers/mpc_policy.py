@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.controllers.dynamics import NU, QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
@@ -89,7 +90,7 @@ class MPCBase:
     """What every MPC policy takes from the env's description once: the configuration, the drone's
     parameters, the path, the formation, the control period and the action encoding."""
 
-    def __init__(self, env: Any, config: MPCConfig | None) -> None:
+    def __init__(self, env: Any, config: MPCConfig | None, agent: str | None = None, baseline: Any = None) -> None:
         d = EnvDescription.of(env)
         self.description = d
         self.config = config or MPCConfig()
@@ -99,6 +100,7 @@ class MPCBase:
         self.control_dt = d.control_dt
         self.encoder = ActionEncoder(d.quadrotor, d.action_type)
         self._hover = np.full(NU, self.params.hover_thrust / NU)
+        self.baseline = BaselineEntry(d, agent or d.agents[0], baseline)  # the leader's fifth entry, if any
 
     def _action(self, thrusts: np.ndarray, plan: Plan | None, t: float) -> np.ndarray:
         """The env action for planned rotor thrusts at time ``t`` (for ``thrust_rates``, the plan's body
@@ -118,10 +120,14 @@ class MPCPolicy(MPCBase):
         agent: ``"leader"`` or ``"follower"``.
         config: the :class:`~flexrig_env.controllers.mpc.MPCConfig`.
         board: where plans are shared; default: the env's (``env.description.plans``).
+        baseline: for the leader of an env made with ``baseline_control=True``, where its commanded
+            baseline comes from (:mod:`~flexrig_env.controllers.baseline_rules`): a rule, a number
+            (m) or None (the scenario's baseline).
     """
 
-    def __init__(self, env: Any, agent: str, config: MPCConfig | None = None, board: PlanBoard | None = None) -> None:
-        super().__init__(env, config)
+    def __init__(self, env: Any, agent: str, config: MPCConfig | None = None, board: PlanBoard | None = None,
+                 baseline: Any = None) -> None:
+        super().__init__(env, config, EnvDescription.of(env).check_agent(agent), baseline)
         self.agent = self.description.check_agent(agent)
         self.problem = MPCProblem(self.params, self.config)
         self.board = board or self.description.plans
@@ -134,6 +140,7 @@ class MPCPolicy(MPCBase):
         self._f_prev = self._hover.copy()
         self._vision = False
         self.board.plans.pop(self.agent, None)
+        self.baseline.reset()
         self.solves = 0
         self.last_info: dict[str, Any] = {"status": "not started", "success": False, "solve_time": 0.0,
                                           "iterations": 0, "fallback": None, "vision_active": False, "solve": 0}
@@ -180,7 +187,7 @@ class MPCPolicy(MPCBase):
         if thrusts is None:
             thrusts = self._hover
             self.last_info["fallback"] = "hover"
-        return self._action(thrusts, self._plan, t)
+        return self.baseline.append(self._action(thrusts, self._plan, t), observation, info)
 
     def _replan(self, t: float, info: dict[str, Any]) -> None:
         x0 = np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])

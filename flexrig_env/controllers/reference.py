@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.envs.description import EnvDescription
 from flexrig_env.params import GRAVITY
@@ -43,9 +44,10 @@ class ReferenceController:
 
     def __init__(self, env: Any, agent: str, *, position_gain: float = 4.0, velocity_gain: float = 3.2,
                  attitude_frequency: float = 14.0, max_position_error: float = 1.5,
-                 max_tilt_acceleration: float = 5.0) -> None:
+                 max_tilt_acceleration: float = 5.0, baseline: Any = None) -> None:
         description = EnvDescription.of(env)
         self.agent = description.check_agent(agent)
+        self.baseline = BaselineEntry(description, self.agent, baseline)  # the leader's fifth entry, if any
         self.params = description.quadrotor
         self.encoder = ActionEncoder(description.quadrotor, description.action_type)
         self.kp, self.kv = float(position_gain), float(velocity_gain)
@@ -57,7 +59,8 @@ class ReferenceController:
         self.max_tilt_acceleration = float(max_tilt_acceleration)
 
     def reset(self, seed: int | None = None) -> None:
-        """The controller has no internal state; present for the common policy interface."""
+        """The controller has no internal state (but a baseline rule may)."""
+        self.baseline.reset()
 
     def inputs(self, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """(u1, u2, u3, u4) and the desired body rates for the state and reference in ``info``."""
@@ -91,4 +94,4 @@ class ReferenceController:
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         """The normalised action for the env's action type."""
         u, rates = self.inputs(info)
-        return self.encoder.from_inputs(u, rates)
+        return self.baseline.append(self.encoder.from_inputs(u, rates), observation, info)

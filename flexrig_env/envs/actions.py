@@ -53,16 +53,17 @@ def validate_actions(actions: Any, agents: list[str]) -> np.ndarray:
     return np.minimum(stacked, 1.0, out=stacked)
 
 
-def check_action(agent: str, raw: Any) -> None:
-    """Raise ``ValueError`` saying what is wrong with one agent's action (None when it is fine)."""
+def check_action(agent: str, raw: Any, size: int = ACTION_SIZE) -> None:
+    """Raise ``ValueError`` saying what is wrong with one agent's action of ``size`` entries (None
+    when it is fine)."""
     try:
         a = np.asarray(raw)
     except Exception as exc:  # ragged sequences and the like
         raise ValueError(f"action for {agent!r} is not an array: {exc}") from None
     if a.dtype.kind not in "fiu":
         raise ValueError(f"action for {agent!r} has dtype {a.dtype}; expected a real number array")
-    if a.shape != (ACTION_SIZE,):
-        raise ValueError(f"action for {agent!r} has shape {a.shape}; expected ({ACTION_SIZE},)")
+    if a.shape != (size,):
+        raise ValueError(f"action for {agent!r} has shape {a.shape}; expected ({size},)")
     if not np.isfinite(a).all():
         raise ValueError(f"action for {agent!r} contains NaN or Inf: {a.tolist()}")
     with np.errstate(over="ignore"):  # a longdouble beyond float64's range would become inf

@@ -47,6 +47,7 @@ class EnvConfig:
     odometry_noise: float | None = None
     overlap_grid: tuple[int, int] = (12, 9)
     step_kernel: Literal["auto", "c", "python"] = "auto"
+    baseline_control: bool = False
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "obs_type": (None, f"one of {list(OBS_TYPES)}"),
@@ -63,6 +64,7 @@ class EnvConfig:
         "overlap_grid": (lambda g: all(1 <= n <= MAX_OVERLAP_RAYS for n in g),
                          f"(columns, rows): 2 integers in [1, {MAX_OVERLAP_RAYS}]"),
         "step_kernel": (None, f"one of {list(STEP_KERNELS)}"),
+        "baseline_control": (None, "True or False"),
     }
 
     def __post_init__(self) -> None:
@@ -83,6 +85,8 @@ class EnvConfig:
             problems.append(Problem("duration", sc.duration, (
                 f"a scenario duration of at least one control period ({1.0 / self.control_rate:g} s at "
                 f"control_rate = {self.control_rate:g} Hz)")))
+        if self.baseline_control:
+            problems += _commanded_baseline_problems(sc)
         return problems
 
     @classmethod
@@ -112,3 +116,27 @@ class EnvConfig:
         """``odometry_noise``, or the scenario's."""
         return float(self.scenario.odometry_noise if self.odometry_noise is None else self.odometry_noise)
 
+
+
+def _commanded_baseline_problems(sc: Scenario) -> list[Problem]:
+    """With ``baseline_control``: the episode starts inside ``baseline_range``, no schedule competes
+    with the leader's command, and the slot stays in the flight volume at either end of the range
+    (the slot is linear in the baseline, the volume a box: the ends bound every baseline between)."""
+    from flexrig_env.validation import ConfigError
+
+    lo, hi = sc.baseline_range
+    problems = []
+    if not lo <= sc.baseline <= hi:
+        problems.append(Problem("baseline", sc.baseline, f"a start inside baseline_range {list(sc.baseline_range)} "
+                                                          "(baseline_control=True)"))
+    if sc.baseline_schedule:
+        problems.append(Problem("baseline_schedule", sc.baseline_schedule, (
+            "no schedule with baseline_control=True (the leader's action commands the baseline)")))
+    for end in (lo, hi):
+        try:
+            sc.replace(baseline=end, baseline_schedule=())
+        except ConfigError as exc:
+            problems.append(Problem("baseline_range", sc.baseline_range, (
+                f"a range the follower can fly at either end: at {end:g} m, " + "; ".join(
+                    str(p) for p in exc.problems))))
+    return problems

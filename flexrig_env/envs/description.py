@@ -48,6 +48,9 @@ class EnvDescription:
         formation: the follower's slot relative to the leader (:class:`~flexrig_env.formation.Formation`),
             the env's object, changeable during the episode.
         plans: the env's :class:`PlanBoard`.
+        baseline_command: with ``baseline_control=True``, the env's
+            :class:`~flexrig_env.envs.baseline_command.BaselineCommand` (the leader's fifth action
+            entry: its range, rate and encoding); None without.
     """
 
     agents: tuple[str, ...]
@@ -57,6 +60,7 @@ class EnvDescription:
     path: PathEvaluator
     formation: Formation
     plans: PlanBoard = field(default_factory=PlanBoard, compare=False)
+    baseline_command: Any = None
 
     @property
     def control_dt(self) -> float:

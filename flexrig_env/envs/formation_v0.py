@@ -19,13 +19,16 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from flexrig_env.assets.world import AGENTS
+from flexrig_env.envs.actions import ACTION_SIZE
 from flexrig_env.envs.actuation import ActionType, Actuation
+from flexrig_env.envs.baseline_command import LEADER_ACTION_SIZE, BaselineCommand
 from flexrig_env.envs.base import RigEnvBase
 from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.envs.kernel import CompiledStep
-from flexrig_env.envs.layout import INFO_LAYOUT, OBS_LAYOUT, STATE_SIZE, state_bounds
+from flexrig_env.envs.layout import BASELINE_OBS_FIELDS, INFO_LAYOUT, STATE_SIZE, observation_layout, \
+    state_bounds
 from flexrig_env.envs.returns import package
 from flexrig_env.envs.rewards import RewardWeights
 from flexrig_env.envs.sfm_task import SfMTask
@@ -69,6 +72,11 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     Mapping ``a -> lo + (a + 1) / 2 (hi - lo)``. Rotor thrusts that the inverse mixer asks beyond
     [0, b Omega_max^2] are clipped rotor by rotor (inputs in Eq. 11's box can still saturate).
 
+    With ``baseline_control=True`` the leader's action is ``Box(-1, 1, (5,), float32)``: index 4
+    commands the baseline, mapped the same way onto the scenario's ``baseline_range`` (default
+    [0.6, 4] m); from the step's start the follower's slot moves toward it at most at
+    ``baseline_rate`` (default 0.5 m/s). See Formation below.
+
     ## Observation Space
 
     ``obs_type="state"`` (default): ``Box((34,), float32)``, world frame unless noted, layout in
@@ -85,6 +93,10 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     | 20:29 | reference_relative_position | own reference position minus own position at t, t+0.5 s, t+1 s (m) |
     | 29:32 | reference_velocity | own reference velocity (m/s) |
     | 32:34 | reference_yaw | (cos, sin) of the reference yaw |
+
+    With ``baseline_control=True`` both drones' observations gain two entries (``(36,)``; the 34
+    above are unchanged): 34 ``baseline_command``, the baseline the leader commands, and 35
+    ``baseline_reference``, the slot's baseline now (m, both within ``baseline_range``).
 
     The bounds are finite: positions within the flight volume plus 1 m, speeds within 30 m/s,
     body rates within 50 rad/s, relative positions within the volume's extent; values beyond are
@@ -137,10 +149,15 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     ## Formation
 
     ``env.formation`` (:class:`~flexrig_env.formation.Formation`) is where the follower's slot is
-    defined: the baseline Dy to the leader's right, piecewise constant in time. Every episode starts
-    from the scenario's ``baseline`` and ``baseline_schedule``; ``env.formation.set_baseline(dy,
-    start=None)`` flies ``dy`` from ``start`` (default: now) on, replacing what was scheduled from
-    then, for a policy, a rule or a script. The follower's reference observations, its formation
+    defined: the baseline Dy to the leader's right. Every episode starts from the scenario's
+    ``baseline`` and ``baseline_schedule`` (steps); ``env.formation.set_baseline(dy, start=None)``
+    flies ``dy`` from ``start`` (default: now) on, replacing what was scheduled from then, for a
+    policy, a rule or a script. With ``baseline_control=True`` the leader's fifth action entry
+    commands it at every step (``Formation.command_baseline``: a ramp at ``baseline_rate`` from
+    where the baseline is; the scenario must start inside ``baseline_range``, without a schedule,
+    and the slot must stay in the flight volume at both ends of the range). The MPC policies and
+    the reference controller append that entry from a baseline rule (``baseline=``: a rule, a
+    number, or None for the scenario's baseline; :mod:`flexrig_env.controllers.baseline_rules`). The follower's reference observations, its formation
     reward, the SfM gate and the MPC all read it; ``infos[agent]["baseline_reference"]`` is Dy now.
     The follower is *in formation* within 0.1 m of its slot (the MPC's vision constraints switch on;
     the SfM gate also wants the attitudes within 0.05 rad); the metrics count the formation as
@@ -157,7 +174,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     ``position`` (3,), ``quaternion`` (4,) (w, x, y, z), ``velocity`` (3,), ``angular_velocity``
     (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
     yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``failures`` (agent -> its own failure or None), ``overlap``, ``baseline``
-    (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s).
+    (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s);
+    with ``baseline_control=True`` also ``baseline_command`` (the commanded baseline, m).
 
     ## Arguments
 
@@ -187,6 +205,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
+    - ``baseline_control`` (False): the leader's action commands the baseline (above).
     - ``step_kernel``: ``"auto"`` (default), ``"c"`` or ``"python"``. The step's arithmetic (thrusts,
       observations, rewards, infos, failure checks) runs in a small C library compiled with the
       system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
@@ -218,12 +237,14 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         odometry_noise: float | None = None,
         overlap_grid: tuple[int, int] = (12, 9),
         step_kernel: Literal["auto", "c", "python"] = "auto",
+        baseline_control: bool = False,
     ) -> None:
         self.config = cfg = EnvConfig(
             scenario=resolve_scenario(scenario), obs_type=obs_type, action_type=action_type, control_rate=control_rate,
             physics_dt=physics_dt, max_cycles=max_cycles, render_mode=render_mode,
             reward_weights=RewardWeights() if reward_weights is None else reward_weights, safe_distance=safe_distance,
-            perception=perception, odometry_noise=odometry_noise, overlap_grid=overlap_grid, step_kernel=step_kernel)
+            perception=perception, odometry_noise=odometry_noise, overlap_grid=overlap_grid, step_kernel=step_kernel,
+            baseline_control=baseline_control)
         self.scenario = cfg.scenario
         self.obs_type, self.action_type, self.perception = cfg.obs_type, cfg.action_type, cfg.perception
         self.control_rate = cfg.control_rate
@@ -239,12 +260,13 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, cfg.overlap_grid) \
             if cfg.perception in ("geometric", "sfm") else None
         self._sfm = SfMTask(self.sim.camera_model.K, self.sim.camera_model.dist) if cfg.perception == "sfm" else None
-        self.obs_layout = dict(OBS_LAYOUT)
+        self.obs_layout = observation_layout(cfg.baseline_control)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         self._obs_low, self._obs_high = state_bounds(self.scenario.flight_volume)
         self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
-        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (4,), np.float32) for a in self.possible_agents}
+        sizes = {"leader": LEADER_ACTION_SIZE if cfg.baseline_control else ACTION_SIZE, "follower": ACTION_SIZE}
+        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (sizes[a],), np.float32) for a in self.possible_agents}
         self.state_space = spaces.Box(-np.inf, np.inf, (26,), np.float32)
         self._np_random: np.random.Generator | None = None
         self._np_random_seed: int | None = None
@@ -256,14 +278,22 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
         self.formation = Formation.of(self.scenario, clock=functools.partial(getattr, self.sim, "time"))
+        self.baseline_command = BaselineCommand(self.formation, self.scenario.baseline_range,
+                                                self.scenario.baseline_rate) if cfg.baseline_control else None
         self._description = EnvDescription(tuple(self.possible_agents), cfg.action_type, self.control_rate,
-                                           self.scenario.quadrotor, self._path, self.formation, PlanBoard())
+                                           self.scenario.quadrotor, self._path, self.formation, PlanBoard(),
+                                           self.baseline_command)
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
 
     # -- spaces -----------------------------------------------------------------------------------
     def _make_observation_space(self) -> spaces.Space:
-        state = spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
+        low, high = self._obs_low, self._obs_high
+        if self.config.baseline_control:
+            extra = len(BASELINE_OBS_FIELDS)
+            low = np.concatenate([low, np.full(extra, self.scenario.baseline_range[0], np.float32)])
+            high = np.concatenate([high, np.full(extra, self.scenario.baseline_range[1], np.float32)])
+        state = spaces.Box(low, high, dtype=np.float32)
         cam = self.scenario.camera
         rgb = spaces.Box(0, 255, (cam.height, cam.width, 3), np.uint8)
         if self.obs_type == "state":
@@ -285,6 +315,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
             self._np_random, self._np_random_seed = seeding.np_random(seed)
         self.sim.reset(self._np_random)
         self.formation.reset()
+        if self.baseline_command is not None:
+            self.baseline_command.reset()
         self.agents = list(self.possible_agents)
         self._steps = 0
         self._started = True
@@ -303,6 +335,10 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
             raise RuntimeError("step() called before reset(); call env.reset() first")
         if not self.agents:
             raise RuntimeError("step() called after the episode ended (every agent is done); call env.reset()")
+        if self.baseline_command is not None:  # the leader's fifth entry: checked, then commanded
+            actions, target = self.baseline_command.split(actions, self.agents)
+            if target is not None:
+                self.baseline_command.command(target, self.sim.time)
         self._stepper.advance(actions, self.agents)  # raises before anything changes
         self._steps += 1
         if self._steps % self.camera_period == 0:
@@ -335,10 +371,18 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
 
     def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
         task = self._sfm
-        return package(state_obs, info, reasons, self._failures, obs_type=self.obs_type, images=self._images,
+        command = self.baseline_command
+        if command is not None:
+            state_obs = np.concatenate([state_obs, np.tile(np.float32(command.observed(self.sim.time)), (2, 1))],
+                                       axis=1)
+        obs, rewards, infos = package(state_obs, info, reasons, self._failures, obs_type=self.obs_type, images=self._images,
                        heading=self._path.heading, overlap=self._overlap_value, weights=self.reward_weights,
                        map_terms=None if task is None else task.terms, map_info=None if task is None else task.info,
                        time=self.sim.time)
+        if command is not None:
+            for agent in infos:
+                infos[agent]["baseline_command"] = command.target
+        return obs, rewards, infos
 
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:

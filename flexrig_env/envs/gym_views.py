@@ -100,7 +100,7 @@ class PairEnv(_View):
     ## Action Space
 
     ``Box(-1, 1, (8,), float32)``: the leader's four action entries, then the follower's (each as in
-    the parallel env).
+    the parallel env); ``(9,)`` with ``baseline_control=True`` (the leader's five, then the follower's four).
 
     ## Observation Space
 
@@ -122,7 +122,9 @@ class PairEnv(_View):
                                                 np.concatenate([s.high for s in subspaces]), dtype=np.float32)
         else:
             self.observation_space = spaces.Dict(dict(zip(self._agents, subspaces)))
-        self.action_space = spaces.Box(-1.0, 1.0, (4 * len(self._agents),), np.float32)
+        sizes = [par.action_space(a).shape[0] for a in self._agents]
+        self._action_slices = [slice(sum(sizes[:k]), sum(sizes[:k + 1])) for k in range(len(sizes))]
+        self.action_space = spaces.Box(-1.0, 1.0, (sum(sizes),), np.float32)
 
     def _join(self, obs: dict[str, Any]) -> Any:
         if self.parallel_env.obs_type == "state":
@@ -139,7 +141,7 @@ class PairEnv(_View):
         a = np.asarray(action)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")
-        actions = {agent: a[4 * k:4 * k + 4] for k, agent in enumerate(self._agents)}
+        actions = {agent: a[s] for agent, s in zip(self._agents, self._action_slices)}
         obs, rewards, terms, truncs, infos = self.parallel_env.step(actions)
         return (self._join(obs), float(sum(rewards.values())), bool(any(terms.values())),
                 bool(any(truncs.values())), dict(infos))

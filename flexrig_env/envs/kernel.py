@@ -27,6 +27,7 @@ from flexrig_env.native import load_c_library
 SOURCE = Path(__file__).with_name("step_kernel.c")
 OBS_N, INFO_N, REF_COLS, HORIZONS_N = OBS_SIZE, INFO_SIZE, REF_SIZE, len(REFERENCE_HORIZONS)
 _TIME = REF_LAYOUT["time"].start
+_BASELINE = REF_LAYOUT["baseline"]
 MAX_WARNINGS = 8
 ACTION_CODES = {"thrust_torque": 0, "rotor_speeds": 1, "thrust_rates": 2}
 
@@ -231,8 +232,9 @@ class ReferenceTable:
     Row ``k`` holds the leader path at ``t_k + h`` for each horizon, its velocity and acceleration
     at ``t_k`` and the baseline at ``t_k + h``, where ``t_k`` is the time MuJoCo's clock shows after
     ``k`` more steps (accumulated substep by substep, as MuJoCo does). A clock that shows anything
-    else (someone set ``data.time``), or a formation changed since the rows were made (its
-    ``version``), rebuilds the table from now.
+    else (someone set ``data.time``) rebuilds the table from now; a formation changed since the rows
+    were made (its ``version``) refreshes the baselines of each row as it is used, from then on
+    (a commanded baseline changes at every step: refilling whole blocks would cost more than the step).
     """
 
     def __init__(self, path, formation, horizons: tuple[float, ...], physics_dt: float, substeps: int,
@@ -241,6 +243,8 @@ class ReferenceTable:
             raise ValueError(f"the step kernel takes {HORIZONS_N} reference horizons, got {len(horizons)}")
         self.path, self.formation, self.horizons = path, formation, np.asarray(horizons, dtype=float)
         self._version = -1  # the formation's version the rows hold
+        self._stale = 0  # the first row whose baselines may be an older version's
+        self._horizons = [float(h) for h in horizons]
         self.physics_dt, self.substeps, self.block = physics_dt, substeps, block
         self._rows = np.zeros((0, REF_COLS))
         self._base = 0
@@ -250,9 +254,13 @@ class ReferenceTable:
     def address(self, time: float) -> int:
         """The address of the row for the clock reading ``time`` (a step after the last, or a new start)."""
         k = self._next
-        if k >= len(self._rows) or self._rows[k, _TIME] != time or self.formation.version != self._version:
+        if k >= len(self._rows) or self._rows[k, _TIME] != time:
             self._fill(time)
             k = 0
+        elif self.formation.version != self._version:  # the path rows still hold; the baselines may not
+            self._version, self._stale = self.formation.version, k
+        if k >= self._stale:  # rows from _stale on hold an older formation's baselines: refresh the one used
+            self._rows[k, _BASELINE] = [self.formation.baseline_at(time + h) for h in self._horizons]
         self._next = k + 1
         return self._base + k * REF_COLS * 8
 
@@ -269,6 +277,7 @@ class ReferenceTable:
         rows[:, REF_LAYOUT["path_velocity"]], rows[:, REF_LAYOUT["path_acceleration"]] = vel, acc
         rows[:, REF_LAYOUT["baseline"]] = self.formation.baselines_at(th)
         self._version = self.formation.version
+        self._stale = len(times)  # no row holds an older formation's baselines
         self._rows = np.ascontiguousarray(rows)
         self._base = _address(self._rows)
         self._next = 0

@@ -54,6 +54,19 @@ def state_bounds(volume) -> tuple[np.ndarray, np.ndarray]:
         low[OBS_LAYOUT[name]], high[OBS_LAYOUT[name]] = a, b
     return low, high
 
+# Appended to both drones' state observation with ``baseline_control=True`` (the layout above is
+# unchanged without it): the commanded baseline and the slot's baseline now (m, within baseline_range).
+BASELINE_OBS_FIELDS = (("baseline_command", 1), ("baseline_reference", 1))
+BASELINE_OBS_LAYOUT: dict[str, slice] = {name: slice(s.start + OBS_SIZE, s.stop + OBS_SIZE)
+                                         for name, s in _slices(BASELINE_OBS_FIELDS).items()}
+
+
+def observation_layout(baseline_control: bool) -> dict[str, slice]:
+    """The state observation's layout: :data:`OBS_LAYOUT`, and with ``baseline_control`` the
+    :data:`BASELINE_OBS_FIELDS` after it."""
+    return {**OBS_LAYOUT, **BASELINE_OBS_LAYOUT} if baseline_control else dict(OBS_LAYOUT)
+
+
 # One drone's state inside the info vector: qpos (position, quaternion) then qvel.
 STATE_FIELDS = (("position", 3), ("quaternion", 4), ("velocity", 3), ("angular_velocity", 3))
 STATE_LAYOUT = _slices(STATE_FIELDS)

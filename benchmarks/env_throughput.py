@@ -100,6 +100,30 @@ def bare_renderer_fps(frames: int) -> float:
     return fps
 
 
+def recorded_flight(scenario: str, seed: int) -> list[dict]:
+    """The actions of one whole episode of ``scenario`` flown by the reference controllers (geometric
+    overlap): replayed from the same seed, any perception flies the same states (the physics does not
+    read the perception), so the map's gate opens where it did here."""
+    from flexrig_env.controllers import ReferenceController
+    from flexrig_env.policies import episode
+
+    env = flexrig_env.parallel_env(scenario=scenario)
+    policies = {a: ReferenceController(env, a) for a in env.possible_agents}
+    return [s.actions for s in episode(env, policies, seed) if s.actions is not None]
+
+
+def replay_steps_per_second(actions: list[dict], seed: int, **kwargs) -> tuple[float, dict]:
+    """Steps/s replaying ``actions`` from ``seed``, and the last infos' map summary (or None)."""
+    env = flexrig_env.parallel_env(**kwargs)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for a in actions:
+        out = env.step(a)
+    elapsed = time.perf_counter() - t0
+    env.close()
+    return len(actions) / elapsed, out[4]["leader"].get("map")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -120,6 +144,19 @@ def main() -> None:
         runs = [env_steps_per_second(steps, seed=r, **kwargs) for r in range(args.repeats)]
         results[name] = {"steps_per_s_median": statistics.median(runs), "runs": runs, "steps": steps}
         print(f"{name:28s} {statistics.median(runs):10.0f} steps/s")
+
+    # The predicted map against no perception, on one recorded in-formation flight (the gate open).
+    flight = recorded_flight("paper_in_formation", seed=0)
+    for name, perception in (("in_formation_no_perception", None), ("in_formation_predicted", "predicted")):
+        runs = [replay_steps_per_second(flight, 0, scenario="paper_in_formation", perception=perception)
+                for _ in range(args.repeats)]
+        rates = [r for r, _ in runs]
+        results[name] = {"steps_per_s_median": statistics.median(rates), "runs": rates, "steps": len(flight),
+                         "map": runs[-1][1]}
+        print(f"{name:28s} {statistics.median(rates):10.0f} steps/s")
+    predicted_ratio = (results["in_formation_predicted"]["steps_per_s_median"]
+                       / results["in_formation_no_perception"]["steps_per_s_median"])
+    print(f"predicted / no perception: {predicted_ratio:.3f}")
 
     floors = [step_floor(args.steps) for _ in range(args.repeats)]
     floor = {k: statistics.median(f[k] for f in floors) for k in floors[0]}
@@ -150,6 +187,8 @@ def main() -> None:
         "targets": {
             "state_steps_per_s": {"target": 20000, "measured": state, "met": state >= 20000},
             "camera_ratio": {"target": 0.9, "measured": ratio, "met": ratio >= 0.9},
+            "predicted_over_no_perception": {"target": 0.4, "measured": predicted_ratio,
+                                             "met": predicted_ratio >= 0.4},
         },
     }
     print("wrote", write_json(args.out, payload))

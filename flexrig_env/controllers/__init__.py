@@ -2,13 +2,13 @@
 outer and an inner MPC loop, and a geometric tracking controller. Each is built from the env's
 public description (``env.description``) and acts on ``(observation, info)``."""
 
-from flexrig_env.controllers.baseline_rules import BaselineEntry, FixedBaseline, HoldBaseline
+from flexrig_env.controllers.baseline_rules import AdaptiveBaseline, BaselineEntry, FixedBaseline, HoldBaseline
 from flexrig_env.controllers.cascade import CascadeConfig, CascadeMPCPolicy
 from flexrig_env.controllers.centralized import CentralizedMPC, CentralizedMPCProblem
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
 from flexrig_env.controllers.mpc_policy import MPCPolicy, PlanBoard
 from flexrig_env.controllers.reference import ReferenceController
 
-__all__ = ["BaselineEntry", "CascadeConfig", "CascadeMPCPolicy", "CentralizedMPC", "CentralizedMPCProblem",
-           "FixedBaseline", "HoldBaseline", "MPCConfig", "MPCPolicy", "MPCProblem", "MPCResult", "PlanBoard",
-           "ReferenceController"]
+__all__ = ["AdaptiveBaseline", "BaselineEntry", "CascadeConfig", "CascadeMPCPolicy", "CentralizedMPC",
+           "CentralizedMPCProblem", "FixedBaseline", "HoldBaseline", "MPCConfig", "MPCPolicy", "MPCProblem",
+           "MPCResult", "PlanBoard", "ReferenceController"]

@@ -107,6 +107,21 @@ class RigEnvBase:
         return None if self._sfm is None else self._sfm.pipeline
 
     @property
+    def _overlap_value(self) -> float:
+        """The overlap term now (the tests set it to put both step kernels on one value)."""
+        return self._perception.overlap_value
+
+    @_overlap_value.setter
+    def _overlap_value(self, value: float) -> None:
+        self._perception.overlap_value = value
+
+    @property
+    def predicted(self):
+        """The predicted map's task (:class:`~flexrig_env.envs.predicted_task.PredictedTask`: the map
+        in ``env.predicted.map``, ``summary()``) with ``perception="predicted"`` or ``"sfm"``; else None."""
+        return self._predicted
+
+    @property
     def intrinsics(self) -> np.ndarray:
         """Intrinsic matrix K (3, 3) of both onboard cameras (OpenCV convention)."""
         return self.sim.camera_model.K.copy()
@@ -142,3 +157,21 @@ class RigEnvBase:
             s = self.sim.state(a)
             parts += [s.position, s.velocity, s.quaternion, s.angular_velocity]
         return np.concatenate(parts).astype(np.float32)
+
+    # -- onboard images (rendered at camera ticks, on demand in between) -------------------------
+    def _render_images(self, tick: int) -> None:
+        self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
+        self._image_tick = tick
+
+    def camera_image(self, agent: str) -> np.ndarray:
+        """The agent's onboard image (H, W, 3) uint8 at the latest camera tick (do not modify it)."""
+        self._known(agent)
+        if not self._started:
+            raise RuntimeError("camera_image() called before reset()")
+        tick = self._steps // self.camera_period
+        if self._image_tick != tick:
+            self._render_images(tick)
+        return self._images[agent]
+
+    def camera_images(self) -> dict[str, np.ndarray]:
+        return {a: self.camera_image(a) for a in self.possible_agents}

@@ -20,7 +20,7 @@ from flexrig_env.scenario import Scenario
 from flexrig_env.validation import Problem, Rule, validate
 
 OBS_TYPES = ("state", "rgb", "state_rgb")
-PERCEPTION_MODES = (None, "geometric", "sfm")
+PERCEPTION_MODES = (None, "geometric", "sfm", "predicted")
 STEP_KERNELS = ("auto", "c", "python")
 RENDER_MODES = ("rgb_array",)
 MAX_CONTROL_RATE = 10_000.0  # Hz
@@ -43,7 +43,7 @@ class EnvConfig:
     render_mode: Literal["rgb_array"] | None = None
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
     safe_distance: float = 0.4
-    perception: Literal["geometric", "sfm"] | None = "geometric"
+    perception: Literal["geometric", "sfm", "predicted"] | None = "geometric"
     odometry_noise: float | None = None
     overlap_grid: tuple[int, int] = (12, 9)
     step_kernel: Literal["auto", "c", "python"] = "auto"

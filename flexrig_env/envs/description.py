@@ -15,7 +15,7 @@ from typing import Any
 
 from flexrig_env.envs.actuation import ActionType
 from flexrig_env.formation import Formation
-from flexrig_env.params import QuadrotorParams
+from flexrig_env.params import CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
 
 
@@ -48,6 +48,7 @@ class EnvDescription:
         formation: the follower's slot relative to the leader (:class:`~flexrig_env.formation.Formation`),
             the env's object, changeable during the episode.
         plans: the env's :class:`PlanBoard`.
+        camera: the onboard cameras' :class:`~flexrig_env.params.CameraParams` (both drones').
         baseline_command: with ``baseline_control=True``, the env's
             :class:`~flexrig_env.envs.baseline_command.BaselineCommand` (the leader's fifth action
             entry: its range, rate and encoding); None without.
@@ -60,6 +61,7 @@ class EnvDescription:
     path: PathEvaluator
     formation: Formation
     plans: PlanBoard = field(default_factory=PlanBoard, compare=False)
+    camera: CameraParams | None = None
     baseline_command: Any = None
 
     @property

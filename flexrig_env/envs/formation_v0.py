@@ -31,9 +31,8 @@ from flexrig_env.envs.layout import BASELINE_OBS_FIELDS, INFO_LAYOUT, STATE_SIZE
     state_bounds
 from flexrig_env.envs.returns import package
 from flexrig_env.envs.rewards import RewardWeights
-from flexrig_env.envs.sfm_task import SfMTask
+from flexrig_env.envs.perception import Perception
 from flexrig_env.formation import Formation
-from flexrig_env.perception.overlap import GeometricOverlap
 from flexrig_env.params import PHYSICS_DT
 from flexrig_env.paths import PathEvaluator
 from flexrig_env.scenario import Scenario, resolve_scenario
@@ -126,8 +125,13 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 1000, at most 1;
       0 between keyframes) and ``match_overlap`` (RANSAC-verified matches between the two images at
       the last keyframe / detected features, in [0, 1]).
+    - with ``perception="predicted"`` instead ``predicted_coverage`` (the predicted map's newly
+      covered 25 cm cells at an emulated keyframe / 100, at most 1) and ``predicted_error`` (the
+      keyframe's mean predicted error / 5 cm, at most 1: a penalty, weighted -0.5), both 0 between
+      keyframes (:mod:`flexrig_env.envs.predicted_task`).
 
-    Default weights: formation 1, attitude 0.5, overlap 0.5, safety 10.
+    Default weights: formation 1, attitude 0.5, overlap 0.5, safety 10, coverage and match_overlap
+    0.5, predicted_coverage 1, predicted_error -0.5.
 
     ## Starting State
 
@@ -175,7 +179,13 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
     yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``failures`` (agent -> its own failure or None), ``overlap``, ``baseline``
     (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s);
-    with ``baseline_control=True`` also ``baseline_command`` (the commanded baseline, m).
+    with ``baseline_control=True`` also ``baseline_command`` (the commanded baseline, m). With
+    ``perception="sfm"`` or ``"predicted"``: ``map`` (the SfM's summary, the prediction's under
+    ``map["predicted"]``; with ``"predicted"`` the prediction's: ``predicted_completeness``,
+    ``predicted_median_error``, ``predicted_cells_covered``, ``predicted_cells_seen``,
+    ``keyframes``) and ``scene_depth`` (``near``, ``median``, ``far``: the 10th, 50th, 90th
+    percentile depth in m of what the leader's camera sees through the overlap grid's rays, 12 m when
+    nothing; ``seen``, the fraction of rays that hit), refreshed at the camera rate.
 
     ## Arguments
 
@@ -201,7 +211,12 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       two-view rotation by default, its bias measured by the leader camera's motion between
       keyframes (``SfMPipeline``). The first 10 keyframes are merged
       provisionally and re-merged once that estimate settles, so ``coverage`` can be 0 at the
-      keyframe that triggers the re-merge.
+      keyframe that triggers the re-merge. With ``"sfm"`` the prediction runs beside the pipeline
+      (``infos[agent]["map"]["predicted"]``, ``env.predicted``); ``"predicted"`` runs it alone: the
+      SfM's outcome predicted at each camera tick without rendering, by ray casting against the
+      ground truth and a stereo error model calibrated on real SfM flights
+      (:mod:`flexrig_env.perception.predicted`), its map terms in the reward. Neither ``None`` nor
+      ``"predicted"`` computes the geometric overlap (its term is 0).
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
@@ -233,7 +248,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         render_mode: str | None = None,
         reward_weights: RewardWeights | dict[str, float] | None = None,
         safe_distance: float = 0.4,
-        perception: Literal["geometric", "sfm"] | None = "geometric",
+        perception: Literal["geometric", "sfm", "predicted"] | None = "geometric",
         odometry_noise: float | None = None,
         overlap_grid: tuple[int, int] = (12, 9),
         step_kernel: Literal["auto", "c", "python"] = "auto",
@@ -257,9 +272,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
 
         self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt)
         self.actuation = Actuation(self.scenario.quadrotor, cfg.action_type)
-        self.overlap = GeometricOverlap(self.sim.model, self.sim.camera_model, cfg.overlap_grid) \
-            if cfg.perception in ("geometric", "sfm") else None
-        self._sfm = SfMTask(self.sim.camera_model.K, self.sim.camera_model.dist) if cfg.perception == "sfm" else None
+        self._perception = Perception(self.sim, cfg.perception, cfg.overlap_grid)
+        self.overlap, self._sfm, self._predicted = self._perception.overlap, self._perception.sfm, \
+            self._perception.predicted
         self.obs_layout = observation_layout(cfg.baseline_control)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
@@ -273,7 +288,6 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self._steps = 0
         self._started = False
         self._failures: dict[str, str | None] = dict.fromkeys(AGENTS)
-        self._overlap_value = 0.0
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
@@ -282,7 +296,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
                                                 self.scenario.baseline_rate) if cfg.baseline_control else None
         self._description = EnvDescription(tuple(self.possible_agents), cfg.action_type, self.control_rate,
                                            self.scenario.quadrotor, self._path, self.formation, PlanBoard(),
-                                           self.baseline_command)
+                                           self.scenario.camera, self.baseline_command)
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
 
@@ -323,8 +337,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self._failures = dict.fromkeys(self.possible_agents)
         if isinstance(self._stepper, CompiledStep):
             self._stepper.reset(self.reward_weights, self.safe_distance)
-        if self._sfm is not None:
-            self._sfm.reset()
+        self._perception.reset()
         self._camera_tick()
         obs_array, info, _ = self._compute()
         obs, _, infos = self._package(obs_array, info, dict.fromkeys(self.possible_agents))
@@ -367,53 +380,30 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
         """The state observations (2, 34) float32, the info vector (``layout.INFO_LAYOUT``) and the
         failure flags, all fresh, by the compiled kernel or by the same arithmetic in Python."""
-        return self._stepper.observe(self._overlap_value, self.reward_weights, self.safe_distance)
+        return self._stepper.observe(self._perception.overlap_value, self.reward_weights, self.safe_distance)
 
     def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
-        task = self._sfm
         command = self.baseline_command
+        terms, map_info = self._perception.returns()
         if command is not None:
             state_obs = np.concatenate([state_obs, np.tile(np.float32(command.observed(self.sim.time)), (2, 1))],
                                        axis=1)
         obs, rewards, infos = package(state_obs, info, reasons, self._failures, obs_type=self.obs_type, images=self._images,
-                       heading=self._path.heading, overlap=self._overlap_value, weights=self.reward_weights,
-                       map_terms=None if task is None else task.terms, map_info=None if task is None else task.info,
-                       time=self.sim.time)
+                       heading=self._path.heading, overlap=self._perception.overlap_value, weights=self.reward_weights,
+                       map_terms=terms, map_info=map_info, time=self.sim.time)
         if command is not None:
             for agent in infos:
                 infos[agent]["baseline_command"] = command.target
+        self._perception.add_infos(infos)
         return obs, rewards, infos
 
     # -- cameras ----------------------------------------------------------------------------------
     def _camera_tick(self) -> None:
         tick = self._steps // self.camera_period
-        if self.overlap is not None:
-            kernel = self._kernel
-            self._overlap_value = kernel.overlap_fraction() if kernel is not None else self.overlap.fraction(
-                self.sim.data, self.sim.camera_pose("leader"), self.sim.camera_pose("follower"))
-        if self.obs_type != "state" or self._sfm is not None:
+        if self.obs_type != "state" or self._perception.needs_images:
             self._render_images(tick)
-        if self._sfm is not None:
-            self._sfm.camera_tick(self.sim, self.formation.offset(self.sim.time), self._images,
-                                  self._np_random, self.odometry_noise)
-
-    def _render_images(self, tick: int) -> None:
-        self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
-        self._image_tick = tick
-
-    def camera_image(self, agent: str) -> np.ndarray:
-        """The agent's onboard image (H, W, 3) uint8 at the latest camera tick (do not modify it)."""
-        self._known(agent)
-        if not self._started:
-            raise RuntimeError("camera_image() called before reset()")
-        tick = self._steps // self.camera_period
-        if self._image_tick != tick:
-            self._render_images(tick)
-        return self._images[agent]
-
-    def camera_images(self) -> dict[str, np.ndarray]:
-        return {a: self.camera_image(a) for a in self.possible_agents}
-
+        self._perception.camera_tick(self.sim, self._kernel, self.formation.offset(self.sim.time), self._images,
+                                     self._np_random, self.odometry_noise)
 
 
 def parallel_env(**kwargs: Any) -> FlexRigParallelEnv:

@@ -25,6 +25,9 @@ class RewardWeights:
         safety: -1 on a crash, leaving the flight volume or divergence, and -(1 - d / d_safe) when
             the drones are closer than ``d_safe``; term in [-2, 0].
         coverage, match_overlap: the map terms, present only with ``perception="sfm"``; [0, 1].
+        predicted_coverage, predicted_error: the predicted map's terms, present only with
+            ``perception="predicted"``; [0, 1] each. ``predicted_error`` is a penalty (the
+            keyframe's mean predicted error over 5 cm, at most 1): its weight is negative.
     """
 
     formation: float = 1.0
@@ -33,16 +36,23 @@ class RewardWeights:
     safety: float = 10.0
     coverage: float = 0.5
     match_overlap: float = 0.5
+    predicted_coverage: float = 1.0
+    predicted_error: float = -0.5
 
     def __post_init__(self) -> None:
         validate(self, {}, "reward_weights")
 
     def total(self, terms: dict[str, float]) -> float:
-        """The weighted sum of the terms present (the four base terms, and the map terms with SfM)."""
+        """The weighted sum of the terms present (the four base terms, and the map terms with SfM or
+        the predicted map)."""
         value = (self.formation * terms["formation"] + self.attitude * terms["attitude"]
                  + self.overlap * terms["overlap"] + self.safety * terms["safety"])
         if len(terms) > 4:
-            value += self.coverage * terms["coverage"] + self.match_overlap * terms["match_overlap"]
+            if "coverage" in terms:
+                value += self.coverage * terms["coverage"] + self.match_overlap * terms["match_overlap"]
+            else:
+                value += (self.predicted_coverage * terms["predicted_coverage"]
+                          + self.predicted_error * terms["predicted_error"])
         return float(value)
 
 

@@ -24,6 +24,26 @@ COVERAGE_VOXELS = 1000
 MAP_TERMS = ("coverage", "match_overlap")
 
 
+def formation_gate(sim, offset: np.ndarray) -> bool:
+    """The map's gate (the paper activates the sensor in formation, :mod:`flexrig_env.formation`):
+    the follower within ``IN_FORMATION_DISTANCE`` of its slot (``offset`` from the leader, world
+    frame) and the two attitudes within ``IN_FORMATION_ANGLE``."""
+    lead, fol = sim.state("leader"), sim.state("follower")
+    aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(IN_FORMATION_ANGLE / 2)
+    return bool(aligned and np.linalg.norm(fol.position - (lead.position + offset)) <= IN_FORMATION_DISTANCE)
+
+
+def map_returns(sfm: SfMTask | None, predicted) -> tuple[dict[str, float] | None, dict[str, Any] | None]:
+    """The map's reward terms and ``infos[agent]["map"]``: the SfM's with ``perception="sfm"`` (the
+    prediction beside it under ``"predicted"``), the prediction's with ``"predicted"``, None without."""
+    if sfm is not None:
+        info = sfm.info if predicted is None else {**sfm.info, "predicted": predicted.info}
+        return sfm.terms, info
+    if predicted is not None:
+        return predicted.terms, predicted.info
+    return None, None
+
+
 class SfMTask:
     """The SfM pipeline of one env (``pipeline``, new at every :meth:`reset`), its reward terms
     (``terms``) and its map summary (``info``)."""
@@ -39,15 +59,11 @@ class SfMTask:
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
 
-    def camera_tick(self, sim, offset: np.ndarray, images: dict[str, np.ndarray], rng: np.random.Generator,
+    def camera_tick(self, sim, gate_open: bool, images: dict[str, np.ndarray], rng: np.random.Generator,
                     odometry_noise: float) -> None:
-        """One camera tick: ``offset`` is the follower's slot relative to the leader now; ``rng``
-        draws the odometry noise (the env's generator, so that an episode repeats from its seed)."""
-        lead, fol = sim.state("leader"), sim.state("follower")
-        slot = lead.position + offset
-        # the gate: in formation (flexrig_env.formation): near the slot, attitudes aligned
-        aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(IN_FORMATION_ANGLE / 2)
-        if np.linalg.norm(fol.position - slot) > IN_FORMATION_DISTANCE or not aligned:
+        """One camera tick: ``gate_open``: the follower in formation now (:func:`formation_gate`);
+        ``rng`` draws the odometry noise (the env's generator, so that an episode repeats from its seed)."""
+        if not gate_open:
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
             return

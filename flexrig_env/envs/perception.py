@@ -1,0 +1,72 @@
+"""What the env perceives at each camera tick, by ``perception`` mode: one object for the env to tick.
+
+- ``"geometric"``: the cameras' field-of-view overlap by ray casting (the ``overlap`` term);
+- ``"sfm"``: the overlap, the SfM pipeline on the rendered images (:class:`.sfm_task.SfMTask`), the
+  predicted map beside it, the scene depth;
+- ``"predicted"``: the predicted map (:class:`.predicted_task.PredictedTask`) and the scene depth,
+  nothing rendered and no overlap;
+- None: nothing.
+
+The map tasks run behind one gate, the follower in formation (:func:`.sfm_task.formation_gate`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.envs.predicted_task import PredictedTask
+from flexrig_env.envs.sfm_task import SfMTask, formation_gate, map_returns
+from flexrig_env.perception.overlap import GeometricOverlap
+from flexrig_env.perception.scene_depth import SceneDepth
+
+
+class Perception:
+    """The perception of one env (``sim``, a :class:`~flexrig_env.envs.core.FlexRigSim`) in ``mode``,
+    with the overlap cast through ``overlap_grid``."""
+
+    def __init__(self, sim, mode: str | None, overlap_grid: tuple[int, int]) -> None:
+        camera = sim.camera_model
+        self.overlap = GeometricOverlap(sim.model, camera, overlap_grid) if mode in ("geometric", "sfm") else None
+        self.sfm = SfMTask(camera.K, camera.dist) if mode == "sfm" else None
+        self.predicted = PredictedTask(sim) if mode in ("sfm", "predicted") else None
+        self.scene_depth = SceneDepth(sim.model, camera, overlap_grid) if self.predicted is not None else None
+        self.overlap_value = 0.0
+        self.depth: dict[str, float] = {}
+
+    @property
+    def needs_images(self) -> bool:
+        return self.sfm is not None
+
+    def reset(self) -> None:
+        for task in (self.sfm, self.predicted):
+            if task is not None:
+                task.reset()
+
+    def camera_tick(self, sim, kernel, offset: np.ndarray, images: dict[str, np.ndarray], rng: np.random.Generator,
+                    odometry_noise: float) -> None:
+        """One camera tick: ``kernel`` casts the overlap when compiled (else the Python overlap does);
+        ``offset``: the follower's slot from the leader now; ``images``: the frames just rendered
+        (with SfM); ``rng``: the env's generator (the odometry noise)."""
+        if self.overlap is not None:
+            self.overlap_value = kernel.overlap_fraction() if kernel is not None else self.overlap.fraction(
+                sim.data, sim.camera_pose("leader"), sim.camera_pose("follower"))
+        if self.scene_depth is not None:
+            self.depth = self.scene_depth.measure(sim.data, sim.camera_pose("leader"))
+        if self.sfm is not None or self.predicted is not None:
+            gate = formation_gate(sim, offset)
+            if self.sfm is not None:
+                self.sfm.camera_tick(sim, gate, images, rng, odometry_noise)
+            if self.predicted is not None:
+                self.predicted.camera_tick(sim, gate)
+
+    def returns(self) -> tuple[dict[str, float] | None, dict[str, Any] | None]:
+        """The map's reward terms and ``infos[agent]["map"]`` (None without a map)."""
+        return map_returns(self.sfm, self.predicted)
+
+    def add_infos(self, infos: dict[str, dict[str, Any]]) -> None:
+        """``scene_depth`` into every agent's info (with a map)."""
+        if self.scene_depth is not None:
+            for info in infos.values():
+                info["scene_depth"] = dict(self.depth)

@@ -20,9 +20,12 @@ from flexrig_env.perception.evaluation import stereo_seen_cells
 from flexrig_env.perception.predicted import (
     CALIBRATED,
     ERROR_BINS,
+    LEVELS,
+    REFERENCE_PARALLAX,
     PredictedMap,
     dense_window,
     mixture_median,
+    rotation_sigma,
     stereo_error,
 )
 
@@ -89,20 +92,40 @@ def test_synthetic_pair_agrees_with_closed_form():
     f = camera.K[0, 0]
     # Face on, the baseline across the rays: sigma = sqrt(floor^2 + (z^2 dphi / (f b) f)^2) at the axis,
     # and in general the law of sines: r_right dphi / sin(parallax), times cos(incidence).
-    dphi = math.sqrt(2 * (params.pixel_sigma / f) ** 2 + math.radians(params.rotation_sigma_deg) ** 2)
     r_l, r_r = np.linalg.norm(c, axis=1), np.linalg.norm(c - right.position, axis=1)
     parallax = np.arccos(np.einsum("ij,ij->i", c, c - right.position) / (r_l * r_r))
+    # the pair's rotation uncertainty at its median parallax over the cells in both images, occlusion
+    # aside (the wall's face at 6 m and its back at 7 m here)
+    assert b / 7.5 < obs.viewpoint < b / 6.0
+    rotation = params.rotation_sigma_deg * (obs.viewpoint / REFERENCE_PARALLAX) ** params.rotation_parallax_power
+    assert rotation_sigma(obs.viewpoint, params) == pytest.approx(rotation)
+    dphi = math.sqrt(2 * (params.pixel_sigma / f) ** 2 + math.radians(rotation) ** 2)
     expected = np.hypot(params.floor_sigma, r_r * dphi / np.sin(parallax) * (6.0 / r_l))
     np.testing.assert_allclose(obs.sigma, expected, rtol=1e-9)
     axis = np.argmin(np.linalg.norm(c[:, 1:] - [-b / 2, 0.0], axis=1))  # the cell between the two rays
     textbook = math.hypot(params.floor_sigma, 6.0 ** 2 * dphi / b)
     assert obs.sigma[axis] == pytest.approx(textbook, rel=0.01)
     np.testing.assert_allclose(obs.p_within, (1 - params.outlier_fraction) * erf(0.05 / (math.sqrt(2) * expected)))
-    np.testing.assert_allclose(stereo_error(6.0, 6.0, b / 6.0, 1.0, f, params),
+    np.testing.assert_allclose(stereo_error(6.0, 6.0, b / 6.0, 1.0, f, params, rotation),
                                math.hypot(params.floor_sigma, 6.0 * dphi / math.sin(b / 6.0)))
-    # a farther wall: beyond the pipeline's range nothing is predicted within the window
+    # one keyframe: block matching fills the texture quantiles below its chance, a feature any
     pm.integrate(obs)
-    assert pm.completeness() == pytest.approx(float((obs.p_point * obs.p_within).mean()))
+    hit = obs.p_dense[:, None] > LEVELS[None, :]
+    good = 1 - (1 - hit * obs.p_within[:, None]) * (1 - (obs.p_feature * obs.p_within)[:, None])
+    assert pm.completeness() == pytest.approx(float(good.mean()))
+    assert np.all(obs.p_dense > 0.5)  # 6 m face on over 1 m: inside the block matcher's window
+
+
+def test_a_wall_beyond_the_window_gets_features_only():
+    model = _wall_model(wall_x=10.0)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    pm = PredictedMap(model, CameraModel(CameraParams()), world_geometry(model))
+    left, right = CameraPose(LOOK_X.copy(), np.zeros(3)), CameraPose(LOOK_X.copy(), np.array([0.0, -1.0, 0.0]))
+    obs = pm.observe(data, left, right)
+    assert len(obs.cells) > 100 and np.all(obs.p_dense == 0.0) and np.all(obs.p_feature > 0.0)
+    near = pm.observe(data, left, CameraPose(LOOK_X.copy(), np.array([0.0, -3.0, 0.0])))
+    assert np.median(near.sigma) < np.median(obs.sigma)  # a longer baseline, a smaller error
 
 
 def test_error_grows_with_range_and_falls_with_baseline():

@@ -11,12 +11,14 @@ unoccluded (rays cast with ``mj_multiRay`` as :mod:`.overlap` does) each get
   (:func:`stereo_error`): range, the parallax between the two rays, the incidence, pixel noise and
   the relative-rotation uncertainty, plus a floor and a fraction of outliers.
 
-"Predicted within 5 cm" is a probability, not a threshold: a keyframe fills a cell with
-``p_point * P(|e| <= 5 cm)`` under a zero-mean normal ``e``; keyframes are independent draws (each
-has its own rotation error), so a cell stays empty with the product of the complements. Completeness
-is the expected fraction of the cells seen that are filled; a cell counts as covered once that
-probability reaches one half. The parameters are fitted to real SfM flights (``CALIBRATED``);
-docs/decisions.md, "The predicted map", says what the model ignores.
+"Predicted within 5 cm" is a probability, not a threshold: a keyframe's point in a cell is within
+5 cm with ``P(|e| <= 5 cm)`` under a zero-mean normal ``e``; keyframes draw their errors
+independently (each has its own rotation error) and their features too, but whether block
+matching works on a cell is the cell's own texture, the same at every keyframe: it matches at a
+keyframe when its texture quantile (``LEVELS``, integrated over) lies below that keyframe's chance.
+Completeness is the expected fraction of the cells seen that hold a point within 5 cm; a cell
+counts as covered once that probability reaches one half. The parameters are fitted to real SfM
+flights (``CALIBRATED``); docs/decisions.md, "The predicted map", says what the model ignores.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from flexrig_env.assets.world import WorldGeometry
 from flexrig_env.perception.camera import CameraModel, CameraPose
 from flexrig_env.perception.evaluation import surface_cells
 
+REFERENCE_PARALLAX = 0.2  # rad: about a 1 m baseline at 5 m
 TOLERANCE = 0.05  # m: a point "within 5 cm" of the surface, as completeness counts it
 RAY_TOLERANCE = 0.02  # m: as evaluation's visibility test
 # The pipeline's settings that shape what it maps (flexrig_env.perception.pipeline / dense defaults).
@@ -38,7 +41,8 @@ MAX_DEPTH = 12.0  # m: the pipeline's max_depth, and the stereo-seen cells' max_
 DENSE_MAX_DEPTH, DENSE_MIN_DEPTH, SEARCH_BEYOND, MAX_DISPARITIES = 8.0, 3.0, 1.5, 256
 KEYFRAME_RATIO, MAX_INTERVAL = 0.6, 20
 TRACKED = 200  # cells standing in for the tracked corners between keyframes
-SETTLED = 0.01  # a cell whose chances of a first point and of a good point are both below this is skipped
+SETTLED = 0.005  # a seen cell whose chance of a first point or of a first good point is below this: no rays
+LEVELS = (np.arange(16) + 0.5) / 16  # quantiles of a cell's texture (how hard it is to match)
 ERROR_BINS = np.geomspace(1e-3, 3.0, 64)  # m: the predicted errors' histogram (for the median)
 _BIN_STEP = math.log(ERROR_BINS[1] / ERROR_BINS[0])
 
@@ -49,34 +53,52 @@ class StereoErrorParams:
 
     Attributes:
         pixel_sigma: matching noise per ray (px).
-        rotation_sigma_deg: relative-rotation uncertainty of a keyframe pair (degrees).
+        rotation_sigma_deg: relative-rotation uncertainty (degrees) of a keyframe pair whose
+            median parallax over the cells both see is ``REFERENCE_PARALLAX``; it grows as
+            ``(parallax / REFERENCE_PARALLAX) ** rotation_parallax_power``: a wider viewpoint change
+            between the two images leaves fewer features that match (ORB is not affine invariant).
         floor_sigma: error floor (m): the map's 5 cm voxels, rendering, discretisation.
         outlier_fraction: points placed anywhere within a metre (mismatches).
-        dense_fill_floor, dense_fill_cube: chance that block matching fills an in-window cell seen
-            face on (texture: the floor's noise, the cubes' patterns).
-        incidence_cos: cosine of the incidence (the worse of the two views) at which block
-            matching's chance halves; it fades over ``incidence_width``.
+        dense_fill_floor, dense_fill_cube: chance that block matching fills an in-window cell of
+            ample footprint seen face on (texture: the floor's noise, the cubes' patterns).
+        footprint_px: footprint (px) below which the texture left to match fades (1 - exp(-A / this)):
+            far and grazing surfaces are minified, their fine texture filtered away.
+        gradient_limit: disparity gradient (px of disparity per px) at which block matching's
+            chance halves; it fades over ``gradient_width``. A plane of normal n at distance c from
+            the left camera has the gradient ``b |n x axis| / c``: the floor's is b / altitude.
         feature_density: matched ORB features per pixel of a cell's footprint.
         min_shared_cells: a keyframe whose two views share fewer cells fails (too few matches).
     """
 
     pixel_sigma: float = 0.5
     rotation_sigma_deg: float = 0.02
+    rotation_parallax_power: float = 0.0
     floor_sigma: float = 0.01
     outlier_fraction: float = 0.02
     dense_fill_floor: float = 0.9
     dense_fill_cube: float = 0.9
-    incidence_cos: float = 0.25
-    incidence_width: float = 0.05
+    footprint_px: float = 100.0
+    gradient_limit: float = 0.6
+    gradient_width: float = 0.1
     feature_density: float = 0.003
     min_shared_cells: int = 10
 
 
-CALIBRATED = StereoErrorParams()
+# Fitted by `python benchmarks/fit_predicted_map.py` on the records of `benchmarks/predicted_map.py
+# record`: the nine flights on worlds 11, 12 and 13 (validated on worlds 7, 8 and 9).
+CALIBRATED = StereoErrorParams(pixel_sigma=0.143, rotation_sigma_deg=0.0476, rotation_parallax_power=1.17,
+                               floor_sigma=0.0133, outlier_fraction=0.0371, dense_fill_floor=0.917,
+                               dense_fill_cube=0.874, footprint_px=57.2, gradient_limit=0.627, gradient_width=0.114,
+                               feature_density=2.41e-4)
+
+
+def rotation_sigma(parallax: float, params: StereoErrorParams = CALIBRATED) -> float:
+    """A keyframe pair's relative-rotation uncertainty (degrees) at a median ``parallax`` (rad)."""
+    return params.rotation_sigma_deg * (max(parallax, 1e-3) / REFERENCE_PARALLAX) ** params.rotation_parallax_power
 
 
 def stereo_error(range_left, range_right, parallax, cos_incidence, focal: float,
-                 params: StereoErrorParams = CALIBRATED) -> np.ndarray:
+                 params: StereoErrorParams = CALIBRATED, rotation_deg: float | None = None) -> np.ndarray:
     """Standard deviation (m) of a triangulated point's distance to its surface.
 
     A right ray off by ``dphi`` (radians) moves the intersection along the left ray by
@@ -84,8 +106,10 @@ def stereo_error(range_left, range_right, parallax, cos_incidence, focal: float,
     rotation error, ``sqrt(2 (pixel_sigma / f)^2 + rotation_sigma^2)``. Seen face on with the
     baseline across the rays this is the textbook ``z^2 sigma / (f b)``. Normal to the surface it
     is scaled by the cosine of the left ray's incidence, and added in quadrature to the floor.
+    ``rotation_deg``: the pair's rotation uncertainty (default: ``params.rotation_sigma_deg``).
     """
-    dphi = math.sqrt(2.0 * (params.pixel_sigma / focal) ** 2 + math.radians(params.rotation_sigma_deg) ** 2)
+    rotation = params.rotation_sigma_deg if rotation_deg is None else rotation_deg
+    dphi = np.sqrt(2.0 * (params.pixel_sigma / focal) ** 2 + np.radians(rotation) ** 2)
     along = np.asarray(range_right) * dphi / np.maximum(np.sin(parallax), 1e-9)
     return np.sqrt(params.floor_sigma ** 2 + (along * np.asarray(cos_incidence)) ** 2)
 
@@ -114,11 +138,18 @@ class KeyframeObservation:
     ``ok`` False: the keyframe fails (too few shared cells)."""
 
     cells: np.ndarray
-    p_point: np.ndarray
+    p_dense: np.ndarray
+    p_feature: np.ndarray
     sigma: np.ndarray
     p_within: np.ndarray
     ok: bool
     features: dict[str, np.ndarray]
+    viewpoint: float = 0.0  # rad: the median parallax over the cells both cameras see
+
+    @property
+    def p_point(self) -> np.ndarray:
+        """Chance that the keyframe puts a point (block-matched or a feature) in each cell."""
+        return 1.0 - (1.0 - self.p_dense) * (1.0 - self.p_feature)
 
 
 def cell_normals(world: WorldGeometry, centres: np.ndarray) -> np.ndarray:
@@ -181,6 +212,8 @@ class PredictedMap:
         self.seen = np.zeros(n, dtype=bool)
         self.empty = np.ones(n)  # P(no point yet)
         self.uncovered = np.ones(n)  # P(no point within 5 cm yet)
+        self._empty_levels = np.ones((n, len(LEVELS)))  # the same, per texture quantile
+        self._uncovered_levels = np.ones((n, len(LEVELS)))
         self.error_weights = np.zeros(len(ERROR_BINS))
         self.keyframes = self.failed_keyframes = 0
         self.last_gain = 0.0  # expected newly covered cells of the last keyframe
@@ -205,8 +238,8 @@ class PredictedMap:
         return obs
 
     def observe(self, data: mujoco.MjData, left: CameraPose, right: CameraPose) -> KeyframeObservation:
-        """The cells both cameras see from ``left`` and ``right`` now, with the model's predictions
-        (cells whose outcome is already settled are left out; the seen ones stay seen)."""
+        """The cells both cameras see from ``left`` and ``right`` now, with the model's predictions.
+        Rays are cast only for cells not seen before and those whose outcome can still change."""
         params = self.params
         cand = self._in_view(left, right)
         delta_l = self.cells[cand] - left.position
@@ -216,36 +249,38 @@ class PredictedMap:
         in_left = cand[left_in]
         self._track = self.cells[in_left[:: max(1, len(in_left) // TRACKED)]]
         self._track_start = len(self._track)
-        pr = (self.cells[cand] - right.position) @ right.rotation
-        both = left_in & self._in_image(pr)
-        # the dense search reaches the nearest features (as the pipeline: a low percentile)
-        nearest = float(np.percentile(pc[both, 2], 2)) if both.any() else DENSE_MIN_DEPTH
-        shared = int(both.sum())
-        active = ~self.seen[cand] | (np.maximum(self.empty[cand], self.uncovered[cand]) > SETTLED)
-        sel = np.flatnonzero(both & active)
-        cand, delta_l, pc = cand[sel], delta_l[sel], pc[sel]
-        r_l = np.linalg.norm(delta_l, axis=1)
-        keep = self._unoccluded(data, left.position, delta_l, r_l)
-        cand, delta_l, pc, r_l = cand[keep], delta_l[keep], pc[keep], r_l[keep]
         delta_r = self.cells[cand] - right.position
-        r_r = np.linalg.norm(delta_r, axis=1)
-        keep = self._unoccluded(data, right.position, delta_r, r_r)
-        cand, delta_l, delta_r, pc, r_l, r_r = cand[keep], delta_l[keep], delta_r[keep], pc[keep], r_l[keep], r_r[keep]
+        both = np.flatnonzero(left_in & self._in_image(delta_r @ right.rotation))
+        cand, delta_l, delta_r, z = cand[both], delta_l[both], delta_r[both], pc[both, 2]
+        # the dense search reaches the nearest features (as the pipeline: a low percentile)
+        nearest = float(np.percentile(z, 2)) if len(z) else DENSE_MIN_DEPTH
+        shared = len(cand)
+        r_l = np.sqrt((delta_l * delta_l).sum(axis=1))
+        r_r = np.sqrt((delta_r * delta_r).sum(axis=1))
         n = self.normals[cand]
         cos_l = np.abs((delta_l * n).sum(axis=1)) / r_l
         cos_r = np.abs((delta_r * n).sum(axis=1)) / r_r
         parallax = np.arccos(np.clip((delta_l * delta_r).sum(axis=1) / (r_l * r_r), -1.0, 1.0))
-        z = pc[:, 2]
         baseline = float(np.linalg.norm(right.position - left.position))
         z_lo, z_hi = dense_window(self.focal, baseline, nearest)
         footprint = (self.focal * self.cell_size / r_l) ** 2 * cos_l  # px
+        tilt = np.sqrt(np.maximum(0.0, 1.0 - (n @ left.rotation[:, 2]) ** 2))
+        gradient = baseline * tilt / np.maximum(r_l * cos_l, 1e-6)
         features = {"z": z, "range_left": r_l, "range_right": r_r, "parallax": parallax, "cos_left": cos_l,
-                    "cos_right": cos_r, "footprint": footprint, "floor": self.is_floor[cand],
+                    "cos_right": cos_r, "footprint": footprint, "gradient": gradient, "floor": self.is_floor[cand],
                     "window": (z >= z_lo) & (z <= z_hi)}
-        p_point = point_probability(features, params)
-        sigma = stereo_error(r_l, r_r, parallax, cos_l, self.focal, params)
-        ok = shared >= params.min_shared_cells
-        return KeyframeObservation(cand, p_point, sigma, within_probability(sigma, params), ok, features)
+        p_dense, p_feature = match_probabilities(features, params)
+        viewpoint = float(np.median(parallax)) if shared else 0.0  # over the cells in both images, as nearest
+        sigma = stereo_error(r_l, r_r, parallax, cos_l, self.focal, params, rotation_sigma(viewpoint, params))
+        p_within = within_probability(sigma, params)
+        p_point = 1.0 - (1.0 - p_dense) * (1.0 - p_feature)
+        change = p_point * np.maximum(self.empty[cand], p_within * self.uncovered[cand])
+        need = np.flatnonzero(~self.seen[cand] | (change > SETTLED))
+        keep = need[self._unoccluded(data, left.position, delta_l[need], r_l[need])]
+        keep = keep[self._unoccluded(data, right.position, delta_r[keep], r_r[keep])]
+        return KeyframeObservation(cand[keep], p_dense[keep], p_feature[keep], sigma[keep], p_within[keep],
+                                   shared >= params.min_shared_cells, {k: v[keep] for k, v in features.items()},
+                                   viewpoint)
 
     def integrate(self, obs: KeyframeObservation) -> float:
         """Merge one keyframe's prediction; returns the expected number of newly covered cells."""
@@ -255,12 +290,14 @@ class PredictedMap:
             return 0.0
         self.keyframes += 1
         idx = obs.cells
-        before = self.uncovered[idx].copy()
-        # The voxels' errors: each keyframe's points of a cell, in proportion to their chance.
+        before, empty_before = self.uncovered[idx].copy(), self.empty[idx].copy()
+        uncovered, empty = merge_levels(self._uncovered_levels[idx], self._empty_levels[idx], obs)
+        self._uncovered_levels[idx], self._empty_levels[idx] = uncovered, empty
+        self.uncovered[idx], self.empty[idx] = uncovered.mean(axis=1), empty.mean(axis=1)
+        # The voxels' errors: a cell's voxels are opened by its first points (later ones join them
+        # along their rays, the map's merge_reach), so each keyframe's weigh by the chance they are the first.
         bins = np.clip(np.rint(np.log(obs.sigma / ERROR_BINS[0]) / _BIN_STEP), 0, len(ERROR_BINS) - 1).astype(int)
-        self.error_weights += np.bincount(bins, weights=obs.p_point, minlength=len(ERROR_BINS))
-        self.empty[idx] *= 1.0 - obs.p_point
-        self.uncovered[idx] = before * (1.0 - obs.p_point * obs.p_within)
+        self.error_weights += np.bincount(bins, weights=empty_before - self.empty[idx], minlength=len(ERROR_BINS))
         return float((before - self.uncovered[idx]).sum())
 
     # -- summaries ----------------------------------------------------------------------------------
@@ -313,15 +350,23 @@ class PredictedMap:
         return (geomid >= 0) & (dist >= rng - RAY_TOLERANCE)
 
 
-def point_probability(f: dict[str, np.ndarray], params: StereoErrorParams = CALIBRATED) -> np.ndarray:
-    """Chance that a keyframe puts a point in each cell: block matching in its window, fading
-    with the worse view's incidence, or a matched feature (Poisson in the cell's footprint)."""
+def merge_levels(uncovered: np.ndarray, empty: np.ndarray, obs: KeyframeObservation) -> tuple[np.ndarray, np.ndarray]:
+    """One keyframe merged into cells' chances of no good point and of no point yet (M, ``LEVELS``):
+    at a texture quantile block matching works when the keyframe's chance exceeds it; a feature and
+    each point's error are this keyframe's own draws."""
+    hit = obs.p_dense[:, None] > LEVELS[None, :]
+    good = 1.0 - (1.0 - hit * obs.p_within[:, None]) * (1.0 - (obs.p_feature * obs.p_within)[:, None])
+    return uncovered * (1.0 - good), empty * ~hit * (1.0 - obs.p_feature[:, None])
+
+
+def match_probabilities(f: dict[str, np.ndarray], params: StereoErrorParams = CALIBRATED) -> tuple:
+    """Chances that a keyframe puts a point in each cell by block matching (in its depth window,
+    fading with the disparity gradient, the surface's slant against the baseline, and with a
+    small footprint) and by a matched feature (Poisson in the cell's footprint)."""
     fill = np.where(f["floor"], params.dense_fill_floor, params.dense_fill_cube)
-    worse = np.minimum(f["cos_left"], f["cos_right"])
-    slant = 1.0 / (1.0 + np.exp(-(worse - params.incidence_cos) / params.incidence_width))
-    dense = fill * slant * f["window"]
-    feature = 1.0 - np.exp(-params.feature_density * f["footprint"])
-    return 1.0 - (1.0 - dense) * (1.0 - feature)
+    slant = 1.0 / (1.0 + np.exp(np.minimum(50.0, (f["gradient"] - params.gradient_limit) / params.gradient_width)))
+    dense = fill * slant * (1.0 - np.exp(-f["footprint"] / params.footprint_px)) * f["window"]
+    return dense, 1.0 - np.exp(-params.feature_density * f["footprint"])
 
 
 def mixture_median(weights: np.ndarray, params: StereoErrorParams = CALIBRATED) -> float | None:

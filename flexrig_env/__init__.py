@@ -1,6 +1,7 @@
 """flexrig_env: two camera quadrotors forming a flexible stereo rig, as PettingZoo and Gymnasium envs.
 
-``import flexrig_env`` registers the Gymnasium ids ``FlexRig/Follower-v0`` and ``FlexRig/Pair-v0``.
+``import flexrig_env`` registers the Gymnasium ids ``FlexRig/Follower-v0``, ``FlexRig/Pair-v0`` and
+``FlexRig/Survey-v0`` (the active-sensing task: a learner chooses the baseline).
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ def _register() -> None:
         env_id = f"FlexRig/{name}"
         if env_id not in gymnasium.registry:
             gymnasium.register(id=env_id, entry_point=f"flexrig_env.envs.gym_views:{entry}", max_episode_steps=steps)
+    if "FlexRig/Survey-v0" not in gymnasium.registry:  # 60 s at 4 decisions/s (the env ends itself there too)
+        from flexrig_env.missions import SURVEY_DURATION
+
+        gymnasium.register(id="FlexRig/Survey-v0", entry_point="flexrig_env.envs.survey:SurveyEnv",
+                           max_episode_steps=int(SURVEY_DURATION * 4))
 
 
 _register()

@@ -64,13 +64,13 @@ def _load_scenario(text: str):
     return scenario, dict(run)
 
 
-def _policy(env, agent: str, spec: str):
+def _policy(env, agent: str, spec: str, baseline=None):
     from flexrig_env.controllers import MPCPolicy, ReferenceController
 
     if spec == "mpc":
-        return MPCPolicy(env, agent)
+        return MPCPolicy(env, agent, baseline=baseline)
     if spec == "reference":
-        return ReferenceController(env, agent)
+        return ReferenceController(env, agent, baseline=baseline)
     if spec.endswith(".zip"):
         from flexrig_env.policies import SB3Policy
 
@@ -88,6 +88,7 @@ def _require_rerun() -> None:
 # -- fly ------------------------------------------------------------------------------------------
 def fly(args: argparse.Namespace) -> int:
     import flexrig_env
+    from flexrig_env.controllers import AdaptiveBaseline
     from flexrig_env.flight import fly_and_write, start_folder
     from flexrig_env.run_folder import RunFolder
 
@@ -101,7 +102,14 @@ def fly(args: argparse.Namespace) -> int:
     for agent, spec in (("leader", leader), ("follower", follower)):
         if policy_problem(spec) is not None:
             raise ValueError(f"--{agent} {spec!r}: expected {policy_problem(spec)}")
-    if args.baseline is not None:
+    auto = args.baseline == "auto" or (args.baseline is None and run.get("baseline") == "auto")
+    if auto and perception not in ("sfm", "predicted"):
+        raise ValueError(f"--baseline auto decides on the scene depth that the map's perception measures: use "
+                         f"--perception sfm or predicted, not {perception}")
+    if auto and leader not in POLICY_CHOICES:
+        raise ValueError(f"--baseline auto: the leader's baseline comes from the adaptive rule, which "
+                         f"{' and '.join(POLICY_CHOICES)} append; --leader {leader!r} cannot take it")
+    if args.baseline is not None and not auto:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
@@ -113,9 +121,11 @@ def fly(args: argparse.Namespace) -> int:
         env = flexrig_env.parallel_env(scenario=scenario, render_mode="rgb_array", action_type=action_type,
                                        perception=None if perception == "none" else perception,
                                        control_rate=run.get("control_rate", 100.0),
-                                       physics_dt=run.get("physics_dt", 0.005))
-        policies = {"leader": _policy(env, "leader", leader), "follower": _policy(env, "follower", follower)}
-        setup = start_folder(folder.path, env, scenario, args, seed, leader, follower, perception, action_type)
+                                       physics_dt=run.get("physics_dt", 0.005), baseline_control=auto)
+        rule = AdaptiveBaseline(env) if auto else None
+        policies = {"leader": _policy(env, "leader", leader, rule), "follower": _policy(env, "follower", follower)}
+        setup = start_folder(folder.path, env, scenario, args, seed, leader, follower, perception, action_type,
+                             baseline="auto" if auto else None)
     except BaseException:
         folder.discard()
         if env is not None:
@@ -213,6 +223,16 @@ def _seed(text: str) -> int:
     return value
 
 
+def _baseline(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number (m) nor auto") from None
+    return _finite(text)
+
+
 def _finite(text: str) -> float:
     try:
         value = float(text)
@@ -250,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fly", help="fly a scenario and write a run folder")
     f.add_argument("--scenario", default="paper_sinusoid", help="built-in name or TOML file (default: the paper's)")
-    f.add_argument("--baseline", type=_finite, help="Dy in metres")
+    f.add_argument("--baseline", type=_baseline, help="Dy in metres, or auto: the leader commands it from the "
+                   "scene depth (the adaptive rule; needs --perception sfm or predicted)")
     f.add_argument("--duration", type=_finite, help="seconds")
     f.add_argument("--seed", type=_seed, help="integer >= 0 (default 0)")
     f.add_argument("--leader", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip (default mpc)")

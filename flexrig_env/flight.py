@@ -24,7 +24,8 @@ def _on_sigterm(signum, frame):  # pragma: no cover - exercised through a subpro
     raise _Stop()
 
 
-def start_folder(path: Path, env, scenario, args, seed, leader, follower, perception, action_type) -> dict:
+def start_folder(path: Path, env, scenario, args, seed, leader, follower, perception, action_type,
+                 baseline: str | None = None) -> dict:
     """config.toml and scene.xml, and the video and Rerun writers: everything written before the flight."""
     import flexrig_env
     from flexrig_env.assets.export import export_scene
@@ -34,7 +35,7 @@ def start_folder(path: Path, env, scenario, args, seed, leader, follower, percep
 
     run_table = {"seed": seed, "leader": leader, "follower": follower, "perception": perception,
                  "action_type": action_type, "control_rate": env.control_rate, "physics_dt": env.config.physics_dt,
-                 "flexrig_env": flexrig_env.__version__}
+                 "flexrig_env": flexrig_env.__version__, **({"baseline": baseline} if baseline else {})}
     config = dump_toml({**scenario.to_dict(), "run": run_table})
     atomic_write_text(path / "config.toml", config)
     export_scene(scenario, path, physics_dt=env.config.physics_dt)
@@ -89,7 +90,8 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
             if bar is not None and ticks % 20 == 0:
                 t = infos["leader"]["time"]
                 bar.n = round(t, 2)
-                points = f", map {infos['leader']['map']['points']} pts" if "map" in infos["leader"] else ""
+                points = f", map {infos['leader']['map']['points']} pts" if "points" in infos["leader"].get("map", {}) \
+                    else ""
                 bar.set_postfix_str(f"{t / (time.perf_counter() - wall):.1f}x real time, "
                                     f"overlap {infos['leader']['overlap']:.2f}{points}", refresh=True)
         failures = infos["leader"].get("failures") or {}
@@ -147,6 +149,11 @@ def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos,
         metrics["map"]["completeness"] = map_completeness(env, keyframe_poses)
         write_json(path / "metrics.json", metrics)
         save_reconstruction_figure(path / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
+    if env.predicted is not None:  # beside the SfM's measured figures, or alone
+        summary = env.predicted.summary()
+        metrics.setdefault("map", {})["predicted"] = {"completeness": summary["of_stereo_seen_cells"],
+                                                      "median": summary["median_error"], **summary}
+        write_json(path / "metrics.json", metrics)
     if len(recorder) > 1:
         save_flight_figures(path / "figures", data, metrics.get("time_to_formation"), env.world)
         save_png(path / "figures" / "chase_view.png", env.render())

@@ -60,9 +60,11 @@ def evaluate_folder(folder: Path) -> dict[str, Any]:
         for key, k in (("position", 3), ("quaternion", 4), ("velocity", 3)):
             data[f"{agent}_{key}"] = np.column_stack([columns[f"{agent}_{key}_{j}"] for j in range(k)])
         data[f"{agent}_euler"] = np.array([euler_from_quat(q) for q in data[f"{agent}_quaternion"]])
-    # References: the leader's from the path; the follower's from the leader's position and the offset.
+    # References: the leader's from the path; the follower's from the leader's position and the
+    # baseline the flight's formation held (recorded: a commanded one is not the scenario's).
     data["leader_reference"] = scenario.reference(data["time"])[0]
-    data["follower_reference"] = data["leader_position"] + np.array([scenario.formation_offset(x) for x in t])
+    data["follower_reference"] = data["leader_position"] + data["baseline_reference"][:, None] * \
+        scenario.lateral_direction
     metrics = {**old, **formation_metrics(data), "evaluated_from": "trajectory.csv"}
     if "samples" not in old:  # metrics.json was lost: the outcome is unknown, the length is known
         metrics.update({"complete": n == full, "outcome": None,
@@ -115,7 +117,7 @@ def _evaluate_map(folder: Path, old: dict[str, Any], run: dict[str, Any], metric
     """The map's accuracy again from map.ply and scene.xml, when the run has a map."""
     ply, scene = folder / "map.ply", folder / "scene.xml"
     if not ply.exists():
-        if "map" in old or run.get("perception") == "sfm":
+        if "points" in old.get("map", {}) or run.get("perception") == "sfm":
             raise ValueError(f"{ply} is missing, but the run flew with perception 'sfm' and made a map")
         return
     vertices = check_ply(ply)

@@ -22,7 +22,7 @@ import numpy as np
 from flexrig_env.validation import Problem, is_integer, is_real, raise_if_any
 
 POLICY_CHOICES = ("mpc", "reference")
-PERCEPTION_CHOICES = ("geometric", "none", "sfm")
+PERCEPTION_CHOICES = ("geometric", "none", "sfm", "predicted")
 STAGING = ".flexrig-new-"
 RETIRED = ".flexrig-old-"
 
@@ -42,6 +42,7 @@ def _run_checks() -> dict[str, Any]:
         "leader": policy_problem, "follower": policy_problem,
         "perception": lambda v: None if v in PERCEPTION_CHOICES else f"one of {list(PERCEPTION_CHOICES)}",
         "action_type": lambda v: None if v in ACTION_TYPES else f"one of {list(ACTION_TYPES)}",
+        "baseline": lambda v: None if v == "auto" else "'auto' (the leader commands the baseline by the adaptive rule)",
         "control_rate": lambda v: None if number(v) and v > 0 else "a positive number of Hz",
         "physics_dt": lambda v: None if number(v) and v > 0 else "a positive number of seconds",
         "flexrig_env": lambda v: None if isinstance(v, str) else "a version string (the flexrig_env that wrote it)",

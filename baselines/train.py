@@ -29,6 +29,7 @@ from flexrig_env.runs import atomic_write_text, write_json
 from flexrig_env.scenario import Scenario, dump_toml, resolve_scenario, tomllib
 
 EVAL_SEEDS = range(1000, 1003)  # never used in training (training seeds start at the config's seed)
+SURVEY_EVAL_WORLDS = (7, 8, 9)  # the survey's held-out worlds (the paper's and two more; training draws 20-29)
 
 
 def load_config(path: str | Path) -> dict:
@@ -98,6 +99,15 @@ def main(argv: list[str] | None = None) -> int:
     model.learn(total_timesteps=total, callback=CheckpointCallback(every, str(out / "checkpoints"), name_prefix=name))
     model.save(str(out / name))
 
+    if cfg["env_id"] == "FlexRig/Survey-v0":
+        episodes = survey_evaluation(model, kwargs, args.eval_episodes)
+        summary = {k: float(np.mean([e[k] for e in episodes])) for k in ("return", "predicted_completeness",
+                                                                          "predicted_cells_covered", "baseline_mean")}
+        write_json(out / "evaluation.json", {"timesteps": total, "episodes": episodes, "mean": summary})
+        print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
+        venv.close()
+        return 0
+
     # Held-out evaluation through the common policy interface, beside the built-in leader.
     from flexrig_env.policies import ReferenceController, SB3Policy, rollout
 
@@ -115,6 +125,34 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
     venv.close()
     return 0
+
+
+def survey_evaluation(model, kwargs: dict, episodes: int) -> list[dict]:
+    """The trained chooser on the survey over held-out worlds (:data:`SURVEY_EVAL_WORLDS`, seed 1000):
+    each episode's return, predicted completeness and covered cells, its mean commanded baseline."""
+    import dataclasses
+
+    from flexrig_env.envs.survey import SURVEY_OBS, SurveyEnv
+
+    kwargs = {k: v for k, v in kwargs.items() if k != "world_seeds"}
+    base = resolve_scenario(kwargs.pop("scenario", "survey"))
+    out = []
+    for world in SURVEY_EVAL_WORLDS[:episodes]:
+        env = SurveyEnv(scenario=base.replace(world=dataclasses.replace(base.world, seed=world)), **kwargs)
+        obs, _ = env.reset(seed=1000)
+        total, baselines, done = 0.0, [], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+            total += reward
+            baselines.append(float(obs[SURVEY_OBS.index("baseline_command")]))
+            done = terminated or truncated
+        m = info["leader"]["map"]
+        out.append({"world": world, "return": total, "crashed": bool(terminated),
+                    "predicted_completeness": m["predicted_completeness"],
+                    "predicted_cells_covered": m["predicted_cells_covered"],
+                    "baseline_mean": float(np.mean(baselines))})
+        env.close()
+    return out
 
 
 if __name__ == "__main__":

@@ -133,3 +133,30 @@ def test_fly_with_the_adaptive_baseline_and_the_predicted_map(tmp_path, capsys):
     assert "use --perception sfm or predicted" in capsys.readouterr().err
     assert main(["fly", "--baseline", "wide", "--out", str(tmp_path / "x")]) == 2
     assert "'wide' is neither a number (m) nor auto" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_survey_training_config_trains_and_evaluates_on_held_out_worlds(tmp_path):
+    """baselines/configs/ppo_survey.toml through baselines/train.py: one PPO update (its n_steps x
+    n_envs decisions), then the held-out evaluation (world 7 here: one episode)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "train"
+    proc = subprocess.run([sys.executable, str(root / "baselines" / "train.py"), "--config",
+                           str(root / "baselines" / "configs" / "ppo_survey.toml"), "--timesteps", "300", "--out",
+                           str(out), "--eval-episodes", "1"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    (episode_,) = evaluation["episodes"]
+    assert episode_["world"] == 7 and not episode_["crashed"] and 0.6 <= episode_["baseline_mean"] <= 4.0
+    assert episode_["predicted_cells_covered"] > 100
+    model = PPO.load(str(out / "ppo_survey.zip"), device="cpu")
+    env = SurveyEnv()
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action.astype(np.float32))

@@ -77,6 +77,8 @@ class SurveyEnv(gymnasium.Env):
         decision_rate: decisions per simulated second (Hz, 2-5; default 4).
         world_seeds: world seeds (``scenario.world.seed``) to draw one from at each reset, with the
             reset's generator (training over several worlds); None flies the scenario's world.
+        real_sfm: run the real SfM pipeline on rendered images beside the prediction (``perception="sfm"``,
+            about real time: for evaluation); the observations and rewards stay the prediction's.
         mpc_config: the drones' :class:`~flexrig_env.controllers.mpc.MPCConfig` (default MPC's).
         **kwargs: further :class:`~flexrig_env.envs.formation_v0.FlexRigParallelEnv` arguments
             (``perception`` and ``baseline_control`` are the task's).
@@ -85,7 +87,7 @@ class SurveyEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, scenario: Any = "survey", decision_rate: float = 4.0, mpc_config: Any = None,
-                 world_seeds: Any = None, **kwargs: Any) -> None:
+                 world_seeds: Any = None, real_sfm: bool = False, **kwargs: Any) -> None:
         for key in ("perception", "baseline_control"):
             if key in kwargs:
                 raise ValueError(f"{key} is the survey task's own (perception='predicted', baseline_control=True)")
@@ -95,6 +97,7 @@ class SurveyEnv(gymnasium.Env):
         if self.world_seeds is not None and (not self.world_seeds or min(self.world_seeds) < 0):
             raise ValueError(f"world_seeds = {world_seeds!r}: expected None or a non-empty list of seeds >= 0")
         self._kwargs, self._mpc_config = kwargs, mpc_config
+        self._perception = "sfm" if real_sfm else "predicted"
         self._choice = _LearnerChoice()
         par = self._build(resolve_scenario(scenario))
         period = par.control_rate / decision_rate
@@ -111,7 +114,7 @@ class SurveyEnv(gymnasium.Env):
 
     def _build(self, scenario) -> FlexRigParallelEnv:
         """The parallel env of ``scenario`` and the MPC policies flying it."""
-        par = FlexRigParallelEnv(scenario=scenario, perception="predicted", baseline_control=True, **self._kwargs)
+        par = FlexRigParallelEnv(scenario=scenario, perception=self._perception, baseline_control=True, **self._kwargs)
         self.parallel_env = par
         self._policies = {"leader": MPCPolicy(par, "leader", self._mpc_config, baseline=self._choice),
                           "follower": MPCPolicy(par, "follower", self._mpc_config)}
@@ -135,7 +138,7 @@ class SurveyEnv(gymnasium.Env):
         par, obs, info = self.parallel_env, self._obs["leader"], self._infos["leader"]
         layout = par.obs_layout
         depth = info["scene_depth"]
-        completeness = info["map"]["predicted_completeness"]
+        completeness = info["map"].get("predicted", info["map"])["predicted_completeness"]
         ahead = obs[layout["reference_relative_position"]][3:9]
         values = [*obs[layout["position"]], *obs[layout["velocity"]], *obs[layout["baseline_command"]],
                   *obs[layout["baseline_reference"]], info["baseline"], depth["near"], depth["median"],
@@ -171,7 +174,7 @@ class SurveyEnv(gymnasium.Env):
         for _ in range(self.decision_steps):
             actions = {agent: self._policies[agent].act(self._obs[agent], self._infos[agent]) for agent in par.agents}
             self._obs, _, terms, truncs, self._infos = par.step(actions)
-            t = self._infos["leader"]["reward_terms"]
+            t = self._predicted_terms()
             reward += weights.predicted_coverage * t["predicted_coverage"] + weights.predicted_error * t[
                 "predicted_error"]
             terminated, truncated = any(terms.values()), any(truncs.values())
@@ -181,6 +184,9 @@ class SurveyEnv(gymnasium.Env):
             reward -= weights.safety
         return self._observe(), float(reward), terminated, truncated, {**self._infos,
                                                                           "decision_steps": self.decision_steps}
+
+    def _predicted_terms(self) -> dict[str, float]:
+        return self.parallel_env.predicted.terms  # the prediction's, with or without the real SfM beside
 
     def render(self):
         return self.parallel_env.render()

@@ -128,6 +128,14 @@ def completeness(points: np.ndarray, world: WorldGeometry, centres: np.ndarray, 
     """Fraction of the seen cells that hold at least one map point within ``tau`` of the surface."""
     if not seen.any():
         return None
+    held = held_cells(points, world, centres, size, tau)
+    return float((held & seen).sum() / seen.sum())
+
+
+def held_cells(points: np.ndarray, world: WorldGeometry, centres: np.ndarray, size: float = 0.25,
+               tau: float = 0.05) -> np.ndarray:
+    """Mask of the cells (centres (N, 3), ``size`` apart) that hold a map point within ``tau`` of
+    the true surface."""
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     near = points[world.distance_to_surface(points) <= tau] if len(points) else points
     held = np.zeros(len(centres), dtype=bool)
@@ -138,4 +146,4 @@ def completeness(points: np.ndarray, world: WorldGeometry, centres: np.ndarray, 
         dist, idx = tree.query(near)
         ok = dist <= size / 2 * np.sqrt(2) + tau
         held[idx[ok]] = True
-    return float((held & seen).sum() / seen.sum())
+    return held

@@ -87,8 +87,8 @@ class StereoErrorParams:
 # Fitted by `python benchmarks/fit_predicted_map.py` on the records of `benchmarks/predicted_map.py
 # record`: the nine flights on worlds 11, 12 and 13 (validated on worlds 7, 8 and 9).
 CALIBRATED = StereoErrorParams(pixel_sigma=0.143, rotation_sigma_deg=0.0476, rotation_parallax_power=1.17,
-                               floor_sigma=0.0133, outlier_fraction=0.0371, dense_fill_floor=0.917,
-                               dense_fill_cube=0.874, footprint_px=57.2, gradient_limit=0.627, gradient_width=0.114,
+                               floor_sigma=0.0133, outlier_fraction=0.0371, dense_fill_floor=0.905,
+                               dense_fill_cube=0.879, footprint_px=64.2, gradient_limit=0.627, gradient_width=0.113,
                                feature_density=2.41e-4)
 
 

@@ -63,7 +63,7 @@ class PredictedTask:
             self.terms = dict.fromkeys(PREDICTED_TERMS, 0.0)
             self.info = {**self.info, "keyframe": False, "last_reason": "waiting for formation"}
             return
-        obs = self.map.tick(sim.data, sim.camera_pose("leader"), sim.camera_pose("follower"))
+        obs = self.map.tick(sim.data, sim.camera_pose("leader"), lambda: sim.camera_pose("follower"))
         if obs is None:  # between keyframes: the summary stands (recomputing it would cost more than the tick)
             self.terms = dict.fromkeys(PREDICTED_TERMS, 0.0)
             self.info = {**self.info, "keyframe": False, "last_reason": None}

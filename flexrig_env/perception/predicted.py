@@ -24,7 +24,7 @@ flights (``CALIBRATED``); docs/decisions.md, "The predicted map", says what the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -40,7 +40,10 @@ RAY_TOLERANCE = 0.02  # m: as evaluation's visibility test
 MAX_DEPTH = 12.0  # m: the pipeline's max_depth, and the stereo-seen cells' max_range
 DENSE_MAX_DEPTH, DENSE_MIN_DEPTH, SEARCH_BEYOND, MAX_DISPARITIES = 8.0, 3.0, 1.5, 256
 KEYFRAME_RATIO, MAX_INTERVAL = 0.6, 20
-TRACKED = 200  # cells standing in for the tracked corners between keyframes
+TRACKED = 64  # cells standing in for the tracked corners between keyframes
+# Occlusion verdicts reused while both cameras stay this close (m, their positions together) to
+# where the rays were cast: a hidden cell is near an occluding edge more often than a visible one.
+OCCLUSION_REUSE, VISIBLE_REUSE = 0.25, 1.0
 SETTLED = 0.005  # a seen cell whose chance of a first point or of a first good point is below this: no rays
 LEVELS = (np.arange(16) + 0.5) / 16  # quantiles of a cell's texture (how hard it is to match)
 ERROR_BINS = np.geomspace(1e-3, 3.0, 64)  # m: the predicted errors' histogram (for the median)
@@ -86,10 +89,10 @@ class StereoErrorParams:
 
 # Fitted by `python benchmarks/fit_predicted_map.py` on the records of `benchmarks/predicted_map.py
 # record`: the nine flights on worlds 11, 12 and 13 (validated on worlds 7, 8 and 9).
-CALIBRATED = StereoErrorParams(pixel_sigma=0.143, rotation_sigma_deg=0.0476, rotation_parallax_power=1.17,
-                               floor_sigma=0.0133, outlier_fraction=0.0371, dense_fill_floor=0.905,
-                               dense_fill_cube=0.879, footprint_px=64.2, gradient_limit=0.627, gradient_width=0.113,
-                               feature_density=2.41e-4)
+CALIBRATED = StereoErrorParams(pixel_sigma=0.143, rotation_sigma_deg=0.0495, rotation_parallax_power=1.26,
+                               floor_sigma=0.0132, outlier_fraction=0.0372, dense_fill_floor=0.904,
+                               dense_fill_cube=0.887, footprint_px=66.8, gradient_limit=0.611, gradient_width=0.113,
+                               feature_density=2.51e-4)
 
 
 def rotation_sigma(parallax: float, params: StereoErrorParams = CALIBRATED) -> float:
@@ -145,6 +148,8 @@ class KeyframeObservation:
     ok: bool
     features: dict[str, np.ndarray]
     viewpoint: float = 0.0  # rad: the median parallax over the cells both cameras see
+    # the cells' merged chances as observe computed them, for integrate (None: integrate merges)
+    merged: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def p_point(self) -> np.ndarray:
@@ -196,12 +201,16 @@ class PredictedMap:
         rank = np.arange(len(order)) - starts[tile[order]]
         members[tile[order], rank] = order
         self._tile_members = members
-        self._tile_centre = np.vstack([self.cells[tile == t].mean(axis=0) for t in range(len(counts))])
+        self._tile_centre = np.column_stack([np.bincount(tile, weights=self.cells[:, k]) for k in range(3)])
+        self._tile_centre /= counts[:, None]
         spread = np.linalg.norm(self.cells - self._tile_centre[tile], axis=1)
         self._tile_radius = np.zeros(len(counts))
         np.maximum.at(self._tile_radius, tile, spread)
         self._tile_radius += 1e-6
         self._half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])
+        tx, ty = self._half_tan  # the image's side planes and the near plane, camera frame: a . x + c > 0
+        self._frustum = np.array([[-1.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0, 0.0], [tx, tx, ty, ty, 1.0]])
+        self._frustum_offset = np.array([0.0, 0.0, 0.0, 0.0, -0.1])
         self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
         self._group[0] = 1
         self.reset()
@@ -213,29 +222,41 @@ class PredictedMap:
         self.empty = np.ones(n)  # P(no point yet)
         self.uncovered = np.ones(n)  # P(no point within 5 cm yet)
         self._empty_levels = np.ones((n, len(LEVELS)))  # the same, per texture quantile
+        self._cast_from = np.full((n, 6), np.inf)  # both cameras' positions at a cell's last occlusion test
+        self._cast_visible = np.zeros(n, dtype=bool)  # its verdict
         self._uncovered_levels = np.ones((n, len(LEVELS)))
         self.error_weights = np.zeros(len(ERROR_BINS))
         self.keyframes = self.failed_keyframes = 0
         self.last_gain = 0.0  # expected newly covered cells of the last keyframe
         self._track: np.ndarray | None = None
+        self._alive = np.zeros(0, dtype=bool)
         self._track_start = 0
         self._since = 0
 
     # -- keyframes ----------------------------------------------------------------------------------
-    def tick(self, data: mujoco.MjData, left: CameraPose, right: CameraPose) -> KeyframeObservation | None:
+    def tick(self, data: mujoco.MjData, left: CameraPose, right) -> KeyframeObservation | None:
         """One frame pair seen by the pipeline: a keyframe (observed and integrated) when the tracked
-        cells fall below the pipeline's keyframe ratio or after its longest interval, else None."""
-        self._since += 1
-        if self._track is not None and self._since < MAX_INTERVAL:
-            pc = (self._track - left.position) @ left.rotation
-            inside = (pc[:, 2] > 0.1) & np.all(np.abs(pc[:, :2]) < pc[:, 2:3] * self._half_tan, axis=1)
-            self._track = self._track[inside]
-            if len(self._track) >= KEYFRAME_RATIO * self._track_start:
-                return None
-        obs = self.observe(data, left, right)
+        cells fall below the pipeline's keyframe ratio or after its longest interval, else None.
+        ``right``: the right camera's pose, or a function returning it (only keyframes need it)."""
+        if not self.needs_keyframe(left):
+            return None
+        obs = self.observe(data, left, right() if callable(right) else right)
         self._since = 0
         self.last_gain = self.integrate(obs)
         return obs
+
+    def needs_keyframe(self, left: CameraPose) -> bool:
+        """Whether the pipeline would make this frame a keyframe (counts the frame)."""
+        self._since += 1
+        if self._track is None or self._since >= MAX_INTERVAL:
+            return True
+        # A tracked point once out of the image is lost for good (as the tracker drops it). Inside:
+        # on the positive side of the image's four side planes and the near plane, all five in one
+        # product with the points in homogeneous coordinates.
+        ra = left.rotation @ self._frustum
+        planes = np.vstack([ra, self._frustum_offset - left.position @ ra])
+        self._alive &= (self._track_h @ planes).min(axis=1) > 0
+        return int(np.count_nonzero(self._alive)) < KEYFRAME_RATIO * self._track_start
 
     def observe(self, data: mujoco.MjData, left: CameraPose, right: CameraPose) -> KeyframeObservation:
         """The cells both cameras see from ``left`` and ``right`` now, with the model's predictions.
@@ -248,13 +269,25 @@ class PredictedMap:
         # the tracked corners until the next keyframe: cells in the left image, occlusion aside
         in_left = cand[left_in]
         self._track = self.cells[in_left[:: max(1, len(in_left) // TRACKED)]]
+        self._track_h = np.column_stack([self._track, np.ones(len(self._track))])
         self._track_start = len(self._track)
+        self._alive = np.ones(len(self._track), dtype=bool)
         delta_r = self.cells[cand] - right.position
-        both = np.flatnonzero(left_in & self._in_image(delta_r @ right.rotation))
+        both = left_in & self._in_image(delta_r @ right.rotation)
+        # a face turned away from either camera is hidden by its own box: no ray needed for that
+        normals = self.normals[cand]
+        both &= ((delta_l * normals).sum(axis=1) < 0) & ((delta_r * normals).sum(axis=1) < 0)
+        shared = int(both.sum())
+        # the dense search reaches the nearest features (as the pipeline: a low percentile); the
+        # pair's rotation uncertainty follows its median parallax
+        nearest = _low_percentile(pc[both, 2]) if shared else DENSE_MIN_DEPTH
+        dl, dr = delta_l[both], delta_r[both]
+        cos_parallax = (dl * dr).sum(axis=1) / np.sqrt((dl * dl).sum(axis=1) * (dr * dr).sum(axis=1))
+        viewpoint = float(np.arccos(np.clip(np.median(cos_parallax), -1.0, 1.0))) if shared else 0.0
+        # settled cells (no chance left to change) need nothing more
+        idx = cand
+        both = np.flatnonzero(both & ~(self.seen[idx] & (np.maximum(self.empty[idx], self.uncovered[idx]) < SETTLED)))
         cand, delta_l, delta_r, z = cand[both], delta_l[both], delta_r[both], pc[both, 2]
-        # the dense search reaches the nearest features (as the pipeline: a low percentile)
-        nearest = float(np.percentile(z, 2)) if len(z) else DENSE_MIN_DEPTH
-        shared = len(cand)
         r_l = np.sqrt((delta_l * delta_l).sum(axis=1))
         r_r = np.sqrt((delta_r * delta_r).sum(axis=1))
         n = self.normals[cand]
@@ -270,17 +303,34 @@ class PredictedMap:
                     "cos_right": cos_r, "footprint": footprint, "gradient": gradient, "floor": self.is_floor[cand],
                     "window": (z >= z_lo) & (z <= z_hi)}
         p_dense, p_feature = match_probabilities(features, params)
-        viewpoint = float(np.median(parallax)) if shared else 0.0  # over the cells in both images, as nearest
         sigma = stereo_error(r_l, r_r, parallax, cos_l, self.focal, params, rotation_sigma(viewpoint, params))
         p_within = within_probability(sigma, params)
-        p_point = 1.0 - (1.0 - p_dense) * (1.0 - p_feature)
-        change = p_point * np.maximum(self.empty[cand], p_within * self.uncovered[cand])
-        need = np.flatnonzero(~self.seen[cand] | (change > SETTLED))
-        keep = need[self._unoccluded(data, left.position, delta_l[need], r_l[need])]
-        keep = keep[self._unoccluded(data, right.position, delta_r[keep], r_r[keep])]
-        return KeyframeObservation(cand[keep], p_dense[keep], p_feature[keep], sigma[keep], p_within[keep],
-                                   shared >= params.min_shared_cells, {k: v[keep] for k, v in features.items()},
-                                   viewpoint)
+        # What this keyframe would change in each seen cell (its texture quantiles already matched
+        # gain only from new draws): cells where that is negligible are not cast for.
+        unseen = ~self.seen[cand]
+        # Occlusion depends on the two cameras' positions only: a verdict cast from within
+        # OCCLUSION_REUSE of both stands (the drones move a few cm between frames).
+        here = np.concatenate([left.position, right.position])
+        moved = np.sum((self._cast_from[cand] - here) ** 2, axis=1)
+        fresh = moved < np.where(self._cast_visible[cand], VISIBLE_REUSE, OCCLUSION_REUSE) ** 2
+        reuse = np.flatnonzero(fresh)
+        # What this keyframe would change in each cell (its texture quantiles already matched gain
+        # only from new draws): a seen cell where that is negligible is not cast for.
+        unc, emp = _merge(self._uncovered_levels[cand], self._empty_levels[cand], p_dense, p_feature, p_within)
+        unc_mean, emp_mean = unc.mean(axis=1), emp.mean(axis=1)
+        change = np.maximum(self.uncovered[cand] - unc_mean, self.empty[cand] - emp_mean)
+        need = np.flatnonzero((unseen | (change > SETTLED)) & ~fresh)
+        visible = need[self._unoccluded(data, left.position, delta_l[need], r_l[need])]
+        visible = visible[self._unoccluded(data, right.position, delta_r[visible], r_r[visible])]
+        self._cast_from[cand[need]] = here
+        self._cast_visible[cand[need]] = False
+        self._cast_visible[cand[visible]] = True
+        keep = np.union1d(visible, reuse[self._cast_visible[cand[reuse]]])
+        obs = KeyframeObservation(cand[keep], p_dense[keep], p_feature[keep], sigma[keep], p_within[keep],
+                                  shared >= params.min_shared_cells, {k: v[keep] for k, v in features.items()},
+                                  viewpoint)
+        obs.merged = (unc[keep], emp[keep], unc_mean[keep], emp_mean[keep])
+        return obs
 
     def integrate(self, obs: KeyframeObservation) -> float:
         """Merge one keyframe's prediction; returns the expected number of newly covered cells."""
@@ -291,9 +341,11 @@ class PredictedMap:
         self.keyframes += 1
         idx = obs.cells
         before, empty_before = self.uncovered[idx].copy(), self.empty[idx].copy()
-        uncovered, empty = merge_levels(self._uncovered_levels[idx], self._empty_levels[idx], obs)
-        self._uncovered_levels[idx], self._empty_levels[idx] = uncovered, empty
-        self.uncovered[idx], self.empty[idx] = uncovered.mean(axis=1), empty.mean(axis=1)
+        merged = obs.merged
+        if merged is None:
+            uncovered, empty = merge_levels(self._uncovered_levels[idx], self._empty_levels[idx], obs)
+            merged = (uncovered, empty, uncovered.mean(axis=1), empty.mean(axis=1))
+        self._uncovered_levels[idx], self._empty_levels[idx], self.uncovered[idx], self.empty[idx] = merged
         # The voxels' errors: a cell's voxels are opened by its first points (later ones join them
         # along their rays, the map's merge_reach), so each keyframe's weigh by the chance they are the first.
         bins = np.clip(np.rint(np.log(obs.sigma / ERROR_BINS[0]) / _BIN_STEP), 0, len(ERROR_BINS) - 1).astype(int)
@@ -350,13 +402,25 @@ class PredictedMap:
         return (geomid >= 0) & (dist >= rng - RAY_TOLERANCE)
 
 
+def _low_percentile(values: np.ndarray, q: float = 2.0) -> float:
+    """np.percentile(values, q) by a partial sort (the pipeline's 'nearest features' percentile)."""
+    k = (len(values) - 1) * q / 100.0
+    lo = int(math.floor(k))
+    part = np.partition(values, [lo, min(lo + 1, len(values) - 1)])
+    return float(part[lo] + (k - lo) * (part[min(lo + 1, len(values) - 1)] - part[lo]))
+
+
 def merge_levels(uncovered: np.ndarray, empty: np.ndarray, obs: KeyframeObservation) -> tuple[np.ndarray, np.ndarray]:
     """One keyframe merged into cells' chances of no good point and of no point yet (M, ``LEVELS``):
     at a texture quantile block matching works when the keyframe's chance exceeds it; a feature and
     each point's error are this keyframe's own draws."""
-    hit = obs.p_dense[:, None] > LEVELS[None, :]
-    good = 1.0 - (1.0 - hit * obs.p_within[:, None]) * (1.0 - (obs.p_feature * obs.p_within)[:, None])
-    return uncovered * (1.0 - good), empty * ~hit * (1.0 - obs.p_feature[:, None])
+    return _merge(uncovered, empty, obs.p_dense, obs.p_feature, obs.p_within)
+
+
+def _merge(uncovered, empty, p_dense, p_feature, p_within) -> tuple[np.ndarray, np.ndarray]:
+    hit = p_dense[:, None] > LEVELS[None, :]
+    good = 1.0 - (1.0 - hit * p_within[:, None]) * (1.0 - (p_feature * p_within)[:, None])
+    return uncovered * (1.0 - good), empty * ~hit * (1.0 - p_feature[:, None])
 
 
 def match_probabilities(f: dict[str, np.ndarray], params: StereoErrorParams = CALIBRATED) -> tuple:

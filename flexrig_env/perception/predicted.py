@@ -207,10 +207,13 @@ class PredictedMap:
         self._tile_radius = np.zeros(len(counts))
         np.maximum.at(self._tile_radius, tile, spread)
         self._tile_radius += 1e-6
+        self._tile_h = np.column_stack([self._tile_centre, np.ones(len(counts))])
+        self._tile_sq = (self._tile_centre * self._tile_centre).sum(axis=1)
         self._half_tan = np.array([K[0, 2] / K[0, 0], K[1, 2] / K[1, 1]])
         tx, ty = self._half_tan  # the image's side planes and the near plane, camera frame: a . x + c > 0
         self._frustum = np.array([[-1.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0, 0.0], [tx, tx, ty, ty, 1.0]])
         self._frustum_offset = np.array([0.0, 0.0, 0.0, 0.0, -0.1])
+        self._side_planes = self._frustum / np.linalg.norm(self._frustum, axis=0)  # unit normals, camera frame
         self._group = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
         self._group[0] = 1
         self.reset()
@@ -325,7 +328,10 @@ class PredictedMap:
         self._cast_from[cand[need]] = here
         self._cast_visible[cand[need]] = False
         self._cast_visible[cand[visible]] = True
-        keep = np.union1d(visible, reuse[self._cast_visible[cand[reuse]]])
+        kept = np.zeros(len(cand), dtype=bool)
+        kept[visible] = True
+        kept[reuse[self._cast_visible[cand[reuse]]]] = True
+        keep = np.flatnonzero(kept)
         obs = KeyframeObservation(cand[keep], p_dense[keep], p_feature[keep], sigma[keep], p_within[keep],
                                   shared >= params.min_shared_cells, {k: v[keep] for k, v in features.items()},
                                   viewpoint)
@@ -370,13 +376,20 @@ class PredictedMap:
 
     # -- geometry -----------------------------------------------------------------------------------
     def _in_view(self, left: CameraPose, right: CameraPose) -> np.ndarray:
-        """Indices of the cells of the tiles that may lie in both frusta within range."""
-        keep = np.ones(len(self._tile_centre), dtype=bool)
-        slack = self._tile_radius * np.sqrt(1.0 + self._half_tan.max() ** 2)
+        """Indices of the cells of the tiles that may lie in both frusta within range: for each
+        camera, no farther than a tile's radius behind its near plane or its four image sides
+        (unit normals), and within ``MAX_DEPTH`` plus the radius; one product for all the planes."""
+        cols, ranges = [], []
         for pose in (left, right):
-            pc = (self._tile_centre - pose.position) @ pose.rotation
-            keep &= (pc[:, 2] > -self._tile_radius) & (np.sqrt((pc * pc).sum(axis=1)) <= MAX_DEPTH + self._tile_radius)
-            keep &= np.all(np.abs(pc[:, :2]) <= pc[:, 2:3] * self._half_tan + slack[:, None], axis=1)
+            ra = pose.rotation @ self._side_planes
+            cols += [ra, (-pose.position @ ra)[None, :]]
+            ranges.append(pose.position)
+        planes = np.vstack([np.hstack(cols[0::2]), np.hstack(cols[1::2])])
+        ranges = np.array(ranges)
+        signed = self._tile_h @ np.hstack([planes, np.vstack([ranges.T, np.zeros((1, 2))])])
+        r = self._tile_radius
+        sq = self._tile_sq[:, None] - 2.0 * signed[:, 10:] + (ranges * ranges).sum(axis=1)[None, :]
+        keep = ((signed[:, :10] + r[:, None]).min(axis=1) >= 0) & (sq.max(axis=1) <= (MAX_DEPTH + r) ** 2)
         idx = self._tile_members[keep].ravel()
         return idx[idx >= 0]
 
@@ -419,8 +432,10 @@ def merge_levels(uncovered: np.ndarray, empty: np.ndarray, obs: KeyframeObservat
 
 def _merge(uncovered, empty, p_dense, p_feature, p_within) -> tuple[np.ndarray, np.ndarray]:
     hit = p_dense[:, None] > LEVELS[None, :]
-    good = 1.0 - (1.0 - hit * p_within[:, None]) * (1.0 - (p_feature * p_within)[:, None])
-    return uncovered * (1.0 - good), empty * ~hit * (1.0 - p_feature[:, None])
+    # no good point: no good feature, and no good block-matched one where the texture matches
+    uncovered = uncovered * (1.0 - p_feature * p_within)[:, None]
+    uncovered = np.where(hit, uncovered * (1.0 - p_within)[:, None], uncovered)
+    return uncovered, np.where(hit, 0.0, empty * (1.0 - p_feature)[:, None])
 
 
 def match_probabilities(f: dict[str, np.ndarray], params: StereoErrorParams = CALIBRATED) -> tuple:

@@ -5,8 +5,9 @@ cells (:func:`~.evaluation.surface_cells`) that both cameras see, in their image
 unoccluded (rays cast with ``mj_multiRay`` as :mod:`.overlap` does) each get
 
 - the probability that the pipeline puts a point there: block matching inside its depth window
-  (the same window and disparity limits as :mod:`.dense`), fading at grazing incidence, beside
-  matched ORB features whose number grows with the cell's footprint in pixels;
+  (the same window and disparity limits as :mod:`.dense`), fading with the disparity gradient
+  (the surface's slant against the baseline) and a small footprint, beside matched ORB features
+  whose number grows with the cell's footprint in pixels;
 - that point's error normal to the surface from the closed-form stereo model
   (:func:`stereo_error`): range, the parallax between the two rays, the incidence, pixel noise and
   the relative-rotation uncertainty, plus a floor and a fraction of outliers.
@@ -44,7 +45,7 @@ TRACKED = 64  # cells standing in for the tracked corners between keyframes
 # Occlusion verdicts reused while both cameras stay this close (m, their positions together) to
 # where the rays were cast: a hidden cell is near an occluding edge more often than a visible one.
 OCCLUSION_REUSE, VISIBLE_REUSE = 0.25, 1.0
-SETTLED = 0.005  # a seen cell whose chance of a first point or of a first good point is below this: no rays
+SETTLED = 0.005  # a seen cell whose chances this keyframe would change by less: no rays
 LEVELS = (np.arange(16) + 0.5) / 16  # quantiles of a cell's texture (how hard it is to match)
 ERROR_BINS = np.geomspace(1e-3, 3.0, 64)  # m: the predicted errors' histogram (for the median)
 _BIN_STEP = math.log(ERROR_BINS[1] / ERROR_BINS[0])

@@ -11,9 +11,9 @@ from gymnasium.utils.env_checker import check_env
 import flexrig_env
 from flexrig_env.cli import main
 from flexrig_env.controllers import AdaptiveBaseline, MPCPolicy
-from flexrig_env.controllers.baseline_rules import required_baseline
+from flexrig_env.controllers.baseline_rules import face_on_error, required_baseline
 from flexrig_env.envs.survey import SURVEY_OBS, SurveyEnv
-from flexrig_env.perception.predicted import stereo_error
+from flexrig_env.perception.stereo_model import rotation_sigma, stereo_error
 from flexrig_env.policies import episode
 
 
@@ -31,12 +31,18 @@ def test_scene_depth_is_the_true_depth_of_a_wall_ahead():
 
 def test_required_baseline_meets_the_target_error_and_grows_with_depth():
     focal = flexrig_env.Scenario().camera.intrinsics[0, 0]
-    baselines = [required_baseline(z, 0.02, focal) for z in (2.0, 3.0, 5.0, 8.0)]
+    depths = (2.0, 3.0, 4.0, 5.0)
+    baselines = [required_baseline(z, 0.03, focal) for z in depths]
     assert all(a < b for a, b in zip(baselines, baselines[1:]))  # the rule's baseline grows with the depth
-    for z, b in zip((2.0, 3.0, 5.0, 8.0), baselines):  # and holds the model's error at the target
-        sigma = stereo_error(z, math.hypot(z, b), math.atan2(b, z), 1.0, focal)
-        assert float(sigma) == pytest.approx(0.02, rel=1e-9)
-    assert required_baseline(4.0, 0.005, focal) == 4.0  # below the model's floor: the least-error baseline
+    for z, b in zip(depths, baselines):  # and holds the model's error at the target, in closed form
+        parallax = math.atan2(b, z)
+        sigma = stereo_error(z, math.hypot(z, b), parallax, 1.0, focal, rotation_deg=rotation_sigma(parallax))
+        assert float(sigma) == pytest.approx(0.03, rel=1e-9)
+        assert float(face_on_error(z, 0.98 * b, focal)) > 0.03  # the smallest such baseline
+    # Out of reach (below the model's floor): the baseline of least error, where the error turns.
+    least = required_baseline(4.0, 0.005, focal)
+    assert face_on_error(4.0, least, focal) <= min(face_on_error(4.0, least * 0.9, focal),
+                                                   face_on_error(4.0, least * 1.1, focal))
 
 
 def test_adaptive_rule_commands_more_baseline_for_deeper_scenes():
@@ -55,7 +61,8 @@ def test_adaptive_rule_commands_more_baseline_for_deeper_scenes():
 def test_adaptive_rule_flies_the_survey_with_the_baseline_following_the_depth():
     env = flexrig_env.parallel_env(scenario="survey", perception="predicted", baseline_control=True,
                                    max_cycles=1600)
-    pols = {"leader": MPCPolicy(env, "leader", baseline=AdaptiveBaseline(env)), "follower": MPCPolicy(env, "follower")}
+    rule = AdaptiveBaseline(env, target_error=0.03)  # a target the survey's far end needs more than 0.6 m for
+    pols = {"leader": MPCPolicy(env, "leader", baseline=rule), "follower": MPCPolicy(env, "follower")}
     depth, command = [], []
     for step in episode(env, pols, seed=0):
         info = step.infos["leader"]
@@ -63,7 +70,7 @@ def test_adaptive_rule_flies_the_survey_with_the_baseline_following_the_depth():
         command.append(info["baseline_command"])
     assert not any(step.terminations.values())
     # The first lane flies toward the cubes: the scene comes nearer and the rule narrows the rig.
-    assert depth[1500] < depth[10] - 2.0 and command[1500] < command[10] - 0.5
+    assert depth[1500] < depth[10] - 2.0 and command[1500] < command[10] - 0.25
     assert info["map"]["predicted_cells_covered"] > 300
 
 

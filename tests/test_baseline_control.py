@@ -57,9 +57,9 @@ def test_commanded_ramp_moves_at_the_rate_from_where_the_baseline_is():
     assert np.array_equal(f.baselines_at(times), [f.baseline_at(t) for t in times])
     with pytest.raises(ValueError, match="rate = 0"):
         f.command_baseline(2.0, 0)
-    with pytest.raises(ValueError, match="baseline = 0.4: expected a finite number more than 0.5 m"):
+    with pytest.raises(ValueError, match=r"baseline = 0\.4: expected a finite number more than 0\.5 m"):
         f.command_baseline(0.4, 1.0)
-    with pytest.raises(ValueError, match="start = 1.0: expected a time at or after now"):
+    with pytest.raises(ValueError, match=r"start = 1\.0: expected a time at or after now"):
         f.command_baseline(2.0, 1.0, start=1.0)
 
 
@@ -147,7 +147,8 @@ def test_bad_leader_actions_are_refused_and_change_nothing():
     qpos, version = env.data.qpos.copy(), env.formation.version
     good = np.zeros(4, np.float32)
     cases = [
-        ({"leader": np.zeros(4, np.float32), "follower": good}, r"action for 'leader' has shape \(4,\); expected \(5,\)"),
+        ({"leader": np.zeros(4, np.float32), "follower": good},
+         r"action for 'leader' has shape \(4,\); expected \(5,\)"),
         ({"leader": np.array([0, 0, 0, 0, np.nan], np.float32), "follower": good}, "'leader' contains NaN"),
         ({"leader": np.zeros(5, np.float32), "follower": np.zeros(5, np.float32)},
          r"action for 'follower' has shape \(5,\); expected \(4,\)"),

@@ -45,47 +45,59 @@ class HoldBaseline:
         return self.baseline
 
 
-def required_baseline(depth: float, target: float, focal: float, params=None) -> float:
-    """The smallest baseline (m) at which a surface seen face on at ``depth`` (m, ahead of the left
-    camera) has the predicted error ``target`` (m) under the stereo error model
-    (:func:`~flexrig_env.perception.predicted.stereo_error`, ``focal`` in px); the baseline of the
-    least error, ``depth``, where no baseline reaches the target.
-
-    With the right ray's range ``r = sqrt(z^2 + b^2)`` and the parallax's sine ``b / r``, the model's
-    error along the ray is ``(z^2 + b^2) dphi / b``; set to ``a = sqrt(target^2 - floor^2)``, that is
-    ``dphi b^2 - a b + dphi z^2 = 0``, whose smaller root is the answer.
-    """
-    from flexrig_env.perception.predicted import CALIBRATED
+def face_on_error(depth: float, baseline: np.ndarray | float, focal: float, params=None) -> np.ndarray:
+    """The model's predicted error (m) of a surface seen face on at ``depth`` (m, ahead of the left
+    camera) by a rig of ``baseline`` (m): :func:`~flexrig_env.perception.stereo_model.stereo_error`
+    with the right ray's range ``sqrt(z^2 + b^2)``, the parallax ``atan(b / z)`` and the rotation
+    uncertainty at that parallax."""
+    from flexrig_env.perception.stereo_model import CALIBRATED, rotation_sigma, stereo_error
 
     p = params or CALIBRATED
-    dphi = math.sqrt(2.0 * (p.pixel_sigma / focal) ** 2 + math.radians(p.rotation_sigma_deg) ** 2)
-    a2 = target * target - p.floor_sigma ** 2
-    if a2 <= 0:
-        return float(depth)
-    a = math.sqrt(a2)
-    disc = a * a - 4.0 * dphi * dphi * depth * depth
-    if disc < 0:
-        return float(depth)
-    return (a - math.sqrt(disc)) / (2.0 * dphi)
+    b = np.asarray(baseline, dtype=float)
+    parallax = np.arctan2(b, depth)
+    rotation = np.vectorize(lambda a: rotation_sigma(a, p))(parallax)
+    return stereo_error(depth, np.hypot(depth, b), parallax, 1.0, focal, p, rotation)
+
+
+def required_baseline(depth: float, target: float, focal: float, params=None, longest: float = 10.0) -> float:
+    """The smallest baseline (m, up to ``longest``) at which a surface seen face on at ``depth``
+    has the predicted error ``target`` (m, :func:`face_on_error`); where none reaches it, the
+    baseline of least error. Wider rigs see with more parallax (less error per pixel) but match
+    worse (the rotation uncertainty grows with the parallax), so the error has a least value."""
+    grid = np.geomspace(0.05, max(longest, 0.1), 400)
+    errors = face_on_error(depth, grid, focal, params)
+    best = int(np.argmin(errors))
+    below = np.flatnonzero(errors[: best + 1] <= target)
+    if len(below) == 0:
+        return float(grid[best])
+    k = int(below[0])
+    if k == 0:
+        return float(grid[0])
+    lo, hi = float(grid[k - 1]), float(grid[k])  # the error falls through the target between them
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if face_on_error(depth, mid, focal, params) > target else (lo, mid)
+    return hi
 
 
 class AdaptiveBaseline:
-    """The baseline that keeps the predicted error of the median-depth surface at ``target_error``.
+    """The smallest baseline that keeps the predicted error of the median-depth surface at ``target_error``.
 
     Reads ``info["scene_depth"]`` (the env's, with ``perception="predicted"`` or ``"sfm"``:
     quantiles of the depth the leader's camera sees) and commands :func:`required_baseline` of its
-    ``median``: the baseline grows with the square of the depth (the textbook ``z^2 sigma / (f b)``)
-    until the model's error stops falling. The env clips it into ``baseline_range`` and limits its
+    ``median``: the baseline grows with the depth (the textbook ``z^2 sigma / (f b)``) until the
+    model's error stops falling. The env clips it into ``baseline_range`` and limits its
     rate; while nothing is seen the last command holds.
 
     Args:
         env: the env (or a view, or its description) whose camera the model's focal length is read from.
-        target_error: the predicted error (m) to hold; 2 cm by default (a point then lies within the
-            5 cm of the completeness test with a chance of 0.99 under the model's normal part).
+        target_error: the predicted error (m) to hold; 4 cm by default, chosen on training world 20
+            with the predicted map (docs/decisions.md, "The survey task"): larger targets narrow the
+            rig, and on the survey the narrowest rig covers the most cells.
         quantile: ``"median"``, ``"near"`` or ``"far"`` (which depth to hold the error at).
     """
 
-    def __init__(self, env: Any, target_error: float = 0.02, quantile: str = "median") -> None:
+    def __init__(self, env: Any, target_error: float = 0.04, quantile: str = "median") -> None:
         from flexrig_env.envs.description import EnvDescription
 
         d = EnvDescription.of(env)

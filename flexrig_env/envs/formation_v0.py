@@ -184,7 +184,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     ``map["predicted"]``; with ``"predicted"`` the prediction's: ``predicted_completeness``,
     ``predicted_median_error``, ``predicted_cells_covered``, ``predicted_cells_seen``,
     ``keyframes``) and ``scene_depth`` (``near``, ``median``, ``far``: the 10th, 50th, 90th
-    percentile depth in m of what the leader's camera sees through the overlap grid's rays, 12 m when
+    percentile depth in m of what the leader's camera sees through 6 x 4 rays, 12 m when
     nothing; ``seen``, the fraction of rays that hit), refreshed at the camera rate.
 
     ## Arguments

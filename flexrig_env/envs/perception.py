@@ -31,7 +31,7 @@ class Perception:
         self.overlap = GeometricOverlap(sim.model, camera, overlap_grid) if mode in ("geometric", "sfm") else None
         self.sfm = SfMTask(camera.K, camera.dist) if mode == "sfm" else None
         self.predicted = PredictedTask(sim) if mode in ("sfm", "predicted") else None
-        self.scene_depth = SceneDepth(sim.model, camera, overlap_grid) if self.predicted is not None else None
+        self.scene_depth = SceneDepth(sim.model, camera) if self.predicted is not None else None
         self.overlap_value = 0.0
         self.depth: dict[str, float] = {}
 

@@ -24,13 +24,18 @@ COVERAGE_VOXELS = 1000
 MAP_TERMS = ("coverage", "match_overlap")
 
 
+_COS_HALF_ANGLE = math.cos(IN_FORMATION_ANGLE / 2)
+
+
 def formation_gate(sim, offset: np.ndarray) -> bool:
     """The map's gate (the paper activates the sensor in formation, :mod:`flexrig_env.formation`):
     the follower within ``IN_FORMATION_DISTANCE`` of its slot (``offset`` from the leader, world
     frame) and the two attitudes within ``IN_FORMATION_ANGLE``."""
-    lead, fol = sim.state("leader"), sim.state("follower")
-    aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(IN_FORMATION_ANGLE / 2)
-    return bool(aligned and np.linalg.norm(fol.position - (lead.position + offset)) <= IN_FORMATION_DISTANCE)
+    (lx, ly, lz, *ql), (fx, fy, fz, *qf) = sim.data.qpos[sim.qpos_index].tolist()  # at every tick: no copies
+    if abs(sum(a * b for a, b in zip(ql, qf))) <= _COS_HALF_ANGLE:
+        return False
+    ox, oy, oz = offset.tolist()
+    return math.sqrt((fx - lx - ox) ** 2 + (fy - ly - oy) ** 2 + (fz - lz - oz) ** 2) <= IN_FORMATION_DISTANCE
 
 
 def map_returns(sfm: SfMTask | None, predicted) -> tuple[dict[str, float] | None, dict[str, Any] | None]:

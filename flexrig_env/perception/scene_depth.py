@@ -1,8 +1,9 @@
 """The depth of the scene ahead of a camera, from the simulator's ground truth: what a baseline rule decides on.
 
-A sparse grid of rays (``mj_multiRay`` against the world's geoms, as the geometric overlap casts)
-from the leader's camera gives the depth (along the optical axis) of the surfaces it sees; its
-quantiles summarise the scene for a baseline rule or a learner (``infos[agent]["scene_depth"]``).
+A sparse grid of rays (6 x 4: ``mj_multiRay`` against the world's geoms, as the geometric overlap
+casts; a ray costs about a microsecond) from the leader's camera gives the depth (along the optical
+axis) of the surfaces it sees; its quantiles summarise the scene for a baseline rule or a learner
+(``infos[agent]["scene_depth"]``).
 A real rig would read the same from its map or a depth sensor; the ground truth stands in for it
 (docs/decisions.md, "The baseline as a decision").
 """
@@ -10,7 +11,6 @@ A real rig would read the same from its map or a depth sensor; the ground truth 
 from __future__ import annotations
 
 import mujoco
-import numpy as np
 
 from flexrig_env.perception.camera import CameraModel, CameraPose
 from flexrig_env.perception.overlap import GeometricOverlap
@@ -22,7 +22,7 @@ QUANTILES = {"near": 10.0, "median": 50.0, "far": 90.0}  # percent
 class SceneDepth:
     """Depth quantiles (m) of what a camera sees through a ``grid`` = (columns, rows) of rays."""
 
-    def __init__(self, model: mujoco.MjModel, camera: CameraModel, grid: tuple[int, int] = (16, 12)) -> None:
+    def __init__(self, model: mujoco.MjModel, camera: CameraModel, grid: tuple[int, int] = (6, 4)) -> None:
         self._rays = GeometricOverlap(model, camera, grid)
         self._axis_cos = self._rays.ray_directions[:, 2]  # depth = range * cos(angle to the optical axis)
 
@@ -37,5 +37,11 @@ class SceneDepth:
         depth = depth[depth <= MAX_DEPTH]
         if len(depth) == 0:
             return {**dict.fromkeys(QUANTILES, MAX_DEPTH), "seen": 0.0}
-        values = np.percentile(depth, list(QUANTILES.values()))
-        return {**{k: float(v) for k, v in zip(QUANTILES, values)}, "seen": len(depth) / rays.nray}
+        depth.sort()  # quantiles by linear interpolation, as np.percentile's default (which costs 10x more here)
+        n = len(depth) - 1
+        out = {}
+        for name, q in QUANTILES.items():
+            at = q / 100.0 * n
+            k = int(at)
+            out[name] = float(depth[k] if k >= n else depth[k] + (at - k) * (depth[k + 1] - depth[k]))
+        return {**out, "seen": (n + 1) / rays.nray}

@@ -124,14 +124,41 @@ def replay_steps_per_second(actions: list[dict], seed: int, **kwargs) -> tuple[f
     return len(actions) / elapsed, out[4]["leader"].get("map")
 
 
+def predicted_speed(repeats: int) -> dict:
+    """``perception="predicted"`` against ``None`` in one run, interleaved, on one recorded in-formation
+    flight (the map's gate open, as in a survey): steps/s of each, their ratio and the target's."""
+    flight = recorded_flight("paper_in_formation", seed=0)
+    runs: dict[str, list] = {"in_formation_no_perception": [], "in_formation_predicted": []}
+    for _ in range(repeats):  # interleaved: a slower moment of the machine slows both
+        for name, perception in (("in_formation_no_perception", None), ("in_formation_predicted", "predicted")):
+            runs[name].append(replay_steps_per_second(flight, 0, scenario="paper_in_formation", perception=perception))
+    results = {name: {"steps_per_s_median": statistics.median(r for r, _ in rs), "runs": [r for r, _ in rs],
+                      "steps": len(flight), "map": rs[-1][1]} for name, rs in runs.items()}
+    for name, r in results.items():
+        print(f"{name:28s} {r['steps_per_s_median']:10.0f} steps/s")
+    ratio = results["in_formation_predicted"]["steps_per_s_median"] / results["in_formation_no_perception"][
+        "steps_per_s_median"]
+    print(f"predicted / no perception: {ratio:.3f}")
+    return {"results": results, "ratio": ratio,
+            "target": {"target": 0.4, "measured": ratio, "met": ratio >= 0.4}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=20000, help="steps per state-only repeat")
     parser.add_argument("--camera-steps", type=int, default=500, help="steps per camera repeat")
     parser.add_argument("--out", default="benchmarks/results/env_throughput.json")
+    parser.add_argument("--only-predicted", action="store_true", help="only perception='predicted' against None "
+                        "(writes benchmarks/results/env_throughput_predicted.json unless --out is given)")
     args = parser.parse_args()
     core = pin_to_one_core()
+    if args.only_predicted:
+        out = args.out if args.out != parser.get_default("out") else "benchmarks/results/env_throughput_predicted.json"
+        predicted = predicted_speed(args.repeats)
+        print("wrote", write_json(out, {"benchmark": "env_throughput", "machine": machine(), "pinned_core": core,
+                                        **predicted}))
+        return
 
     results = {}
     for name, kwargs, steps in [
@@ -145,18 +172,9 @@ def main() -> None:
         results[name] = {"steps_per_s_median": statistics.median(runs), "runs": runs, "steps": steps}
         print(f"{name:28s} {statistics.median(runs):10.0f} steps/s")
 
-    # The predicted map against no perception, on one recorded in-formation flight (the gate open).
-    flight = recorded_flight("paper_in_formation", seed=0)
-    for name, perception in (("in_formation_no_perception", None), ("in_formation_predicted", "predicted")):
-        runs = [replay_steps_per_second(flight, 0, scenario="paper_in_formation", perception=perception)
-                for _ in range(args.repeats)]
-        rates = [r for r, _ in runs]
-        results[name] = {"steps_per_s_median": statistics.median(rates), "runs": rates, "steps": len(flight),
-                         "map": runs[-1][1]}
-        print(f"{name:28s} {statistics.median(rates):10.0f} steps/s")
-    predicted_ratio = (results["in_formation_predicted"]["steps_per_s_median"]
-                       / results["in_formation_no_perception"]["steps_per_s_median"])
-    print(f"predicted / no perception: {predicted_ratio:.3f}")
+    predicted = predicted_speed(args.repeats)
+    results.update(predicted["results"])
+    predicted_ratio = predicted["ratio"]
 
     floors = [step_floor(args.steps) for _ in range(args.repeats)]
     floor = {k: statistics.median(f[k] for f in floors) for k in floors[0]}

@@ -3,8 +3,10 @@ the README comes from a rerunnable command): ``python benchmarks/readme_tables.p
 
 Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``<!-- sfm-study -->`` / ``<!-- /sfm-study -->`` from ``benchmarks/results/reconstruction.json``,
-``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json`` and ``<!-- env-table -->`` from
-``benchmarks/results/env_throughput.json``.
+``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json``, ``<!-- env-table -->`` from
+``benchmarks/results/env_throughput.json``, ``<!-- predicted-table -->`` from
+``benchmarks/results/predicted_map.json`` (and ``env_throughput_predicted.json``) and
+``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json``.
 """
 
 from __future__ import annotations
@@ -165,6 +167,54 @@ def env_table(d: dict) -> str:
         f"failure checks). Default env's step kernel in this run: {d['step_kernel'].split(' (')[0]}.")
 
 
+def _met(target: dict) -> str:
+    return "met" if target["met"] else "not met"
+
+
+def predicted_table(pm: dict, speed: dict | None) -> str:
+    """The predicted map against the real pipeline (benchmarks/predicted_map.py), and its speed."""
+    lines = ["| flights | worlds | completeness: Pearson r | within 0.1 of the measured | mean abs. difference | "
+             "median error: Pearson r | mean abs. difference |", "|---|---|---|---|---|---|---|"]
+    for role, worlds in (("fit", pm["fit_worlds"]), ("validation", pm["validation_worlds"])):
+        x = pm["summary"][role]
+        lines.append(f"| {x['flights']} ({role}) | {', '.join(map(str, worlds))} | {x['completeness_pearson_r']:.3f} | "
+                     f"{x['fraction_within_0.1']:.0%} | {x['completeness_mean_abs_diff']:.3f} | "
+                     f"{x['median_error_pearson_r']:.2f} | {cm(x['median_error_mean_abs_diff_m'])} |")
+    t = pm["targets"]
+    text = "\n".join(lines) + (
+        f"\n\nTargets on the validation worlds: Pearson r >= 0.9 for completeness "
+        f"({t['completeness_pearson_r']['measured']:.3f}, {_met(t['completeness_pearson_r'])}), "
+        f"within 0.1 on >= 80% of flights ({t['fraction_within_0.1']['measured']:.0%}, "
+        f"{_met(t['fraction_within_0.1'])}).")
+    if speed is not None:
+        r = speed["results"]
+        fast, plain = (r[k]["steps_per_s_median"] for k in ("in_formation_predicted", "in_formation_no_perception"))
+        text += (f" Speed (`python benchmarks/env_throughput.py --only-predicted`, one recorded in-formation flight "
+                 f"replayed, interleaved): {fast:,.0f} state-only steps/s with `perception=\"predicted\"` against "
+                 f"{plain:,.0f} with `None`, {speed['ratio']:.2f}x (target >= 0.4x: {_met(speed['target'])}).")
+    return text
+
+
+def active_table(a: dict) -> str:
+    """Choosing the baseline against fixing it, on the real SfM map (benchmarks/active_sensing.py)."""
+    lines = ["| world | chooser | completeness: common cells | stereo-seen | seen | cells held | precision at 5 cm | "
+             "median | points | mean baseline | crashed | predicted completeness (stereo-seen) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for f in a["flights"]:
+        lines.append(f"| {f['world']} | {f['chooser']} | {f['completeness_common']:.3f} | "
+                     f"{f['completeness_stereo_seen']:.2f} | {f['completeness_seen']:.2f} | {f['cells_held']:,} | "
+                     f"{f['precision_5cm'] if f['precision_5cm'] is None else round(f['precision_5cm'], 2)} | "
+                     f"{cm(f['median'])} | {f['points']:,} | {f['baseline_mean']:.2f} m | "
+                     f"{'yes' if f['crashed'] else 'no'} | "
+                     f"{f['predicted']['completeness_stereo_seen']:.2f} |")
+    verdict = "; ".join(f"world {w}: best fixed {v['best_fixed']}, " + ", ".join(
+        f"{name} {c['gain_over_best_fixed']:+.1%}" for name, c in v["choosers"].items())
+        for w, v in a["per_world"].items())
+    met = ", ".join(f"{name}: {'met' if ok else 'not met'}" for name, ok in a["goal"]["met"].items())
+    return "\n".join(lines) + (f"\n\nAgainst the best fixed baseline (common cells): {verdict}. "
+                               f"Goal ({a['goal']['text']}): {met}.")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -179,6 +229,13 @@ def main() -> None:
     text = fill(text, "sfm-study", sfm_study(d))
     text = fill(text, "env-table", env_table(json.loads((ROOT / "benchmarks/results/env_throughput.json").read_text())))
     text = fill(text, "mpc-table", mpc_table(json.loads((ROOT / "benchmarks/results/mpc_solve.json").read_text())))
+    speed = ROOT / "benchmarks/results/env_throughput_predicted.json"
+    text = fill(text, "predicted-table", predicted_table(json.loads((ROOT / "benchmarks/results/predicted_map.json")
+                                                                   .read_text()),
+                                                        json.loads(speed.read_text()) if speed.exists() else None))
+    active = ROOT / "benchmarks/results/active_sensing.json"
+    if active.exists():
+        text = fill(text, "active-table", active_table(json.loads(active.read_text())))
     atomic_write_text(readme, text)
     print("updated", readme)
 

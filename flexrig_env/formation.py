@@ -4,10 +4,10 @@ For two drones the slot is the baseline Dy along the path's lateral direction (t
 leader's right). A scenario's ``baseline`` and ``baseline_schedule`` (steps) start every episode;
 :meth:`Formation.set_baseline` steps it from a given time on (now, by default), and
 :meth:`Formation.command_baseline` moves it toward a target at a limited rate (the env's
-``baseline_control``), from a policy, a rule or a script. Everything that needs the slot asks this one object:
-the reference observations and rewards (both step implementations), the SfM gate, the MPC's
-predicted slots; its :attr:`version` tells cached tables (the compiled kernel's reference rows)
-when to refill.
+``baseline_control``), from a policy, a rule or a script. Everything that needs the slot asks
+this one object: the reference observations and rewards (both step implementations), the map's
+gate (:func:`formation_gate`), the MPC's predicted slots; its :attr:`version` tells cached tables
+(the compiled kernel's reference rows) when to refresh.
 """
 
 from __future__ import annotations
@@ -31,6 +31,19 @@ IN_FORMATION_ANGLE = 0.05  # rad: rotation between the leader's and the follower
 FORMATION_REACHED_DISTANCE = 0.05  # m: follower to its reference position
 FORMATION_REACHED_YAW = 0.05  # rad: |yaw_leader - yaw_follower|
 FORMATION_REACHED_HOLD = 1.0  # s: both must hold this long
+_COS_HALF_ANGLE = math.cos(IN_FORMATION_ANGLE / 2)
+
+
+def formation_gate(sim, offset: np.ndarray) -> bool:
+    """Whether the follower of ``sim`` (a :class:`~flexrig_env.envs.core.FlexRigSim`) is in formation
+    for the map (the paper activates the sensor then; the SfM and the predicted map's gate): within
+    ``IN_FORMATION_DISTANCE`` of its slot (``offset`` from the leader, world frame), the two
+    attitudes within ``IN_FORMATION_ANGLE``."""
+    (lx, ly, lz, *ql), (fx, fy, fz, *qf) = sim.data.qpos[sim.qpos_index].tolist()  # at every tick: no copies
+    if abs(sum(a * b for a, b in zip(ql, qf))) <= _COS_HALF_ANGLE:
+        return False
+    ox, oy, oz = offset.tolist()
+    return math.sqrt((fx - lx - ox) ** 2 + (fy - ly - oy) ** 2 + (fz - lz - oz) ** 2) <= IN_FORMATION_DISTANCE
 
 
 def value_at(t: float, base: float, schedule: tuple[tuple[float, float], ...]) -> float:

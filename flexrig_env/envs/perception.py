@@ -7,7 +7,7 @@
   nothing rendered and no overlap;
 - None: nothing.
 
-The map tasks run behind one gate, the follower in formation (:func:`.sfm_task.formation_gate`).
+The map tasks run behind one gate, the follower in formation (:func:`flexrig_env.formation.formation_gate`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from flexrig_env.envs.predicted_task import PredictedTask
-from flexrig_env.envs.sfm_task import SfMTask, formation_gate, map_returns
+from flexrig_env.envs.sfm_task import SfMTask, map_returns
+from flexrig_env.formation import formation_gate
 from flexrig_env.perception.overlap import GeometricOverlap
 from flexrig_env.perception.scene_depth import SceneDepth
 

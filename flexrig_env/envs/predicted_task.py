@@ -12,9 +12,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
 
-from flexrig_env.formation import IN_FORMATION_ANGLE, IN_FORMATION_DISTANCE
+from flexrig_env.formation import formation_gate  # noqa: F401 (the gate the env opens the map with)
 from flexrig_env.perception.predicted import TOLERANCE, PredictedMap
 
 # Newly covered cells in one tick that earn the full predicted_coverage term: on the paper's flight
@@ -24,14 +23,6 @@ COVERAGE_CELLS = 100.0
 # the completeness tolerance.
 ERROR_SCALE = TOLERANCE
 PREDICTED_TERMS = ("predicted_coverage", "predicted_error")
-
-
-def formation_gate(sim, offset: np.ndarray) -> bool:
-    """The SfM's gate (as :meth:`SfMTask.camera_tick`): the follower within ``IN_FORMATION_DISTANCE``
-    of its slot (``offset`` from the leader, world frame) and the two attitudes within ``IN_FORMATION_ANGLE``."""
-    lead, fol = sim.state("leader"), sim.state("follower")
-    aligned = abs(float(np.dot(lead.quaternion, fol.quaternion))) > math.cos(IN_FORMATION_ANGLE / 2)
-    return bool(aligned and np.linalg.norm(fol.position - (lead.position + offset)) <= IN_FORMATION_DISTANCE)
 
 
 class PredictedTask:

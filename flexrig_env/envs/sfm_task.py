@@ -9,12 +9,10 @@ the ``infos[agent]["map"]`` summary.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
-from flexrig_env.formation import IN_FORMATION_ANGLE, IN_FORMATION_DISTANCE
 from flexrig_env.perception.pipeline import SfMPipeline
 
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
@@ -22,20 +20,6 @@ from flexrig_env.perception.pipeline import SfMPipeline
 # several thousand.
 COVERAGE_VOXELS = 1000
 MAP_TERMS = ("coverage", "match_overlap")
-
-
-_COS_HALF_ANGLE = math.cos(IN_FORMATION_ANGLE / 2)
-
-
-def formation_gate(sim, offset: np.ndarray) -> bool:
-    """The map's gate (the paper activates the sensor in formation, :mod:`flexrig_env.formation`):
-    the follower within ``IN_FORMATION_DISTANCE`` of its slot (``offset`` from the leader, world
-    frame) and the two attitudes within ``IN_FORMATION_ANGLE``."""
-    (lx, ly, lz, *ql), (fx, fy, fz, *qf) = sim.data.qpos[sim.qpos_index].tolist()  # at every tick: no copies
-    if abs(sum(a * b for a, b in zip(ql, qf))) <= _COS_HALF_ANGLE:
-        return False
-    ox, oy, oz = offset.tolist()
-    return math.sqrt((fx - lx - ox) ** 2 + (fy - ly - oy) ** 2 + (fz - lz - oz) ** 2) <= IN_FORMATION_DISTANCE
 
 
 def map_returns(sfm: SfMTask | None, predicted) -> tuple[dict[str, float] | None, dict[str, Any] | None]:
@@ -66,8 +50,9 @@ class SfMTask:
 
     def camera_tick(self, sim, gate_open: bool, images: dict[str, np.ndarray], rng: np.random.Generator,
                     odometry_noise: float) -> None:
-        """One camera tick: ``gate_open``: the follower in formation now (:func:`formation_gate`);
-        ``rng`` draws the odometry noise (the env's generator, so that an episode repeats from its seed)."""
+        """One camera tick: ``gate_open``: the follower in formation now
+        (:func:`~flexrig_env.formation.formation_gate`); ``rng`` draws the odometry noise (the env's
+        generator, so that an episode repeats from its seed)."""
         if not gate_open:
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})

@@ -152,9 +152,15 @@ def _summary(m: dict[str, Any], out: Path) -> str:
         state = "complete"
     else:
         state = f"outcome {outcome or 'unknown'}"
+    mapped = m.get("map") or {}
+    measured = (mapped.get("completeness") or {}).get("of_stereo_seen_cells")
+    predicted = (mapped.get("predicted") or {}).get("completeness")
+    map_line = "".join(f"; {what} map completeness {v:.2f}" for what, v in (("measured", measured),
+                                                                             ("predicted", predicted))
+                       if v is not None)
     return (f"{state}: formation at {f('time_to_formation', ' s')}; roll/pitch/yaw MAD {f('roll_mad')} "
             f"{f('pitch_mad')} {f('yaw_mad')} rad (paper 0.02 0.02 0.07); baseline RMSE {f('baseline_rmse', ' m')}; "
-            f"overlap min {f('overlap_min')}\nwrote {out}/")
+            f"overlap min {f('overlap_min')}{map_line}\nwrote {out}/")
 
 
 # -- evaluate, bench, scenarios -----------------------------------------------------------------

@@ -203,7 +203,7 @@ def active_table(a: dict) -> str:
     for f in a["flights"]:
         lines.append(f"| {f['world']} | {f['chooser']} | {f['completeness_common']:.3f} | "
                      f"{f['completeness_stereo_seen']:.2f} | {f['completeness_seen']:.2f} | {f['cells_held']:,} | "
-                     f"{f['precision_5cm'] if f['precision_5cm'] is None else round(f['precision_5cm'], 2)} | "
+                     f"{'n/a' if f['precision_5cm'] is None else format(f['precision_5cm'], '.2f')} | "
                      f"{cm(f['median'])} | {f['points']:,} | {f['baseline_mean']:.2f} m | "
                      f"{'yes' if f['crashed'] else 'no'} | "
                      f"{f['predicted']['completeness_stereo_seen']:.2f} |")

@@ -123,7 +123,9 @@ def fly(args: argparse.Namespace) -> int:
                                        control_rate=run.get("control_rate", 100.0),
                                        physics_dt=run.get("physics_dt", 0.005), baseline_control=auto)
         rule = AdaptiveBaseline(env) if auto else None
-        policies = {"leader": _policy(env, "leader", leader, rule), "follower": _policy(env, "follower", follower)}
+        leader_policy = _policy(env, "leader", leader) if rule is None else _policy(env, "leader", leader,
+                                                                                        baseline=rule)
+        policies = {"leader": leader_policy, "follower": _policy(env, "follower", follower)}
         setup = start_folder(folder.path, env, scenario, args, seed, leader, follower, perception, action_type,
                              baseline="auto" if auto else None)
     except BaseException:

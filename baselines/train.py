@@ -7,7 +7,8 @@
 ``env_id`` a Gymnasium id (``FlexRig/Follower-v0``) trains one agent in that view; one
 with ``shared_policy = true`` (and ``env_id = "flexrig_formation_v0"``) trains one policy that flies
 both drones of the parallel env (:class:`~flexrig_env.envs.shared_vec.SharedPolicyVecEnv`; each
-drone is a sub-environment, so ``total_timesteps`` counts drone-steps).
+drone is a sub-environment, so ``total_timesteps`` counts drone-steps). ``vec_env = "subproc"``
+steps the ``n_envs`` copies in worker processes (one per core) instead of in turn in this one.
 
 Writes into ``--out``: the final model (``<config name>.zip``, e.g. ``ppo_follower.zip``), periodic
 checkpoints, the config used, SB3's progress log (``progress.csv``; TensorBoard event files too
@@ -87,8 +88,13 @@ def main(argv: list[str] | None = None) -> int:
         venv = SharedPolicyVecEnv(int(cfg.get("n_envs", 1)), **kwargs)
         venv.seed(int(cfg.get("seed", 0)))
     else:
+        vec = cfg.get("vec_env", "dummy")
+        if vec not in ("dummy", "subproc"):
+            raise ValueError(f"{args.config}: vec_env must be 'dummy' or 'subproc', not {vec!r}")
+        from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
         venv = make_vec_env(cfg["env_id"], n_envs=int(cfg.get("n_envs", 1)), seed=int(cfg.get("seed", 0)),
-                            env_kwargs=kwargs)
+                            env_kwargs=kwargs, vec_env_cls=SubprocVecEnv if vec == "subproc" else DummyVecEnv)
     algo = getattr(sb3, cfg["algorithm"].upper())
     model = algo(cfg.get("policy", "MlpPolicy"), venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
                  **cfg.get("algorithm_kwargs", {}))

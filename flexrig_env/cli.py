@@ -2,6 +2,8 @@
 
     flexrig fly                         # the paper's experiment, defaults everywhere
     flexrig fly --scenario my_site.toml --baseline 2.0 --out runs/site --video
+    flexrig fly --export colmap --out runs/site   # with colmap/: images and COLMAP text models
+    flexrig export runs/site --format colmap      # the same for a run flown before (flown again)
     flexrig evaluate runs/site          # recompute metrics.json from trajectory.csv
     flexrig scenarios                   # list the built-in scenarios
     flexrig bench [env|mpc|reconstruction]   # the benchmarks (from a source checkout; JSON under runs/bench)
@@ -113,6 +115,14 @@ def fly(args: argparse.Namespace) -> int:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
+    if args.export and perception != "sfm":
+        raise ValueError(f"--export {args.export} exports the SfM's keyframes and map: use --perception sfm, "
+                         f"not {perception}")
+    if args.export_rate is not None and not args.export:
+        raise ValueError("--export-rate sets the rate of an export: add --export colmap")
+    if args.export_rate is not None and not 0 < args.export_rate <= scenario.camera.rate:
+        raise ValueError(f"--export-rate {args.export_rate:g}: expected images per second in (0, "
+                         f"{scenario.camera.rate:g}] (the camera's rate)")
     if args.rerun:
         _require_rerun()  # before anything is written
     folder = RunFolder(args.out, overwrite=args.overwrite)  # checks --out; the run is written here, then swapped
@@ -171,6 +181,18 @@ def evaluate(args: argparse.Namespace) -> int:
     from flexrig_env.run_evaluation import evaluate_folder
 
     print(_summary(evaluate_folder(Path(args.run)), Path(args.run)))
+    return 0
+
+
+def export(args: argparse.Namespace) -> int:
+    """Write RUN/colmap/ for a run folder flown before, by flying it again (:mod:`flexrig_env.run_export`)."""
+    from flexrig_env.run_export import export_run
+
+    summary = export_run(Path(args.run), args.format, args.export_rate, quiet=args.quiet)
+    if not args.quiet:
+        print(f"exported {summary['images']} images ({summary['keyframes']} keyframe pairs), {summary['points']} "
+              f"points ({summary['points_with_track']} with tracks), poses {', '.join(summary['pose_sets'])}"
+              f"\nwrote {Path(args.run) / 'colmap'}/")
     return 0
 
 
@@ -292,11 +314,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace --out even when it is a folder that is not a flexrig run folder")
     f.add_argument("--video", action="store_true", help="write cameras.mp4 (both onboard streams, matches drawn)")
     f.add_argument("--rerun", action="store_true", help="write run.rrd (Rerun; needs the [viz] extra)")
+    f.add_argument("--export", choices=["colmap"], help="write colmap/: the keyframes' images and COLMAP text "
+                   "models (true, odometry and SfM poses, the map's points with tracks)")
+    f.add_argument("--export-rate", type=_finite, help="images per second for --export instead of the keyframes")
     f.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     f.set_defaults(func=fly)
     e = sub.add_parser("evaluate", help="recompute metrics.json of a run folder from trajectory.csv")
     e.add_argument("run")
     e.set_defaults(func=evaluate)
+    x = sub.add_parser("export", help="write RUN/colmap/ for a run folder (flies its config.toml again)")
+    x.add_argument("run")
+    x.add_argument("--format", default="colmap", choices=["colmap"], help="COLMAP's text model (default)")
+    x.add_argument("--export-rate", type=_finite, help="images per second instead of the keyframes")
+    x.add_argument("--quiet", action="store_true", help="no summary")
+    x.set_defaults(func=export)
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(func=scenarios)
     b = sub.add_parser("bench", help="run the speed and accuracy benchmarks (a source checkout)")

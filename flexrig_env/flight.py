@@ -39,7 +39,12 @@ def start_folder(path: Path, env, scenario, args, seed, leader, follower, percep
     config = dump_toml({**scenario.to_dict(), "run": run_table})
     atomic_write_text(path / "config.toml", config)
     export_scene(scenario, path, physics_dt=env.config.physics_dt)
-    setup = {"config_sha256": hashlib.sha256(config.encode()).hexdigest(), "video": None, "recording": None}
+    setup = {"config_sha256": hashlib.sha256(config.encode()).hexdigest(), "video": None, "recording": None,
+             "export": None}
+    if getattr(args, "export", None) == "colmap":
+        from flexrig_env.colmap_export import ColmapExport
+
+        setup["export"] = ColmapExport(env, path / "colmap", getattr(args, "export_rate", None))
     if args.video:
         setup["video"] = VideoWriter(path / "cameras.mp4", env.scenario.camera)
     if args.rerun:
@@ -56,7 +61,7 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
     from flexrig_env.provenance import SolveTimes
 
     scenario = env.scenario
-    video, recording = setup["video"], setup["recording"]
+    video, recording, export = setup["video"], setup["recording"], setup.get("export")
     recorder, solves = FlightRecorder(), SolveTimes()
     mixer_inputs = {a: np.zeros(4) for a in env.possible_agents}
     keyframe_poses: list[tuple[Any, Any]] = []
@@ -83,6 +88,8 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
             recorder.record(infos, step.rewards, mixer_inputs)
             if "map" in infos["leader"] and infos["leader"]["map"]["keyframes"] > len(keyframe_poses):
                 keyframe_poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
+            if export is not None:
+                export.observe()
             if video is not None and ticks % env.camera_period == 0:
                 video.add(env.camera_image("leader"), env.camera_image("follower"))
             if recording is not None:
@@ -149,6 +156,9 @@ def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos,
         metrics["map"]["completeness"] = map_completeness(env, keyframe_poses)
         write_json(path / "metrics.json", metrics)
         save_reconstruction_figure(path / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
+    if setup.get("export") is not None:
+        metrics["colmap"] = setup["export"].write()
+        write_json(path / "metrics.json", metrics)
     if env.predicted is not None:  # beside the SfM's measured figures, or alone
         summary = env.predicted.summary()
         metrics.setdefault("map", {})["predicted"] = {"completeness": summary["of_stereo_seen_cells"],

@@ -43,3 +43,24 @@ def euler_from_quat(q) -> tuple[float, float, float]:
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     """Wrap to (-pi, pi]."""
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def mat_to_quat(R: np.ndarray) -> np.ndarray:
+    """The unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (the inverse of :func:`quat_to_mat`),
+    from the largest of its four squared components so that no division is by a small number."""
+    R = np.asarray(R, dtype=float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    squares = np.array([1 + tr, 1 + 2 * R[0, 0] - tr, 1 + 2 * R[1, 1] - tr, 1 + 2 * R[2, 2] - tr])  # 4 q_i^2
+    k = int(np.argmax(squares))
+    s = 2.0 * math.sqrt(squares[k])  # 4 |q_k|
+    off = {0: (R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]),  # 4 w q_x, 4 w q_y, 4 w q_z
+           1: (R[2, 1] - R[1, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]),  # 4 x w, 4 x y, 4 x z
+           2: (R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], R[1, 2] + R[2, 1]),  # 4 y w, 4 y x, 4 y z
+           3: (R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1])}[k]  # 4 z w, 4 z x, 4 z y
+    q = np.empty(4)
+    q[k] = s / 4.0
+    others = [i for i in range(4) if i != k]
+    for i, v in zip(others, off):
+        q[i] = v / s
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q

@@ -137,6 +137,11 @@ class RigEnvBase:
             self._np_random, self._np_random_seed = seeding.np_random()
         return self._np_random
 
+    @property
+    def step_count(self) -> int:
+        """Control steps since the last reset (camera ticks fall where it is a multiple of ``camera_period``)."""
+        return self._steps
+
     def camera_pose(self, agent: str):
         """The agent's camera pose now (:class:`~flexrig_env.perception.camera.CameraPose`, OpenCV axes)."""
         return self.sim.camera_pose(self._known(agent))

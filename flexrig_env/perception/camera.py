@@ -45,6 +45,17 @@ class CameraPose:
         return (np.asarray(points, dtype=float) - self.position) @ self.rotation
 
 
+def rendered_intrinsics(params: CameraParams) -> np.ndarray:
+    """The intrinsic matrix (OpenCV convention) of the images MuJoCo renders: its optical axis meets
+    the image at its geometric centre, ``((W - 1) / 2, (H - 1) / 2)`` in OpenCV's pixel coordinates
+    (the top-left pixel's centre at 0, 0; measured by rendering a marker on a known ray, see
+    tests/test_colmap_export.py). ``params.intrinsics``, which the pipeline uses, puts it half a
+    pixel further, at ``(W / 2, H / 2)``; see docs/decisions.md."""
+    K = params.intrinsics.copy()
+    K[0, 2], K[1, 2] = (params.width - 1) / 2.0, (params.height - 1) / 2.0
+    return K
+
+
 class CameraModel:
     """Intrinsics and distortion of one camera, derived from :class:`CameraParams`."""
 

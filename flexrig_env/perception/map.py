@@ -94,6 +94,16 @@ class VoxelMap:
         found[found] = self._keys[pos[found]] == codes[found]
         return pos, found
 
+    def rows(self, codes: np.ndarray) -> np.ndarray:
+        """The row of :attr:`points` of each voxel code (as :meth:`assign` gives), -1 where the map has
+        no such voxel (never filled, or emptied by :meth:`remove`)."""
+        codes = np.asarray(codes, dtype=np.int64).reshape(-1)
+        pos, found = self._find(codes) if len(self._keys) else (np.zeros(len(codes), np.int64),
+                                                                np.zeros(len(codes), bool))
+        out = np.full(len(codes), -1, dtype=np.int64)
+        out[found] = self._slots[pos[found]]
+        return out
+
     def _exists(self, codes: np.ndarray) -> np.ndarray:
         """Whether each of ``codes`` (any order) is a voxel of the map (searched in sorted order:
         three times faster on tens of thousands of codes)."""

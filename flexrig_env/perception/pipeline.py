@@ -150,6 +150,8 @@ class SfMPipeline:
         self._last_dense: DenseCloud | None = None  # the dense cloud of the last _integrate
         self.frames = 0
         self.keyframes = 0
+        self.last_odometry: tuple[CameraPose, float, CameraPose | None] | None = None  # the last process()'s
+        self.last_result: FrameResult | None = None
         self._gray: np.ndarray | None = None
         self._track: np.ndarray | None = None
         self._track_start = 0
@@ -159,7 +161,14 @@ class SfMPipeline:
                 right_pose: CameraPose | None = None) -> FrameResult:
         """One synchronised pair with odometry: the left camera's pose, the baseline length, and
         optionally the right camera's pose from odometry (then the start for the images' refinement
-        when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`)."""
+        when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`).
+        The odometry and the result stay in ``last_odometry`` and ``last_result`` (for exports)."""
+        self.last_odometry = (left_pose, baseline, right_pose)
+        self.last_result = self._process(left, right, left_pose, baseline, right_pose)
+        return self.last_result
+
+    def _process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float,
+                 right_pose: CameraPose | None) -> FrameResult:
         start = time.perf_counter()
         self.frames += 1
         reason = check_image(left) or check_image(right) or self._odometry_reason(left_pose, baseline, right_pose)

@@ -1,0 +1,211 @@
+"""A flight's images and poses in COLMAP's text format (``flexrig fly --export colmap``).
+
+:class:`ColmapExport` watches an env with ``perception="sfm"`` step by step and, at each SfM
+keyframe (or at ``rate`` Hz of camera ticks), keeps both onboard images as PNG with three poses
+per image; :meth:`ColmapExport.write` then writes ``colmap/``::
+
+    images/leader_000123.png, images/follower_000123.png   (the camera tick's index)
+    sparse/truth/{cameras,images,points3D}.txt       the simulator's true camera poses
+    sparse/odometry/...                              what the rig's odometry told the pipeline
+    sparse/sfm/...                                   the keyframes' poses as the pipeline solved them
+
+- **truth**: ``env.camera_pose`` at the image's tick.
+- **odometry**: the leader camera's pose and the follower's direction and attitude as odometry gave
+  them, at the baseline length it measured (today the true poses and the true length perturbed
+  by ``odometry_noise``; they part from the truth as sensor models are added).
+- **sfm** (keyframes only): what the pipeline believed: the leader's odometry pose, the follower's
+  from the keyframe pair's fused relative pose (the one its points were triangulated with), and
+  the pipeline's intrinsics (``env.intrinsics``, half a pixel off the renderer's).
+
+``points3D.txt`` holds every voxel of the map (the point ``map.ply`` holds) in all three, with
+its track: the keyframe features that the pipeline triangulated and merged into that voxel, seen
+in the leader's and the follower's image of their keyframe (a block-matched point has no track).
+Its ``ERROR`` is the RMS reprojection error (px) of the voxel's point in its track in that model's
+poses (-1, COLMAP's "not computed", without a track). The camera of ``truth`` and ``odometry`` is
+the renderer's true pinhole (with the scenario's distortion), see
+:func:`~flexrig_env.perception.camera.rendered_intrinsics`.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.perception.camera import CameraPose, rendered_intrinsics
+from flexrig_env.perception.colmap_model import (ColmapCamera, ColmapImage, ColmapPoint, to_colmap_pixels,
+                                                  write_model)
+from flexrig_env.runs import save_png, write_json
+
+POSE_SETS = ("truth", "odometry", "sfm")
+AGENTS = ("leader", "follower")
+
+
+@dataclass
+class _Shot:
+    """One exported tick: both cameras' true and odometry poses, and the pipeline frame if a keyframe."""
+
+    tick: int
+    frame: int | None  # the pipeline's frame index of a keyframe, else None
+    truth: tuple[CameraPose, CameraPose]
+    odometry: tuple[CameraPose, CameraPose]
+
+
+class ColmapExport:
+    """Collects a flight's export as it is flown; ``folder`` is written by :meth:`write` (images as
+    they come, in ``folder/images``). ``rate``: images per simulated second at camera ticks, or None
+    for the SfM keyframes."""
+
+    def __init__(self, env, folder: str | Path, rate: float | None = None) -> None:
+        if env.config.perception != "sfm":
+            raise ValueError("the COLMAP export needs perception='sfm' (the map's points and keyframes)")
+        if rate is not None:
+            if not (isinstance(rate, (int, float)) and 0 < rate <= env.scenario.camera.rate):
+                raise ValueError(f"export rate {rate!r}: expected images per second in (0, "
+                                 f"{env.scenario.camera.rate:g}] (the camera's rate)")
+        self.env, self.folder, self.rate = env, Path(folder), rate
+        self._period = None if rate is None else max(1, round(env.scenario.camera.rate / rate))
+        self._shots: list[_Shot] = []
+        self._frames_seen = 0  # the pipeline's frame count at the last look
+        self._keyframes_seen = 0
+        self._merged: dict[int, Any] = {}  # pipeline frame -> its latest merged PairReconstruction
+        self._left: dict[int, CameraPose] = {}  # pipeline frame -> the left pose it was given
+
+    def observe(self) -> None:
+        """After each env step: keep this tick's images when it is an export frame."""
+        env, pipeline = self.env, self.env.sfm
+        if env.step_count % env.camera_period:  # between camera ticks: nothing new was seen
+            return
+        tick = env.step_count // env.camera_period
+        new_frame = pipeline.frames > self._frames_seen
+        keyframe = new_frame and pipeline.keyframes > self._keyframes_seen
+        self._frames_seen, self._keyframes_seen = pipeline.frames, pipeline.keyframes
+        export = (keyframe if self._period is None else tick % self._period == 0) and not (
+            self._shots and self._shots[-1].tick == tick)
+        frame = pipeline.frames - 1 if keyframe and export else None
+        if frame is not None:
+            self._left[frame] = pipeline.last_odometry[0]
+        if new_frame and pipeline.last_result is not None:
+            for rec in pipeline.last_result.merged:  # this keyframe, and provisional ones merged again
+                if rec.frame in self._left:
+                    self._merged[rec.frame] = rec
+        if not export:
+            return
+        truth = (env.camera_pose("leader"), env.camera_pose("follower"))
+        odometry = self._odometry(truth) if new_frame else truth
+        self._shots.append(_Shot(tick, frame, truth, odometry))
+        for agent in AGENTS:
+            save_png(self.folder / "images" / self.image_name(agent, tick), env.camera_image(agent))
+
+    def _odometry(self, truth: tuple[CameraPose, CameraPose]) -> tuple[CameraPose, CameraPose]:
+        left, baseline, right = self.env.sfm.last_odometry
+        right = truth[1] if right is None else right
+        direction = right.position - left.position
+        direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
+        return left, CameraPose(right.rotation, left.position + baseline * direction)
+
+    @staticmethod
+    def image_name(agent: str, tick: int) -> str:
+        return f"{agent}_{tick:06d}.png"
+
+    def __len__(self) -> int:
+        return len(self._shots)
+
+    # -- writing ------------------------------------------------------------------------------
+    def write(self) -> dict[str, Any]:
+        """Write the three models (the images are already there) and ``export.json``, the summary
+        it returns (also for metrics.json)."""
+        env = self.env
+        cam = env.scenario.camera
+        cameras = {"truth": rendered_intrinsics(cam), "odometry": rendered_intrinsics(cam),
+                   "sfm": env.intrinsics}  # the pipeline's belief: its own calibration, too
+        vmap = env.sfm.map
+        xyz, rgb = vmap.points, vmap.colors
+        tracks = self._tracks()
+        summary: dict[str, Any] = {"images": 2 * len(self._shots), "keyframes": sum(s.frame is not None
+                                                                                  for s in self._shots),
+                                   "points": len(xyz), "rate": self.rate, "track_error_median_px": {}}
+        sets = [n for n in POSE_SETS if n != "sfm" or any(s.frame in self._merged for s in self._shots)]
+        for name in sets:
+            K = cameras[name]
+            camera = ColmapCamera.from_opencv(1, K, env.distortion, cam.width, cam.height)
+            shots = [s for s in self._shots if name != "sfm" or s.frame in self._merged]
+            images, observed = self._images(shots, name, tracks, camera)
+            errors = self._errors(xyz, observed, images, K)
+            points = [ColmapPoint(row + 1, xyz[row], rgb[row], errors[row],
+                                  [(i, j) for i, j, _ in observed.get(row, [])]) for row in range(len(xyz))]
+            summary["points_with_track"] = len(observed)
+            summary["track_error_median_px"][name] = float(np.median(errors[errors >= 0])) if observed else None
+            write_model(self.folder / "sparse" / name, [camera], images, points)
+        if "sfm" not in sets and (self.folder / "sparse" / "sfm").exists():
+            shutil.rmtree(self.folder / "sparse" / "sfm")
+        summary["pose_sets"] = sets
+        write_json(self.folder / "export.json", summary)
+        return summary
+
+    def _tracks(self) -> dict[int, list[tuple[str, np.ndarray]]]:
+        """Per pipeline frame with an exported image: for each map row its features observe, the
+        (agent, COLMAP pixel) observations; from the keyframe's latest merge."""
+        env, pipeline = self.env, self.env.sfm
+        model = env.sim.camera_model
+        out: dict[int, list] = {}
+        for shot in self._shots:
+            rec = self._merged.get(shot.frame) if shot.frame is not None else None
+            if rec is None or rec.observations is None or rec.merged_codes is None:
+                continue
+            left = self._left[shot.frame]
+            near = (rec.points - left.position) @ left.rotation[:, 2] <= pipeline.max_depth
+            codes = rec.merged_codes[:int(near.sum())]
+            rows = pipeline.map.rows(codes)
+            pixels = []
+            for y in rec.observations:
+                uv, _ = model.project(np.column_stack([y[near], np.ones(int(near.sum()))]))
+                pixels.append(to_colmap_pixels(uv))
+            out[shot.tick] = [(rows, pixels[0], pixels[1])]
+        return out
+
+    def _images(self, shots: list[_Shot], name: str, tracks: dict, camera: ColmapCamera):
+        images: list[ColmapImage] = []
+        observed: dict[int, list[tuple[int, int, np.ndarray]]] = {}  # row -> (image id, point2d idx, pixel)
+        for k, shot in enumerate(shots):
+            poses = shot.truth if name == "truth" else shot.odometry
+            if name == "sfm":
+                rec, left = self._merged[shot.frame], self._left[shot.frame]
+                right_rot = left.rotation @ rec.R.T
+                poses = (left, CameraPose(right_rot, left.position - right_rot @ rec.t))
+            for side, agent in enumerate(AGENTS):
+                image_id = 2 * k + side + 1
+                pts2d, ids = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+                if shot.tick in tracks:
+                    rows, *pixels = tracks[shot.tick][0]
+                    keep = rows >= 0
+                    pts2d, ids = pixels[side][keep], rows[keep] + 1
+                    for idx, (row, px) in enumerate(zip(rows[keep], pts2d)):
+                        observed.setdefault(int(row), []).append((image_id, idx, px))
+                images.append(ColmapImage(image_id, camera.camera_id, self.image_name(agent, shot.tick),
+                                          poses[side], pts2d, ids))
+        return images, observed
+
+    def _errors(self, xyz: np.ndarray, observed: dict, images: list[ColmapImage], K: np.ndarray) -> np.ndarray:
+        """Per map row, the RMS distance (px) between the point's projections with ``K`` (and the
+        scenario's distortion) in these images and its track's pixels; -1 (COLMAP's "not computed")
+        for a row without a track."""
+        model = self.env.sim.camera_model
+        by_id = {im.image_id: im.pose for im in images}
+        sq = np.zeros(len(xyz))
+        n = np.zeros(len(xyz))
+        per_image: dict[int, list] = {}
+        for row, track in observed.items():
+            for image_id, _, px in track:
+                per_image.setdefault(image_id, []).append((row, px))
+        for image_id, items in per_image.items():
+            rows = np.array([r for r, _ in items])
+            px = np.array([p for _, p in items])
+            uv, _ = model.project(by_id[image_id].world_to_camera(xyz[rows]))
+            uv = to_colmap_pixels(uv - model.K[:2, 2] + K[:2, 2])  # the model's principal point
+            np.add.at(sq, rows, np.sum((uv - px) ** 2, axis=1))
+            np.add.at(n, rows, 1)
+        return np.where(n > 0, np.sqrt(sq / np.maximum(n, 1)), -1.0)

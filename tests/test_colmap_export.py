@@ -1,0 +1,255 @@
+"""The COLMAP export (issue 21, section 1): the text model's convention, a flight's export against
+``env.camera_pose``, the map's tracks reprojected, pycolmap reading it, and ``flexrig export``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+import flexrig_env
+from flexrig_env.cli import main
+from flexrig_env.colmap_export import ColmapExport
+from flexrig_env.controllers import MPCPolicy
+from flexrig_env.params import CameraParams
+from flexrig_env.perception.camera import CameraModel, CameraPose, rendered_intrinsics
+from flexrig_env.perception.colmap_model import (ColmapCamera, ColmapImage, ColmapPoint, camera_pose, read_model,
+                                                  to_colmap_pixels, world_to_camera, write_model)
+from flexrig_env.policies import episode
+from flexrig_env.rotations import mat_to_quat, quat_to_mat
+
+FLIGHT_S = 9.0  # the formation forms after about 4 s: a handful of keyframes
+
+
+def _rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_to_mat(q / np.linalg.norm(q))
+
+
+def test_quaternion_of_a_matrix_inverts_quat_to_mat():
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        q = rng.normal(size=4)
+        q = q / np.linalg.norm(q) * np.sign(q[0])
+        np.testing.assert_allclose(mat_to_quat(quat_to_mat(q)), q, atol=1e-12)
+    for axis in np.eye(3):  # half turns: w = 0, the largest component is an axis one
+        R = 2 * np.outer(axis, axis) - np.eye(3)
+        np.testing.assert_allclose(quat_to_mat(mat_to_quat(R)), R, atol=1e-12)
+
+
+def test_world_to_camera_is_colmaps_convention_and_inverts():
+    rng = np.random.default_rng(1)
+    pose = CameraPose(_rotation(rng), rng.normal(size=3))
+    q, t = world_to_camera(pose)
+    X = rng.normal(size=(20, 3)) * 5
+    # COLMAP: x_cam = R(q) X + t; ours: x_cam = pose.world_to_camera(X)
+    np.testing.assert_allclose(X @ quat_to_mat(q).T + t, pose.world_to_camera(X), atol=1e-12)
+    back = camera_pose(q, t)
+    np.testing.assert_allclose(back.rotation, pose.rotation, atol=1e-12)
+    np.testing.assert_allclose(back.position, pose.position, atol=1e-12)
+
+
+def test_the_renderer_puts_the_optical_axis_at_the_image_centre():
+    """White squares on known rays, rendered by MuJoCo at 640x480: their centroids land where
+    rendered_intrinsics() projects them, half a pixel from where params.intrinsics does. (A
+    centroid of pixels whose coverage is all or nothing is good to about 0.1 px; the mean over
+    four squares to about 0.03.)"""
+    cam = CameraParams()
+    gaps = {"rendered": [], "params": []}
+    for x, y in ((0.3, 0.2), (0.1, 0.07), (-0.4, 0.25), (0.55, -0.33)):
+        xml = f"""<mujoco><visual><global offwidth="{cam.width}" offheight="{cam.height}"/>
+        <headlight ambient="1 1 1" diffuse="0 0 0" specular="0 0 0"/></visual><worldbody>
+        <camera name="c" pos="0 0 0" xyaxes="1 0 0 0 1 0" fovy="{cam.fovy}"/>
+        <geom type="box" size="0.3 0.3 0.001" pos="{x} {y} -5" rgba="1 1 1 1"/></worldbody></mujoco>"""
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        with mujoco.Renderer(model, cam.height, cam.width) as renderer:
+            renderer.update_scene(data, camera="c")
+            image = renderer.render()[..., 0].astype(float)
+        v, u = np.indices(image.shape)
+        centroid = np.array([(u * image).sum(), (v * image).sum()]) / image.sum()
+        point = np.array([x, -y, 5.0])  # OpenCV axes: x right, y down, z forward
+        for name, K in (("rendered", rendered_intrinsics(cam)), ("params", cam.intrinsics)):
+            gaps[name].append(K[:2, :2] @ (point[:2] / point[2]) + K[:2, 2] - centroid)
+    assert np.abs(np.array(gaps["rendered"])).max() < 0.15
+    np.testing.assert_allclose(np.mean(gaps["rendered"], axis=0), 0.0, atol=0.05)
+    np.testing.assert_allclose(np.mean(gaps["params"], axis=0), 0.5, atol=0.05)
+
+
+def test_camera_models_follow_the_distortion():
+    K = CameraParams().intrinsics
+    assert ColmapCamera.from_opencv(1, K, np.zeros(5), 640, 480).model == "PINHOLE"
+    cam = ColmapCamera.from_opencv(1, K, np.array([0.1, -0.01, 1e-3, 2e-3, 0.0]), 640, 480)
+    assert cam.model == "OPENCV" and cam.params[4:] == (0.1, -0.01, 1e-3, 2e-3)
+    cam = ColmapCamera.from_opencv(1, K, np.array([0.1, -0.01, 1e-3, 2e-3, 0.05]), 640, 480)
+    assert cam.model == "FULL_OPENCV" and len(cam.params) == 12 and cam.params[8] == 0.05
+    assert cam.params[2:4] == (K[0, 2] + 0.5, K[1, 2] + 0.5)  # COLMAP's pixel centres sit at +0.5
+
+
+def test_model_round_trips_and_inconsistent_tracks_are_refused(tmp_path):
+    rng = np.random.default_rng(2)
+    cam = ColmapCamera.from_opencv(1, CameraParams().intrinsics, np.zeros(5), 640, 480)
+    images = [ColmapImage(1, 1, "a.png", CameraPose(_rotation(rng), rng.normal(size=3)), np.array([[10.5, 20.25]]),
+                          np.array([1])),
+              ColmapImage(2, 1, "b.png", CameraPose(_rotation(rng), rng.normal(size=3)))]  # no 2D points
+    points = [ColmapPoint(1, rng.normal(size=3), np.array([1, 2, 3]), 0.4, [(1, 0)]),
+              ColmapPoint(2, rng.normal(size=3), np.array([4, 5, 6]), -1.0)]
+    write_model(tmp_path, [cam], images, points)
+    cameras, read_images, read_points = read_model(tmp_path)
+    assert cameras[1] == cam
+    assert read_images[2].name == "b.png" and len(read_images[2].point3d_ids) == 0
+    np.testing.assert_allclose(read_images[1].pose.rotation, images[0].pose.rotation, atol=1e-15)
+    np.testing.assert_array_equal(read_images[1].points2d, [[10.5, 20.25]])
+    assert read_points[1].track == [(1, 0)] and read_points[2].track == []
+    np.testing.assert_array_equal(read_points[2].xyz, points[1].xyz)  # repr(): the same doubles back
+    bad = [ColmapPoint(2, np.zeros(3), np.zeros(3, int), 0.0, [(1, 0)])]  # image 1's point 0 observes point 1
+    with pytest.raises(ValueError, match="not an observation of it"):
+        write_model(tmp_path / "bad", [cam], images, bad)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="no spaces"):
+        write_model(tmp_path / "bad", [cam], [dataclasses.replace(images[1], name="a b.png")], [])
+
+
+# -- a flight's export ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """A short SfM flight of the paper's scenario exported at its keyframes, with the true camera
+    poses at every camera tick and the pipeline's keyframe reconstructions, and odometry noise on
+    (so that the odometry model differs from the truth)."""
+    folder = tmp_path_factory.mktemp("export") / "colmap"
+    scenario = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=FLIGHT_S)
+    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm", odometry_noise=0.02)
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    export = ColmapExport(env, folder)
+    poses, recs = {}, {}
+    steps = episode(env, policies, 0)
+    next(steps)
+    for _ in steps:
+        export.observe()
+        if env.step_count % env.camera_period == 0:
+            poses[env.step_count // env.camera_period] = (env.camera_pose("leader"), env.camera_pose("follower"))
+            for rec in env.sfm.last_result.merged if env.sfm.frames and env.sfm.last_result else []:
+                recs[rec.frame] = rec
+    summary = export.write()
+    yield env, folder, summary, poses, recs, export
+    env.close()
+
+
+def test_export_poses_equal_env_camera_pose(flight):
+    env, folder, summary, poses, _, _ = flight
+    assert summary["keyframes"] >= 3 and summary["images"] == 2 * summary["keyframes"]
+    assert sorted(p.name for p in (folder / "images").iterdir()) == sorted(
+        ColmapExport.image_name(a, t) for t in {int(n.split("_")[1][:6]) for n in
+                                                 [p.name for p in (folder / "images").iterdir()]}
+        for a in ("leader", "follower"))
+    cameras, images, _ = read_model(folder / "sparse" / "truth")
+    assert cameras[1].model == "PINHOLE" and cameras[1].params[2:] == (320.0, 240.0)
+    for im in images.values():
+        agent, tick = im.name[:-11], int(im.name[-10:-4])
+        true = poses[tick][0 if agent == "leader" else 1]
+        np.testing.assert_allclose(im.pose.rotation, true.rotation, atol=1e-9)
+        np.testing.assert_allclose(im.pose.position, true.position, atol=1e-9)
+    _, odometry, _ = read_model(folder / "sparse" / "odometry")
+    gaps = []
+    for image_id, im in odometry.items():
+        truth = images[image_id].pose
+        np.testing.assert_allclose(im.pose.rotation, truth.rotation, atol=1e-9)  # odometry's attitude is true
+        gaps.append(np.linalg.norm(im.pose.position - truth.position))
+    gaps = np.array(gaps).reshape(-1, 2)
+    assert np.all(gaps[:, 0] < 1e-9) and np.all(gaps[:, 1] > 1e-6)  # the measured baseline's noise moves the follower
+
+
+def _reprojection(folder, name, env, shots, recs):
+    """Per exported image (leader, follower), the distances (px) between each keyframe feature
+    point's projection in model ``name`` and the pixel the pipeline matched it at."""
+    cameras, images, _ = read_model(folder / "sparse" / name)
+    fx, fy, cx, cy = cameras[1].params
+    model = CameraModel(env.scenario.camera)
+    by_name = {im.name: im for im in images.values()}
+    errors = ([], [])
+    for shot in shots:
+        rec = recs[shot.frame]
+        for side, agent in enumerate(("leader", "follower")):
+            im = by_name[ColmapExport.image_name(agent, shot.tick)]
+            cam = im.pose.world_to_camera(rec.points)
+            uv = np.column_stack([fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy])  # PINHOLE
+            measured = to_colmap_pixels(model.project(np.column_stack([rec.observations[side],
+                                                                        np.ones(len(cam))]))[0])
+            errors[side].append(np.linalg.norm(uv - measured, axis=1))
+            if len(im.point3d_ids):  # the exported 2D points are those measured pixels
+                assert np.isin(im.points2d.round(6).view(complex), measured.round(6).view(complex)).all()
+    return [np.concatenate(e) for e in errors]
+
+
+def test_map_points_reproject_where_the_pipeline_found_them(flight):
+    """Each keyframe's triangulated feature points land where the pipeline matched them: in both
+    images of the ``sfm`` model (the poses and intrinsics they were triangulated with) within a
+    pixel for 95% (0.2 px at the median), and every one within the 2 px that the pipeline's
+    filter after bundle adjustment allows. In the leader's images of the ``truth`` model they lie
+    on its rays but 0.71 px away at the median: the pipeline's principal point is half a pixel off
+    the renderer's in each axis (docs/decisions.md; fixing it turns this figure into the 0.2 px
+    above). The follower's true pose sees them moved further by the noisy baseline's scale error. The
+    voxel points of points3D.txt (means of many keyframes' points in a 5 cm cell) do so at the median."""
+    env, folder, summary, _, recs, export = flight
+    for errors in _reprojection(folder, "sfm", env, export._shots, recs):
+        assert np.mean(errors <= 1.0) >= 0.95 and np.median(errors) < 0.25 and errors.max() <= 2.0 + 1e-6, \
+            np.percentile(errors, [50, 95, 100])
+    left, right = _reprojection(folder, "truth", env, export._shots, recs)
+    assert np.median(left) == pytest.approx(np.sqrt(0.5), abs=0.15), np.percentile(left, [50, 95])
+    assert np.median(right) > np.median(left)  # the scale error shows against the true follower
+    _, _, points = read_model(folder / "sparse" / "sfm")
+    tracked = [p for p in points.values() if p.track]
+    assert len(tracked) > 100 and all(p.error == -1.0 for p in points.values() if not p.track)
+    assert np.median([p.error for p in tracked]) <= 1.0
+    assert summary["track_error_median_px"]["sfm"] == pytest.approx(np.median([p.error for p in tracked]))
+
+
+def test_pycolmap_reads_the_export(flight):
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra")
+    env, folder, summary, _, _, _ = flight
+    _, images, points = read_model(folder / "sparse" / "truth")
+    rec = pycolmap.Reconstruction(str(folder / "sparse" / "truth"))
+    assert rec.num_images() == summary["images"] and rec.num_points3D() == summary["points"]
+    for image_id, ours in images.items():
+        theirs = rec.image(image_id)
+        assert theirs.name == ours.name
+        world_to_cam = theirs.cam_from_world()
+        q, t = world_to_camera(ours.pose)
+        np.testing.assert_allclose(world_to_cam.rotation.matrix(), quat_to_mat(q), atol=1e-9)
+        np.testing.assert_allclose(world_to_cam.translation, t, atol=1e-9)
+        for idx in range(0, len(ours.point3d_ids), 25):  # pycolmap's projection agrees with ours
+            p3d = points[int(ours.point3d_ids[idx])]
+            uv = theirs.project_point(p3d.xyz)
+            cam = CameraModel(env.scenario.camera)
+            mine = cam.project(ours.pose.world_to_camera(p3d.xyz[None]))[0][0] - cam.K[:2, 2] + \
+                rendered_intrinsics(env.scenario.camera)[:2, 2]
+            np.testing.assert_allclose(uv, to_colmap_pixels(mine), atol=1e-6)
+
+
+@pytest.mark.slow  # three flights of 6 s
+def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, capsys):
+    run = tmp_path / "run"
+    fast = ["--duration", "6", "--quiet", "--seed", "3"]
+    assert main(["fly", "--out", str(run), *fast]) == 0
+    assert not (run / "colmap").exists()
+    assert main(["export", str(run), "--quiet"]) == 0
+    summary = json.loads((run / "colmap" / "export.json").read_text())
+    assert summary["images"] == 2 * summary["keyframes"] > 0
+    assert len(list((run / "colmap" / "images").iterdir())) == summary["images"]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # the hidden re-flight is gone
+    trajectory = run / "trajectory.csv"
+    rows = trajectory.read_text().splitlines()
+    rows[5] = rows[5].replace("1", "2", 1)
+    trajectory.write_text("\n".join(rows) + "\n")
+    before = sorted(p.name for p in (run / "colmap" / "images").iterdir())
+    assert main(["export", str(run), "--quiet"]) == 2
+    assert "did not reproduce its trajectory.csv (row 5 differs)" in capsys.readouterr().err
+    assert sorted(p.name for p in (run / "colmap" / "images").iterdir()) == before  # the earlier export stays
+    assert main(["export", str(tmp_path / "none")]) == 2
+    assert main(["fly", "--out", str(tmp_path / "p"), "--perception", "predicted", "--export", "colmap"]) == 2
+    assert main(["fly", "--out", str(tmp_path / "p"), "--export-rate", "2"]) == 2
+    assert "not a run folder" in capsys.readouterr().err

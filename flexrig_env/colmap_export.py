@@ -4,10 +4,12 @@
 keyframe (or at ``rate`` Hz of camera ticks), keeps both onboard images as PNG with three poses
 per image; :meth:`ColmapExport.write` then writes ``colmap/``::
 
-    images/leader_000123.png, images/follower_000123.png   (the camera tick's index)
-    sparse/truth/{cameras,images,points3D}.txt       the simulator's true camera poses
-    sparse/odometry/...                              what the rig's odometry told the pipeline
-    sparse/sfm/...                                   the keyframes' poses as the pipeline solved them
+    images/000123_leader.png, 000123_follower.png   both cameras at camera tick 123 (the tick first:
+                                                    in name order the cameras interleave, as
+                                                    COLMAP's sequential matcher pairs them)
+    sparse/truth/{cameras,images,points3D}.txt      the simulator's true camera poses
+    sparse/odometry/...                             what the rig's odometry told the pipeline
+    sparse/sfm/...                                  the keyframes' poses as the pipeline solved them
 
 - **truth**: ``env.camera_pose`` at the image's tick.
 - **odometry**: the leader camera's pose and the follower's direction and attitude as odometry gave
@@ -109,7 +111,7 @@ class ColmapExport:
 
     @staticmethod
     def image_name(agent: str, tick: int) -> str:
-        return f"{agent}_{tick:06d}.png"
+        return f"{tick:06d}_{agent}.png"
 
     def __len__(self) -> int:
         return len(self._shots)

@@ -143,13 +143,13 @@ def test_export_poses_equal_env_camera_pose(flight):
     env, folder, summary, poses, _, _ = flight
     assert summary["keyframes"] >= 3 and summary["images"] == 2 * summary["keyframes"]
     assert sorted(p.name for p in (folder / "images").iterdir()) == sorted(
-        ColmapExport.image_name(a, t) for t in {int(n.split("_")[1][:6]) for n in
+        ColmapExport.image_name(a, t) for t in {int(n[:6]) for n in
                                                  [p.name for p in (folder / "images").iterdir()]}
         for a in ("leader", "follower"))
     cameras, images, _ = read_model(folder / "sparse" / "truth")
     assert cameras[1].model == "PINHOLE" and cameras[1].params[2:] == (320.0, 240.0)
     for im in images.values():
-        agent, tick = im.name[:-11], int(im.name[-10:-4])
+        tick, agent = int(im.name[:6]), im.name[7:-4]
         true = poses[tick][0 if agent == "leader" else 1]
         np.testing.assert_allclose(im.pose.rotation, true.rotation, atol=1e-9)
         np.testing.assert_allclose(im.pose.position, true.position, atol=1e-9)

@@ -56,6 +56,28 @@ class _Shot:
     odometry: tuple[CameraPose, CameraPose]
 
 
+@dataclass
+class _Keyframe:
+    """What the export keeps of a keyframe's merge: its relative pose ``x_right = R x_left + t`` and,
+    for each feature point merged into the map, its normalised observations and voxel code (a
+    :class:`~flexrig_env.perception.stereo.PairReconstruction` also holds its dense cloud: too
+    much to keep for every keyframe of a long flight)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    observations: tuple[np.ndarray, np.ndarray] | None
+    codes: np.ndarray | None
+
+    @classmethod
+    def of(cls, rec, left: CameraPose, max_depth: float) -> _Keyframe:
+        if rec.observations is None or rec.merged_codes is None:
+            return cls(rec.R, rec.t, None, None)
+        # the pipeline merges the feature points within max_depth first, then the dense ones
+        near = (rec.points - left.position) @ left.rotation[:, 2] <= max_depth
+        return cls(rec.R.copy(), rec.t.copy(), (rec.observations[0][near], rec.observations[1][near]),
+                   rec.merged_codes[:int(near.sum())].copy())
+
+
 class ColmapExport:
     """Collects a flight's export as it is flown; ``folder`` is written by :meth:`write` (images as
     they come, in ``folder/images``). ``rate``: images per simulated second at camera ticks, or None
@@ -73,7 +95,7 @@ class ColmapExport:
         self._shots: list[_Shot] = []
         self._frames_seen = 0  # the pipeline's frame count at the last look
         self._keyframes_seen = 0
-        self._merged: dict[int, Any] = {}  # pipeline frame -> its latest merged PairReconstruction
+        self._merged: dict[int, _Keyframe] = {}  # pipeline frame -> its latest merge
         self._left: dict[int, CameraPose] = {}  # pipeline frame -> the left pose it was given
 
     def observe(self) -> None:
@@ -93,7 +115,7 @@ class ColmapExport:
         if new_frame and pipeline.last_result is not None:
             for rec in pipeline.last_result.merged:  # this keyframe, and provisional ones merged again
                 if rec.frame in self._left:
-                    self._merged[rec.frame] = rec
+                    self._merged[rec.frame] = _Keyframe.of(rec, self._left[rec.frame], pipeline.max_depth)
         if not export:
             return
         truth = (env.camera_pose("leader"), env.camera_pose("follower"))
@@ -148,25 +170,23 @@ class ColmapExport:
         write_json(self.folder / "export.json", summary)
         return summary
 
-    def _tracks(self) -> dict[int, list[tuple[str, np.ndarray]]]:
-        """Per pipeline frame with an exported image: for each map row its features observe, the
-        (agent, COLMAP pixel) observations; from the keyframe's latest merge."""
+    def _tracks(self) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per exported keyframe tick, from the keyframe's latest merge: the map row each of its
+        feature points joined (-1: the voxel is gone) and their COLMAP pixels in the leader's and
+        the follower's image."""
         env, pipeline = self.env, self.env.sfm
         model = env.sim.camera_model
         out: dict[int, list] = {}
         for shot in self._shots:
-            rec = self._merged.get(shot.frame) if shot.frame is not None else None
-            if rec is None or rec.observations is None or rec.merged_codes is None:
+            kf = self._merged.get(shot.frame) if shot.frame is not None else None
+            if kf is None or kf.codes is None:
                 continue
-            left = self._left[shot.frame]
-            near = (rec.points - left.position) @ left.rotation[:, 2] <= pipeline.max_depth
-            codes = rec.merged_codes[:int(near.sum())]
-            rows = pipeline.map.rows(codes)
+            rows = pipeline.map.rows(kf.codes)
             pixels = []
-            for y in rec.observations:
-                uv, _ = model.project(np.column_stack([y[near], np.ones(int(near.sum()))]))
+            for y in kf.observations:
+                uv, _ = model.project(np.column_stack([y, np.ones(len(y))]))
                 pixels.append(to_colmap_pixels(uv))
-            out[shot.tick] = [(rows, pixels[0], pixels[1])]
+            out[shot.tick] = (rows, pixels[0], pixels[1])
         return out
 
     def _images(self, shots: list[_Shot], name: str, tracks: dict, camera: ColmapCamera):
@@ -182,7 +202,7 @@ class ColmapExport:
                 image_id = 2 * k + side + 1
                 pts2d, ids = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
                 if shot.tick in tracks:
-                    rows, *pixels = tracks[shot.tick][0]
+                    rows, *pixels = tracks[shot.tick]
                     keep = rows >= 0
                     pts2d, ids = pixels[side][keep], rows[keep] + 1
                     for idx, (row, px) in enumerate(zip(rows[keep], pts2d)):

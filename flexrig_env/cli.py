@@ -4,6 +4,8 @@
     flexrig fly --scenario my_site.toml --baseline 2.0 --out runs/site --video
     flexrig fly --export colmap --out runs/site   # with colmap/: images and COLMAP text models
     flexrig export runs/site --format colmap      # the same for a run flown before (flown again)
+    flexrig sweep sweeps/baselines.toml --out runs/sweep   # every cell a run folder (Ray: all cores)
+    flexrig sweep --summarize runs/sweep --by baseline      # the cells' figures grouped by an axis
     flexrig evaluate runs/site          # recompute metrics.json from trajectory.csv
     flexrig scenarios                   # list the built-in scenarios
     flexrig bench [env|mpc|reconstruction]   # the benchmarks (from a source checkout; JSON under runs/bench)
@@ -196,6 +198,25 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
+def sweep(args: argparse.Namespace) -> int:
+    """Fly a sweep file's cells (:mod:`flexrig_env.sweep`), or summarise a finished sweep."""
+    from flexrig_env.sweep import run_sweep, summarize
+
+    if args.summarize:
+        if args.file or not args.by:
+            raise ValueError("--summarize DIR takes --by AXIS and no sweep file")
+        print(summarize(args.summarize, args.by))
+        return 0
+    if not args.file:
+        raise ValueError("give a sweep file (or --summarize DIR --by AXIS)")
+    code, payload = run_sweep(args.file, args.out, args.workers, args.address, args.retries, quiet=args.quiet)
+    states = [c["status"] for c in payload["cells"]]
+    if not args.quiet:
+        counts = ", ".join(f"{states.count(s)} {s}" for s in dict.fromkeys(states))
+        print(f"{len(states)} cells: {counts}\nwrote {args.out}/sweep.json and sweep.csv")
+    return code or (1 if "failed" in states else 0)
+
+
 BENCHMARKS = {"env": "env_throughput.py", "mpc": "mpc_solve.py", "reconstruction": "reconstruction.py"}
 
 
@@ -328,6 +349,16 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--export-rate", type=_finite, help="images per second instead of the keyframes")
     x.add_argument("--quiet", action="store_true", help="no summary")
     x.set_defaults(func=export)
+    w = sub.add_parser("sweep", help="fly every cell of a sweep file (local Ray, a cluster, or one at a time)")
+    w.add_argument("file", nargs="?", help="the sweep file (TOML: scenario, [run], [axes])")
+    w.add_argument("--out", default="runs/sweep", help="folder of the cells' run folders (default runs/sweep)")
+    w.add_argument("--workers", type=int, help="cells at a time (default: all cores with Ray, else 1)")
+    w.add_argument("--address", help="a running Ray cluster's address (auto: the one on this machine)")
+    w.add_argument("--retries", type=int, default=1, help="attempts after a cell's first failure (default 1)")
+    w.add_argument("--summarize", metavar="DIR", help="print a finished sweep's table instead")
+    w.add_argument("--by", help="the axis --summarize groups by")
+    w.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    w.set_defaults(func=sweep)
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(func=scenarios)
     b = sub.add_parser("bench", help="run the speed and accuracy benchmarks (a source checkout)")

@@ -82,6 +82,8 @@ def fly(world: int, name: str, duration: float | None, seed: int) -> dict:
     obs, info = env.reset(seed=seed)
     par = env.parallel_env
     pairs, baselines, wall = [], [], time.perf_counter()
+    if par.sfm.keyframes:  # the survey starts in formation: the reset's camera tick keyframes
+        pairs.append((par.camera_pose("leader"), par.camera_pose("follower")))
     while True:
         obs, _, terminated, truncated, info = env.step(act(obs, info))
         baselines.append(float(info["leader"]["baseline"]))

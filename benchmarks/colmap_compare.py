@@ -49,11 +49,13 @@ def fly(world: int, duration: float, rate: float, folder: Path) -> dict:
     export = ColmapExport(env, folder, rate)
     pairs, wall = [], time.perf_counter()
     steps = episode(env, policies, 0)
-    next(steps)
-    for _ in steps:
+    next(steps)  # the reset: a camera tick too
+    while True:
         export.observe()
         if env.sfm.keyframes > len(pairs):
             pairs.append((env.camera_pose("leader"), env.camera_pose("follower")))
+        if next(steps, None) is None:
+            break
     wall = time.perf_counter() - wall
     export.write()
     cells = surface_cells(env.world)

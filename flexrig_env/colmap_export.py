@@ -94,35 +94,36 @@ class ColmapExport:
         self._period = None if rate is None else max(1, round(env.scenario.camera.rate / rate))
         self._shots: list[_Shot] = []
         self._frames_seen = 0  # the pipeline's frame count at the last look
-        self._keyframes_seen = 0
         self._merged: dict[int, _Keyframe] = {}  # pipeline frame -> its latest merge
         self._left: dict[int, CameraPose] = {}  # pipeline frame -> the left pose it was given
 
     def observe(self) -> None:
-        """After each env step: keep this tick's images when it is an export frame."""
+        """After the reset and after each env step: keep this tick's images when it is an export
+        frame (the reset is a camera tick too: a flight that starts in formation keyframes there)."""
         env, pipeline = self.env, self.env.sfm
-        if env.step_count % env.camera_period:  # between camera ticks: nothing new was seen
+        if pipeline is None or env.step_count % env.camera_period:  # between camera ticks: nothing new
             return
         tick = env.step_count // env.camera_period
         new_frame = pipeline.frames > self._frames_seen
-        keyframe = new_frame and pipeline.keyframes > self._keyframes_seen
-        self._frames_seen, self._keyframes_seen = pipeline.frames, pipeline.keyframes
+        result = pipeline.last_result if new_frame else None
+        keyframe = bool(result is not None and result.keyframe)
+        self._frames_seen = pipeline.frames
         export = (keyframe if self._period is None else tick % self._period == 0) and not (
             self._shots and self._shots[-1].tick == tick)
         frame = pipeline.frames - 1 if keyframe and export else None
         if frame is not None:
             self._left[frame] = pipeline.last_odometry[0]
-        if new_frame and pipeline.last_result is not None:
-            for rec in pipeline.last_result.merged:  # this keyframe, and provisional ones merged again
+        if result is not None:
+            for rec in result.merged:  # this keyframe, and provisional ones merged again
                 if rec.frame in self._left:
                     self._merged[rec.frame] = _Keyframe.of(rec, self._left[rec.frame], pipeline.max_depth)
         if not export:
             return
         truth = (env.camera_pose("leader"), env.camera_pose("follower"))
         odometry = self._odometry(truth) if new_frame else truth
-        self._shots.append(_Shot(tick, frame, truth, odometry))
         for agent in AGENTS:
             save_png(self.folder / "images" / self.image_name(agent, tick), env.camera_image(agent))
+        self._shots.append(_Shot(tick, frame, truth, odometry))  # after its images: no entry without them
 
     def _odometry(self, truth: tuple[CameraPose, CameraPose]) -> tuple[CameraPose, CameraPose]:
         left, baseline, right = self.env.sfm.last_odometry
@@ -151,7 +152,8 @@ class ColmapExport:
         tracks = self._tracks()
         summary: dict[str, Any] = {"images": 2 * len(self._shots), "keyframes": sum(s.frame is not None
                                                                                   for s in self._shots),
-                                   "points": len(xyz), "rate": self.rate, "track_error_median_px": {}}
+                                   "points": len(xyz), "track_error_median_px": {},
+                                   "rate": None if self._period is None else cam.rate / self._period}
         sets = [n for n in POSE_SETS if n != "sfm" or any(s.frame in self._merged for s in self._shots)]
         for name in sets:
             K = cameras[name]
@@ -192,7 +194,9 @@ class ColmapExport:
     def _images(self, shots: list[_Shot], name: str, tracks: dict, camera: ColmapCamera):
         images: list[ColmapImage] = []
         observed: dict[int, list[tuple[int, int, np.ndarray]]] = {}  # row -> (image id, point2d idx, pixel)
-        for k, shot in enumerate(shots):
+        index = {shot.tick: k for k, shot in enumerate(self._shots)}  # one id per image in every model
+        for shot in shots:
+            k = index[shot.tick]
             poses = shot.truth if name == "truth" else shot.odometry
             if name == "sfm":
                 rec, left = self._merged[shot.frame], self._left[shot.frame]

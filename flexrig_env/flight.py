@@ -70,8 +70,11 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
     wall = time.perf_counter()
     try:
         steps = episode(env, policies, seed)
-        infos = next(steps).infos  # the reset
+        infos = next(steps).infos  # the reset: a camera tick too (a flight in formation keyframes there)
         recorder.record(infos, None, mixer_inputs)
+        _keyframe_poses(env, infos, keyframe_poses)
+        if export is not None:
+            export.observe()
         if recording is not None:
             recording.log(0, infos)
         if not args.quiet:
@@ -86,8 +89,7 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
             for a in env.possible_agents:
                 mixer_inputs[a] = env.applied_inputs(a)
             recorder.record(infos, step.rewards, mixer_inputs)
-            if "map" in infos["leader"] and infos["leader"]["map"]["keyframes"] > len(keyframe_poses):
-                keyframe_poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
+            _keyframe_poses(env, infos, keyframe_poses)
             if export is not None:
                 export.observe()
             if video is not None and ticks % env.camera_period == 0:
@@ -120,6 +122,12 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
             env.close()
             folder.commit()
     return metrics
+
+
+def _keyframe_poses(env, infos, poses: list) -> None:
+    """The true camera poses of a keyframe made at this step (the map's completeness is judged from them)."""
+    if "map" in infos["leader"] and infos["leader"]["map"].get("keyframes", 0) > len(poses):
+        poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
 
 
 def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos, outcome, wall, setup, args,
@@ -156,8 +164,12 @@ def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos,
         metrics["map"]["completeness"] = map_completeness(env, keyframe_poses)
         write_json(path / "metrics.json", metrics)
         save_reconstruction_figure(path / "figures" / "reconstruction.png", env.sfm.map.points, env.world)
-    if setup.get("export") is not None:
-        metrics["colmap"] = setup["export"].write()
+    if setup.get("export") is not None and env.sfm is not None:
+        try:
+            metrics["colmap"] = setup["export"].write()
+        except Exception as exc:  # the export fails alone: the rest of the run's results are still written
+            log.error("the COLMAP export failed: %s", exc)
+            metrics["colmap"] = {"error": f"{type(exc).__name__}: {exc}"}
         write_json(path / "metrics.json", metrics)
     if env.predicted is not None:  # beside the SfM's measured figures, or alone
         summary = env.predicted.summary()

@@ -128,7 +128,7 @@ def flight(tmp_path_factory):
     poses, recs = {}, {}
     steps = episode(env, policies, 0)
     next(steps)
-    for _ in steps:
+    for _ in steps:  # (the paper's flight starts out of formation: the reset is no keyframe)
         export.observe()
         if env.step_count % env.camera_period == 0:
             poses[env.step_count // env.camera_period] = (env.camera_pose("leader"), env.camera_pose("follower"))
@@ -208,6 +208,34 @@ def test_map_points_reproject_where_the_pipeline_found_them(flight):
     assert summary["track_error_median_px"]["sfm"] == pytest.approx(np.median([p.error for p in tracked]))
 
 
+def test_a_flight_that_starts_in_formation_exports_its_first_keyframe_at_the_reset(tmp_path):
+    """paper_in_formation keyframes at the reset's camera tick: the export keeps exactly the ticks
+    where the pipeline made a keyframe, that one included, each with its own image id in every model."""
+    scenario = flexrig_env.builtin_scenario("paper_in_formation").replace(duration=2.0)
+    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    export = ColmapExport(env, tmp_path / "colmap")
+    keyframe_ticks, seen = [], 0
+    steps = episode(env, policies, 0)
+    next(steps)
+    while True:
+        export.observe()
+        if env.sfm.frames > seen:
+            seen = env.sfm.frames
+            if env.sfm.last_result.keyframe:
+                keyframe_ticks.append(env.step_count // env.camera_period)
+        if next(steps, None) is None:
+            break
+    summary = export.write()
+    env.close()
+    assert keyframe_ticks[0] == 0 and len(keyframe_ticks) >= 2
+    assert [shot.tick for shot in export._shots] == keyframe_ticks
+    assert summary["keyframes"] == len(keyframe_ticks) and summary["pose_sets"] == ["truth", "odometry", "sfm"]
+    ids = [{im.name: i for i, im in read_model(tmp_path / "colmap" / "sparse" / n)[1].items()} for n in
+           ("truth", "sfm")]
+    assert ids[0] == ids[1]
+
+
 def test_pycolmap_reads_the_export(flight):
     pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra")
     env, folder, summary, _, _, _ = flight
@@ -230,7 +258,7 @@ def test_pycolmap_reads_the_export(flight):
             np.testing.assert_allclose(uv, to_colmap_pixels(mine), atol=1e-6)
 
 
-@pytest.mark.slow  # three flights of 6 s
+@pytest.mark.slow  # four flights of 6 s
 def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, capsys):
     run = tmp_path / "run"
     fast = ["--duration", "6", "--quiet", "--seed", "3"]
@@ -242,13 +270,24 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
     assert len(list((run / "colmap" / "images").iterdir())) == summary["images"]
     assert [p.name for p in tmp_path.iterdir()] == ["run"]  # the hidden re-flight is gone
     trajectory = run / "trajectory.csv"
-    rows = trajectory.read_text().splitlines()
+    recorded = trajectory.read_text()
+    rows = recorded.splitlines()
     rows[5] = rows[5].replace("1", "2", 1)
     trajectory.write_text("\n".join(rows) + "\n")
     before = sorted(p.name for p in (run / "colmap" / "images").iterdir())
     assert main(["export", str(run), "--quiet"]) == 2
-    assert "did not reproduce its trajectory.csv (row 5 differs)" in capsys.readouterr().err
+    assert "did not reproduce the run (trajectory.csv row 5 differs)" in capsys.readouterr().err
     assert sorted(p.name for p in (run / "colmap" / "images").iterdir()) == before  # the earlier export stays
+    trajectory.write_text(recorded)
+    original = (run / "map.ply").read_bytes()
+    (run / "map.ply").write_bytes(original[:-12] + bytes(12))  # another map of the same flight
+    assert main(["export", str(run), "--quiet"]) == 2
+    assert "the same trajectory but another map.ply" in capsys.readouterr().err
+    (run / "map.ply").write_bytes(original)
+    metrics = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps({**metrics, "complete": False}))
+    assert main(["export", str(run), "--quiet"]) == 2
+    assert "is not a complete run" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "none")]) == 2
     assert main(["fly", "--out", str(tmp_path / "p"), "--perception", "predicted", "--export", "colmap"]) == 2
     assert main(["fly", "--out", str(tmp_path / "p"), "--export-rate", "2"]) == 2

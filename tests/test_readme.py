@@ -8,8 +8,8 @@ keep flights short, and nothing else is changed:
   passes its own (the episode is truncated after 1.5 s instead of the scenario's 40 s);
 - a ``flexrig fly`` command gets ``--duration SHORT_DURATION`` unless it has its own.
 
-The temporary directory holds a link ``baselines`` to the checkout's, since the snippets name
-files of a clone (the shipped checkpoints), and ``my_site.toml``, which stands for the user's own
+The temporary directory holds links ``baselines`` and ``examples`` to the checkout's, since the
+snippets name files of a clone (the shipped checkpoints, the example sweep file), and ``my_site.toml``, which stands for the user's own
 scenario in the README (the built-in paper scenario written as TOML). Commands that are not run:
 ``pip install`` (it would reinstall into the environment the suite runs in, and needs the
 network), ``python -m pytest`` (the suite itself), ``flexrig bench`` and the training and
@@ -96,7 +96,8 @@ def _flexrig() -> list[str]:
 
 
 def _workdir(tmp_path: Path) -> Path:
-    (tmp_path / "baselines").symlink_to(ROOT / "baselines")
+    for name in ("baselines", "examples"):
+        (tmp_path / name).symlink_to(ROOT / name)
     return tmp_path
 
 

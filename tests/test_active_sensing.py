@@ -167,3 +167,39 @@ def test_survey_training_config_trains_and_evaluates_on_held_out_worlds(tmp_path
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(action.astype(np.float32))
+
+
+@pytest.mark.slow
+def test_shipped_survey_checkpoint_flies_a_held_out_world_and_beats_the_wider_fixed_rig():
+    """baselines/checkpoints/ppo_survey.zip on world 8 (held out of training, worlds 20-29): it flies
+    the whole survey without a crash, narrows the rig towards the validation's 0.6 m floor (what the
+    predicted map rewards on this survey: benchmarks/active_sensing.py), and earns more of the
+    task's reward than a rig fixed at 1 m on the same world and seed."""
+    import sys
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    from active_sensing import survey
+
+    model = PPO.load(str(root / "baselines" / "checkpoints" / "ppo_survey.zip"), device="cpu")
+    returns = {}
+    for name, baseline in (("ppo", None), ("fixed_1", 1.0)):
+        env = SurveyEnv(scenario=survey(8, baseline))
+        encode = env.parallel_env.baseline_command.encode
+        obs, info = env.reset(seed=1000)
+        total, commands, done = 0.0, [], False
+        while not done:
+            action = model.predict(obs, deterministic=True)[0] if name == "ppo" else np.array([encode(1.0)], np.float32)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += reward
+            commands.append(float(obs[SURVEY_OBS.index("baseline_command")]))
+            done = terminated or truncated
+        env.close()
+        assert not terminated and info["leader"]["time"] == pytest.approx(60.0)
+        returns[name] = total
+        if name == "ppo":
+            assert np.mean(commands) < 0.7 and min(commands) >= 0.6 - 1e-9
+    assert returns["ppo"] > returns["fixed_1"]

@@ -9,14 +9,13 @@ keep flights short, and nothing else is changed:
 - a ``flexrig fly`` command gets ``--duration SHORT_DURATION`` unless it has its own.
 
 The temporary directory holds links ``baselines`` and ``examples`` to the checkout's, since the
-snippets name files of a clone (the shipped checkpoints, the example sweep file), and ``my_site.toml``, which stands for the user's own
-scenario in the README (the built-in paper scenario written as TOML). Commands that are not run:
-``pip install`` (it would reinstall into the environment the suite runs in, and needs the
-network), ``python -m pytest`` (the suite itself), ``flexrig bench`` and the training and
-benchmark scripts (minutes to hours: their ``--help`` is run and the files they name must exist;
-tests/test_policies.py smoke-trains every config). An unknown command fails the test, so that
-each new one is classified here.
-"""
+snippets name files of a clone (the shipped checkpoints, the example sweep file), and
+``my_site.toml``, which stands for the user's own scenario in the README (the built-in paper
+scenario written as TOML). Commands that are not run: ``pip install`` (it would reinstall into the
+environment the suite runs in, and needs the network), ``python -m pytest`` (the suite itself),
+``flexrig bench`` and the training and benchmark scripts (minutes to hours: their ``--help`` is run
+and the files they name must exist; tests/test_policies.py smoke-trains every config). An unknown
+command fails the test, so that each new one is classified here. """
 
 from __future__ import annotations
 

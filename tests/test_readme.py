@@ -15,7 +15,8 @@ scenario written as TOML). Commands that are not run: ``pip install`` (it would 
 environment the suite runs in, and needs the network), ``python -m pytest`` (the suite itself),
 ``flexrig bench`` and the training and benchmark scripts (minutes to hours: their ``--help`` is run
 and the files they name must exist; tests/test_policies.py smoke-trains every config). An unknown
-command fails the test, so that each new one is classified here. """
+command fails the test, so that each new one is classified here.
+"""
 
 from __future__ import annotations
 

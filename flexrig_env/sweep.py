@@ -135,7 +135,7 @@ class SweepRun:
         import ray
 
         env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-        for key in ("FLEXRIG_CACHE", "XDG_CACHE_HOME"):
+        for key in ("FLEXRIG_CACHE", "CC"):  # the step kernel's cache and compiler (flexrig_env.native)
             if key in os.environ:
                 env_vars[key] = os.environ[key]
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,

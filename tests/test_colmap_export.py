@@ -237,7 +237,7 @@ def test_a_flight_that_starts_in_formation_exports_its_first_keyframe_at_the_res
 
 
 def test_pycolmap_reads_the_export(flight):
-    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra")
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra (CI installs it)")
     env, folder, summary, _, _, _ = flight
     _, images, points = read_model(folder / "sparse" / "truth")
     rec = pycolmap.Reconstruction(str(folder / "sparse" / "truth"))

@@ -167,7 +167,7 @@ def test_workers_and_addresses_without_ray_say_how_to_install_it(sweep_file, tmp
 
 @pytest.mark.slow
 def test_two_ray_workers_fly_the_same_cells_byte_for_byte(sweep_file, tmp_path):
-    pytest.importorskip("ray", reason="Ray is the optional [ray] extra (it pins its own gymnasium; see the README)")
+    pytest.importorskip("ray", reason="Ray is the optional [ray] extra (CI installs it)")
     one, two = tmp_path / "one", tmp_path / "two"
     assert run_sweep(sweep_file, one, workers=1, quiet=True)[0] == 0
     os.environ.setdefault("MUJOCO_GL", "egl")

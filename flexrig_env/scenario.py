@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from flexrig_env.disturbances.table import Disturbances
 from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
@@ -252,6 +253,9 @@ class Scenario:
     ``baseline_range`` (m) and ``baseline_rate`` (m/s) bound a baseline that the leader commands
     during the flight (the env's ``baseline_control``): the action's fifth component maps [-1, 1]
     onto the range, and the slot moves toward it at most at the rate.
+    ``disturbances`` (:class:`~flexrig_env.disturbances.Disturbances`, the ``[disturbances]``
+    table; ``docs/scenarios.md``): wind, turbulence, gusts, motor lag, damaged rotors, a delayed or
+    lossy plan link; all off by default.
 
     Construction refuses what cannot be flown (:mod:`flexrig_env.scenario_checks`): a baseline at
     which the rotors touch, a start outside the flight volume, inside a cube or on the partner, a
@@ -272,6 +276,7 @@ class Scenario:
     flight_volume: FlightVolume = field(default_factory=FlightVolume)
     quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
     camera: CameraParams = field(default_factory=CameraParams)
+    disturbances: Disturbances = field(default_factory=Disturbances)
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "name": (lambda v: 0 < len(v) <= 200 and v.isprintable(), "a non-empty printable string"),

@@ -234,6 +234,12 @@ def from_plain(cls: type, data: Any, where: str = "", base: Any = None) -> Any:
             kwargs[key] = value  # the constructor converts and checks it
     if base is not None:
         kwargs = {**{name: getattr(base, name) for name in fields if name not in kwargs}, **kwargs}
+    missing = [name for name, f in fields.items() if name not in kwargs and f.init and _required(f)]
+    for name in missing:
+        full = f"{where}.{name}" if where else name
+        problems.append(Problem(full, None, "", text=f"missing key {full!r} (a {cls.__name__} has no default for it)"))
+    if missing:
+        raise_if_any(problems)
     try:
         with fields_only() if problems else contextlib.nullcontext():
             obj = cls(**kwargs)
@@ -241,6 +247,10 @@ def from_plain(cls: type, data: Any, where: str = "", base: Any = None) -> Any:
         problems += [p.under(where) for p in exc.problems]
     raise_if_any(problems)
     return obj
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
 def field_default(f: dataclasses.Field) -> Any:

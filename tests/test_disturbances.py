@@ -1,12 +1,13 @@
 """The wind model (flexrig_env.disturbances): Dryden turbulence, 1-cosine gusts, rotor drag."""
 
 import math
+import re
 
 import numpy as np
 import pytest
 from scipy.signal import welch
 
-from flexrig_env.disturbances import (
+from flexrig_env.disturbances.wind import (
     ROTOR_DRAG_COEFFICIENT,
     Gust,
     WindField,
@@ -87,13 +88,13 @@ def test_rotor_drag_pushes_a_hovering_drone_downwind_across_its_rotors():
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: Gust(start=-1.0, duration=1.0, speed=(0, 1, 0)), "gust start = -1.0"),
-    (lambda: Gust(start=0.0, duration=0.0, speed=(0, 1, 0)), "gust duration = 0.0"),
-    (lambda: Gust(start=0.0, duration=1.0, speed=(0, 1)), "expected 3 finite numbers"),
+    (lambda: Gust(start=-1.0, duration=1.0, speed=(0, 1, 0)), "start = -1.0"),
+    (lambda: Gust(start=0.0, duration=0.0, speed=(0, 1, 0)), "duration = 0.0"),
+    (lambda: Gust(start=0.0, duration=1.0, speed=(0, 1)), "speed = (0, 1): expected 3 finite numbers"),
     (lambda: WindField(turbulence=-1.0), "turbulence >= 0"),
     (lambda: WindField(wind=(np.nan, 0, 0)), "expected finite numbers"),
     (lambda: WindField(dt=0.0), "dt = 0.0"),
 ])
 def test_bad_wind_is_refused_naming_the_value(make, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=re.escape(message)):
         make()

@@ -5,7 +5,8 @@ Layout follows MuJoCo Menagerie's ``skydio_x2``: one body with a free joint and 
 contacts; collision geoms in group 3; one ``motor`` actuator per rotor at a thrust site whose gear
 ``(0, 0, 1, 0, 0, s d/b)`` turns the rotor thrust ``b Omega^2`` (the control, in newtons) into the
 yaw moment ``s d Omega^2`` as well; an IMU site with gyro, accelerometer and orientation sensors;
-one forward camera; a ``hover`` keyframe.
+one forward camera; a ``hover`` keyframe. A damaged propeller and a motor lag (the scenario's
+``[disturbances]``) are the motors' gain and filter dynamics.
 
 Names inside one drone (prefixed ``leader/`` or ``follower/`` once attached to a scene):
 body ``drone``, joint ``root``, sites ``imu`` and ``rotor0..3``, actuators ``motor0..3``,
@@ -42,8 +43,14 @@ def rest_height(params: QuadrotorParams) -> float:
 
 
 def build_drone(params: QuadrotorParams, camera: CameraParams, rgba: tuple[float, float, float, float]
-                = (0.8, 0.2, 0.2, 1.0)) -> mujoco.MjSpec:
-    """A standalone drone spec (its own world with the drone at the origin, resting height)."""
+                = (0.8, 0.2, 0.2, 1.0), rotor_efficiency: tuple[float, ...] = (1.0,) * ROTORS,
+                motor_time_constant: float = 0.0) -> mujoco.MjSpec:
+    """A standalone drone spec (its own world with the drone at the origin, resting height).
+
+    ``rotor_efficiency``: each rotor's thrust fraction, the motor's gain (a damaged propeller gives
+    that fraction of the commanded thrust and of its yaw moment); ``motor_time_constant`` (s): a
+    first-order lag of each rotor's thrust behind its command (MuJoCo's exact filter dynamics, an
+    ``act`` state per rotor), 0 for none."""
     spec = mujoco.MjSpec()
     spec.modelname = "hummingbird"
     spec.compiler.autolimits = True
@@ -89,6 +96,10 @@ def build_drone(params: QuadrotorParams, camera: CameraParams, rgba: tuple[float
         act.gear = [0.0, 0.0, 1.0, 0.0, 0.0, float(spin) * params.yaw_moment_ratio]
         act.ctrlrange = [0.0, params.max_rotor_thrust]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.gainprm[0] = float(rotor_efficiency[i])
+        if motor_time_constant > 0:
+            act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
+            act.dynprm[0] = float(motor_time_constant)
 
     for name, kind in (("gyro", mujoco.mjtSensor.mjSENS_GYRO),
                        ("accelerometer", mujoco.mjtSensor.mjSENS_ACCELEROMETER),

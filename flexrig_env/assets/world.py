@@ -48,7 +48,10 @@ def build_scene(scenario: Scenario, physics_dt: float = PHYSICS_DT) -> mujoco.Mj
 
     _add_world(spec, scenario)
     for agent in AGENTS:
-        drone = build_drone(scenario.quadrotor, scenario.camera, rgba=DRONE_RGBA[agent])
+        faults = scenario.disturbances
+        drone = build_drone(scenario.quadrotor, scenario.camera, rgba=DRONE_RGBA[agent],
+                            rotor_efficiency=faults.rotor_efficiency.of(agent),
+                            motor_time_constant=faults.motor_time_constant)
         spec.attach(drone, prefix=f"{agent}/", frame=spec.worldbody.add_frame())
     for key in list(spec.keys):
         spec.delete(key)  # the drones' own keyframes; the env sets the start state itself

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from flexrig_env.controllers.dynamics import QUAT, RATE, VEL
-from flexrig_env.controllers.mpc import MPCConfig, MPCResult
+from flexrig_env.controllers.mpc import MPCConfig
 from flexrig_env.controllers.mpc_policy import MPCPolicy, Plan
 from flexrig_env.params import GRAVITY
 from flexrig_env.rotations import euler_from_quat
@@ -214,8 +214,8 @@ class CascadeMPCPolicy(MPCPolicy):
         states[0, QUAT] = info["quaternion"]
         self._outer_plan = Plan(t, c.dt, states, acc)  # its inputs: the thrust accelerations (m/s²)
         self._a_prev = acc[0].copy()
-        if self.agent == "leader":
-            self.board.plans["leader"] = self._outer_plan
+        if self.agent == "leader":  # the follower predicts 0.4 s ahead from it, not 0.1 s
+            self.board.publish("leader", self._outer_plan, t)
 
     def _references(self, t: float, info: dict[str, Any], times: np.ndarray | None = None):
         if times is not None:  # the outer loop asking for the follower's slot along the leader's plan
@@ -234,10 +234,8 @@ class CascadeMPCPolicy(MPCPolicy):
         states[:, RATE] = 0.0
         return states[:, 0:3], states[:, VEL], quats, self.config.attitude_weight, np.ones(3)
 
-    def _use(self, result: MPCResult, t: float) -> None:
-        super()._use(result, t)
-        if self.agent == "leader" and self._outer_plan is not None:
-            self.board.plans["leader"] = self._outer_plan  # the follower predicts 0.4 s ahead, not 0.1 s
+    def _publish(self, plan: Plan, t: float) -> None:
+        """The leader shares its outer plans (published as they are made), not the inner ones."""
 
     def _replan(self, t: float, info: dict[str, Any]) -> None:
         super()._replan(t, info)

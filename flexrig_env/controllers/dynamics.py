@@ -19,6 +19,7 @@ import numpy as np
 from flexrig_env.params import GRAVITY, QuadrotorParams
 
 NX, NU = 13, 4
+ND = 6  # a disturbance: acceleration (world) and angular acceleration (body)
 POS, VEL, QUAT, RATE = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
 
 
@@ -40,8 +41,10 @@ def body_z(q):
     return ca.vertcat(2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
 
 
-def dynamics(params: QuadrotorParams) -> ca.Function:
-    """``f(x, u) -> x_dot`` as a CasADi Function."""
+def dynamics(params: QuadrotorParams, disturbed: bool = False) -> ca.Function:
+    """``f(x, u) -> x_dot`` as a CasADi Function; ``disturbed``: ``f(x, u, d)`` with ``d`` (6) an
+    acceleration (m/s², world) and an angular acceleration (rad/s², body) that the model adds to
+    ``v'`` and ``w'`` (offset-free MPC's disturbance estimate, :mod:`.observer`)."""
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
     q, w = x[QUAT], x[RATE]
     inertia = np.array([params.ixx, params.iyy, params.izz])
@@ -49,19 +52,25 @@ def dynamics(params: QuadrotorParams) -> ca.Function:
     acc = body_z(q) * u[0] / params.mass - ca.vertcat(0, 0, GRAVITY)
     qdot = 0.5 * quat_mul(q, ca.vertcat(0, w))
     wdot = (u[1:] - ca.cross(w, iw)) / inertia
-    return ca.Function("quadrotor_dynamics", [x, u], [ca.vertcat(x[VEL], acc, qdot, wdot)], ["x", "u"], ["x_dot"])
+    if not disturbed:
+        return ca.Function("quadrotor_dynamics", [x, u], [ca.vertcat(x[VEL], acc, qdot, wdot)], ["x", "u"], ["x_dot"])
+    d = ca.SX.sym("d", ND)
+    return ca.Function("quadrotor_dynamics", [x, u, d], [ca.vertcat(x[VEL], acc + d[:3], qdot, wdot + d[3:])],
+                       ["x", "u", "d"], ["x_dot"])
 
 
-def rk4_step(params: QuadrotorParams, dt: float, substeps: int = 1) -> ca.Function:
-    """``F(x, u) -> x(t + dt)`` by ``substeps`` classical Runge-Kutta steps, input held constant."""
-    f = dynamics(params)
+def rk4_step(params: QuadrotorParams, dt: float, substeps: int = 1, disturbed: bool = False) -> ca.Function:
+    """``F(x, u) -> x(t + dt)`` by ``substeps`` classical Runge-Kutta steps, input held constant
+    (``F(x, u, d)`` with a constant disturbance ``d`` when ``disturbed``, as :func:`dynamics`)."""
+    f = dynamics(params, disturbed)
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    extra = [ca.SX.sym("d", ND)] if disturbed else []
     h = dt / substeps
     xk = x
     for _ in range(substeps):
-        k1 = f(xk, u)
-        k2 = f(xk + h / 2 * k1, u)
-        k3 = f(xk + h / 2 * k2, u)
-        k4 = f(xk + h * k3, u)
+        k1 = f(xk, u, *extra)
+        k2 = f(xk + h / 2 * k1, u, *extra)
+        k3 = f(xk + h / 2 * k2, u, *extra)
+        k4 = f(xk + h * k3, u, *extra)
         xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("quadrotor_rk4", [x, u], [xk], ["x", "u"], ["x_next"])
+    return ca.Function("quadrotor_rk4", [x, u, *extra], [xk], ["x", "u", *(["d"] if disturbed else [])], ["x_next"])

@@ -42,11 +42,14 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from flexrig_env.controllers.dynamics import NU, NX, QUAT, RATE, VEL, rk4_step
+from flexrig_env.controllers.dynamics import ND, NU, NX, QUAT, RATE, VEL, body_z, rk4_step
 from flexrig_env.controllers.ocp import MAX_DYNAMICS_GAP, STOPPED_EARLY, StagedOCP
 from flexrig_env.params import QuadrotorParams
 
-__all__ = ["MAX_DYNAMICS_GAP", "STOPPED_EARLY", "MPCConfig", "MPCProblem", "MPCResult", "stage_residuals"]
+FLOOR_WEIGHT = 200.0  # :meth:`MPCConfig.for_disturbances`' tilt penalty near the floor
+
+__all__ = ["FLOOR_WEIGHT", "MAX_DYNAMICS_GAP", "STOPPED_EARLY", "MPCConfig", "MPCProblem", "MPCResult",
+           "floor_residual", "stage_residuals"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,18 @@ class MPCConfig:
         input_rate_weight: R, on Δu normalised by the span of Eq. 11's bounds.
         max_speed: v_max of Eq. 12 (m/s), every axis.
         max_rate: w_max of Eq. 12 (rad/s), every axis.
+        disturbance_observer: offset-free MPC: the model adds an acceleration and an angular
+            acceleration estimated from its own prediction errors
+            (:class:`~flexrig_env.controllers.observer.DisturbanceObserver`), so that wind, a weak
+            rotor or a wrong mass leave no steady offset. Off by default: the still-air figures are
+            the model's alone.
+        observer_time_constant: how fast the estimate follows the prediction error (s).
+        floor_weight: a penalty on tilt near the floor (the take-off), on ``(R13, R23)`` times
+            ``max(0, 1 - h / floor_clearance)`` with ``h`` the height above standing: a tilted
+            drone's rotors touch the floor, and a weak rotor or a slow motor tilts it more.
+        floor_clearance: the height (m) below which the floor penalty acts.
+
+    :meth:`for_disturbances` switches both on.
     """
 
     horizon: int = 15
@@ -96,6 +111,16 @@ class MPCConfig:
     input_rate_weight: float = 1.0
     max_speed: float = 3.0
     max_rate: float = 4.0
+    disturbance_observer: bool = False
+    observer_time_constant: float = 0.2
+    floor_weight: float = 0.0
+    floor_clearance: float = 0.3
+
+    @classmethod
+    def for_disturbances(cls, **changes) -> MPCConfig:
+        """The configuration for flight in wind and with faults: offset-free (a disturbance
+        observer) and level near the floor (``docs/decisions.md``, "Disturbances")."""
+        return cls(**{"disturbance_observer": True, "floor_weight": FLOOR_WEIGHT, **changes})
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -119,9 +144,13 @@ class MPCConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"MPCConfig.{name} must be a finite number >= 0, got {value!r}")
-        for name in ("max_speed", "max_rate"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("max_speed", "max_rate", "observer_time_constant", "floor_clearance"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"MPCConfig.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if not isinstance(self.disturbance_observer, bool):
+            raise ValueError(f"MPCConfig.disturbance_observer must be True or False, got {self.disturbance_observer!r}")
+        if not (np.isfinite(self.floor_weight) and self.floor_weight >= 0):
+            raise ValueError(f"MPCConfig.floor_weight must be a finite number >= 0, got {self.floor_weight!r}")
 
 
 @dataclass
@@ -146,7 +175,8 @@ class MPCProblem(StagedOCP):
         self.config = config = config or MPCConfig()
         n = config.horizon
         self.n = n
-        step = rk4_step(params, config.dt)
+        disturbed = config.disturbance_observer
+        step = rk4_step(params, config.dt, disturbed=disturbed)
         mixer = params.mixer
         lo, hi = params.input_bounds
         span = hi - lo
@@ -161,19 +191,26 @@ class MPCProblem(StagedOCP):
         f_prev = ca.SX.sym("f_prev", NU)
         w_att = ca.SX.sym("w_att")
         mask = ca.SX.sym("mask", 3)
+        d = [ca.SX.sym("d", ND)] if disturbed else []  # the observer's estimate, held over the horizon
 
         residuals, dynamics = [], []
         for i in range(n):
-            dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i])) - X[:, i + 1])
+            dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i]), *d) - X[:, i + 1])
             residuals += stage_residuals(config, mixer, span, X[:, i + 1], F[:, i], P[:, i], ref_p[:, i],
                                          ref_v[:, i], ref_q[:, i], w_att, mask)
-        p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask)
+            if config.floor_weight > 0:
+                residuals.append(floor_residual(config, params, X[:, i + 1]))
+        p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask, *d)
         self._build(params, config, ca.vertcat(*residuals), X, P, F, p, dynamics, ca.vertcat(x0, f_prev))
 
-    def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask) -> np.ndarray:
-        """The parameter vector; references are (N, 3), (N, 3), (N, 4)."""
+    def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask, disturbance=None) -> np.ndarray:
+        """The parameter vector; references are (N, 3), (N, 3), (N, 4); ``disturbance`` (6) the
+        observer's estimate (with ``disturbance_observer``; None: zero)."""
+        extra = []
+        if self.config.disturbance_observer:
+            extra = [np.zeros(ND) if disturbance is None else np.asarray(disturbance, dtype=float)]
         return np.concatenate([x0, np.asarray(ref_p).ravel(), np.asarray(ref_v).ravel(), np.asarray(ref_q).ravel(),
-                               f_prev, [w_att], mask])
+                               f_prev, [w_att], mask, *extra])
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """Hover in place: the cold start."""
@@ -189,6 +226,15 @@ class MPCProblem(StagedOCP):
         out = self._solve(params, guess)
         return MPCResult(out.success, out.status, out.iterations, out.seconds, *self.split(out.w), out.cost,
                          {"dynamics_gap": out.dynamics_gap})
+
+
+def floor_residual(config: MPCConfig, params: QuadrotorParams, xi):
+    """The tilt near the floor (z = 0, the scenario's frame): the body z axis' horizontal part,
+    weighted by how far below ``floor_clearance`` above standing the drone is."""
+    height = xi[2] - params.body_half_extents[2]
+    near = ca.fmax(0.0, 1.0 - height / config.floor_clearance)
+    tilt = body_z(xi[QUAT])[0:2]
+    return np.sqrt(config.floor_weight) * near * tilt
 
 
 def stage_residuals(config: MPCConfig, mixer, span, xi, fi, prev, ref_p, ref_v, ref_q, w_att, mask) -> list:

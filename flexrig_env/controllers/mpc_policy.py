@@ -31,6 +31,7 @@ from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.controllers.dynamics import NU, QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
+from flexrig_env.controllers.observer import DisturbanceObserver
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.formation import IN_FORMATION_DISTANCE
 from flexrig_env.rotations import yaw_quat
@@ -86,6 +87,11 @@ class Plan:
         return self.inputs[i] if 0 <= i < len(self.inputs) else None
 
 
+def _state(info: dict[str, Any]) -> np.ndarray:
+    """The model's state (13) from a drone's info."""
+    return np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])
+
+
 class MPCBase:
     """What every MPC policy takes from the env's description once: the configuration, the drone's
     parameters, the path, the formation, the control period and the action encoding."""
@@ -131,6 +137,10 @@ class MPCPolicy(MPCBase):
         self.agent = self.description.check_agent(agent)
         self.problem = MPCProblem(self.params, self.config)
         self.board = board or self.description.plans
+        self.observer = None  # offset-free MPC (MPCConfig.disturbance_observer)
+        if self.config.disturbance_observer:
+            self.observer = DisturbanceObserver(self.params, self.control_dt, self.config.observer_time_constant,
+                                                angular=self.description.action_type != "thrust_rates")
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -139,8 +149,10 @@ class MPCPolicy(MPCBase):
         self._next_solve = -math.inf
         self._f_prev = self._hover.copy()
         self._vision = False
-        self.board.plans.pop(self.agent, None)
+        self.board.withdraw(self.agent)
         self.baseline.reset()
+        if self.observer is not None:
+            self.observer.reset()
         self.solves = 0
         self.last_info: dict[str, Any] = {"status": "not started", "success": False, "solve_time": 0.0,
                                           "iterations": 0, "fallback": None, "vision_active": False, "solve": 0}
@@ -159,7 +171,7 @@ class MPCPolicy(MPCBase):
             mask = np.array([0.0, 0.0, 1.0])
             return pos_ref, vel_ref, quat, self.config.attitude_weight, mask
         partner = info["partner"]
-        plan = self.board.plans.get("leader")
+        plan = self.board.received("leader", t)  # what the link has delivered by now
         if plan is not None and plan.t0 <= t + 1e-9 and plan.end >= t:
             lead = np.array([plan.state_at(s) for s in times])
             lp, lv, lq = lead[:, 0:3], lead[:, VEL], lead[:, QUAT]
@@ -181,18 +193,24 @@ class MPCPolicy(MPCBase):
     # -- acting -------------------------------------------------------------------------------
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         t = float(info["time"])
+        if self.observer is not None:  # the model's error over the last step, before planning from now
+            self._disturbance = self.observer.observe(_state(info))
         if t + 1e-9 >= self._next_solve or self._plan is None:
             self._replan(t, info)
         thrusts = self._plan.input_at(t) if self._plan is not None else None
         if thrusts is None:
             thrusts = self._hover
             self.last_info["fallback"] = "hover"
+        if self.observer is not None:
+            self.observer.applied(thrusts)
         return self.baseline.append(self._action(thrusts, self._plan, t), observation, info)
 
     def _replan(self, t: float, info: dict[str, Any]) -> None:
-        x0 = np.concatenate([info["position"], info["velocity"], info["quaternion"], info["angular_velocity"]])
+        x0 = _state(info)
         ref_p, ref_v, ref_q, w_att, mask = self._references(t, info)
         self.last_problem = (x0, ref_p, ref_v, ref_q, self._f_prev.copy(), w_att, mask)  # for replay
+        if self.observer is not None:
+            self.last_problem += (self._disturbance,)
         params = self.problem.pack(*self.last_problem)
         guess = self.problem.initial_guess(x0) if self._guess is None else self._guess
         guess[: len(x0)] = x0
@@ -215,9 +233,14 @@ class MPCPolicy(MPCBase):
         self.last_info = {"status": result.status, "success": result.success, "solve_time": result.solve_time,
                           "iterations": result.iterations, "fallback": fallback, "vision_active": self._vision,
                           "cost": result.cost, "solve": self.solves}
+        if self.observer is not None:  # the acceleration (world) and angular acceleration (body) it planned with
+            self.last_info["disturbance"] = self._disturbance.tolist()
 
     def _use(self, result: MPCResult, t: float) -> None:
         self._plan = Plan(t, self.config.dt, result.states, result.thrusts)
         self._f_prev = result.thrusts[0].copy()
         if self.agent == "leader":
-            self.board.plans["leader"] = self._plan
+            self._publish(self._plan, t)
+
+    def _publish(self, plan: Plan, t: float) -> None:
+        self.board.publish("leader", plan, t)

@@ -19,9 +19,14 @@ import numpy as np
 
 from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
+from flexrig_env.controllers.observer import AIRBORNE
 from flexrig_env.envs.description import EnvDescription
 from flexrig_env.params import GRAVITY
 from flexrig_env.rotations import quat_to_mat
+
+
+INTEGRATE_WITHIN = 0.3  # m: the position error below which the integral acts
+DISTURBANCE_INTEGRAL_GAIN = 2.0  # 1/s^3: ki for disturbed flight (a third of kp kv / 2: well inside stability)
 
 
 def _vee(m: np.ndarray) -> np.ndarray:
@@ -40,12 +45,23 @@ class ReferenceController:
         max_position_error: position errors are clipped to this length (m) to bound the tilt
             while joining from far away.
         max_tilt_acceleration: horizontal acceleration command limit (m/s^2).
+        integral_gain: ki (1/s^3): integral action on the position error while airborne, so that
+            wind or a weak rotor leave no steady offset (0: none, the still-air figures'
+            controller; :data:`DISTURBANCE_INTEGRAL_GAIN` for disturbed flight), within
+            :data:`INTEGRATE_WITHIN` of the reference. The integral's
+            acceleration is clamped to ``max_integral`` (m/s^2), and it rests on the floor.
     """
 
     def __init__(self, env: Any, agent: str, *, position_gain: float = 4.0, velocity_gain: float = 3.2,
                  attitude_frequency: float = 14.0, max_position_error: float = 1.5,
-                 max_tilt_acceleration: float = 5.0, baseline: Any = None) -> None:
+                 max_tilt_acceleration: float = 5.0, integral_gain: float = 0.0, max_integral: float = 3.0,
+                 baseline: Any = None) -> None:
         description = EnvDescription.of(env)
+        for name, value in (("integral_gain", integral_gain), ("max_integral", max_integral)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"ReferenceController {name} must be a finite number >= 0, got {value!r}")
+        self.ki, self.max_integral, self.dt = float(integral_gain), float(max_integral), description.control_dt
+        self._integral = np.zeros(3)
         self.agent = description.check_agent(agent)
         self.baseline = BaselineEntry(description, self.agent, baseline)  # the leader's fifth entry, if any
         self.params = description.quadrotor
@@ -59,8 +75,9 @@ class ReferenceController:
         self.max_tilt_acceleration = float(max_tilt_acceleration)
 
     def reset(self, seed: int | None = None) -> None:
-        """The controller has no internal state (but a baseline rule may)."""
+        """Forget the integral (and a baseline rule's state)."""
         self.baseline.reset()
+        self._integral = np.zeros(3)
 
     def inputs(self, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """(u1, u2, u3, u4) and the desired body rates for the state and reference in ``info``."""
@@ -74,6 +91,15 @@ class ReferenceController:
             e_p *= self.max_position_error / n
         e_v = v - ref["velocity"]
         acc = ref["acceleration"] - self.kp * e_p - self.kv * e_v
+        if self.ki > 0:
+            if p[2] - self.params.body_half_extents[2] < AIRBORNE:
+                self._integral[:] = 0.0  # on the floor the contact holds the drone, not the controller
+            elif n < INTEGRATE_WITHIN:  # conditional integration: no wind-up while joining from afar
+                self._integral += self.ki * e_p * self.dt
+                size = np.linalg.norm(self._integral)
+                if size > self.max_integral:  # anti-windup
+                    self._integral *= self.max_integral / size
+            acc -= self._integral
         horiz = np.linalg.norm(acc[:2])
         if horiz > self.max_tilt_acceleration:
             acc[:2] *= self.max_tilt_acceleration / horiz

@@ -15,6 +15,7 @@ import numpy as np
 
 from flexrig_env.assets.drone import ROTORS, rest_height
 from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
+from flexrig_env.disturbances.air import AirLoads
 from flexrig_env.params import PHYSICS_DT
 from flexrig_env.perception.camera import CameraModel, CameraPose
 from flexrig_env.scenario import Scenario
@@ -55,7 +56,9 @@ class DroneState:
 class FlexRigSim:
     """Two drones, their cameras and the world of one scenario."""
 
-    def __init__(self, scenario: Scenario, physics_dt: float = PHYSICS_DT) -> None:
+    def __init__(self, scenario: Scenario, physics_dt: float = PHYSICS_DT, control_dt: float | None = None) -> None:
+        """``control_dt`` (s): the period :meth:`apply_air` is called at (the air's step); default
+        ``physics_dt``."""
         self.scenario = scenario
         self.physics_dt = physics_dt
         self.model = build_scene(scenario, physics_dt=physics_dt).compile()
@@ -78,6 +81,15 @@ class FlexRigSim:
         self.warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
         self._warnings = [0] * len(DIVERGENCE_WARNINGS)
         self.flight_volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
+        faults = scenario.disturbances
+        self._lagged = faults.motor_time_constant > 0  # each rotor's thrust is an act state
+        self._act_index = self.model.actuator_actadr[self.ctrl_index] if self._lagged else None
+        self.air: AirLoads | None = None
+        if faults.air:
+            thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(AGENTS), ROTORS)
+            self.air = AirLoads(faults, np.array([self.handles[a].body for a in AGENTS]), self.qvel_index[:, :3],
+                                thrust_index, self._lagged, scenario.quadrotor.thrust_coefficient,
+                                physics_dt if control_dt is None else control_dt, scenario.initial.leader.position[2])
 
     def _lookup(self, agent: str) -> DroneHandle:
         m = self.model
@@ -103,6 +115,13 @@ class FlexRigSim:
             qpos = self.data.qpos[self.handles[agent].qpos]
             qpos[:3] = pos
             qpos[3:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        if self._lagged:  # airborne rotors start at hover thrust, as a hovering drone's would be
+            for k, pose in enumerate((init.leader, init.follower)):
+                if pose.position[2] > floor_z:
+                    self.data.act[self._act_index[k * ROTORS:(k + 1) * ROTORS]] = \
+                        self.scenario.quadrotor.hover_thrust / ROTORS
+        if self.air is not None:
+            self.air.reset(rng)
         mujoco.mj_forward(self.model, self.data)
         self._warnings = self._warning_counts()
 
@@ -126,6 +145,17 @@ class FlexRigSim:
 
     def step(self, nstep: int = 1) -> None:
         mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+    def apply_air(self) -> None:
+        """The air's drag over the next control step (:class:`~flexrig_env.disturbances.AirLoads`),
+        written once per control step before its physics; nothing in still air."""
+        if self.air is not None:
+            self.air.apply(self.data)
+
+    @property
+    def air_velocity(self) -> np.ndarray:
+        """The air's velocity over the last control step (m/s, world): zero in still air."""
+        return np.zeros(3) if self.air is None else self.air.air_velocity.copy()
 
     # -- cameras ----------------------------------------------------------------------------------
     def camera_pose(self, agent: str) -> CameraPose:

@@ -20,17 +20,72 @@ from flexrig_env.paths import PathEvaluator
 
 
 class PlanBoard:
-    """Where the policies flying the drones of one env publish their plans (agent -> plan).
+    """Where the policies flying the drones of one env publish their plans, and the link that carries them.
 
-    The env owns one (``env.description.plans``); a policy publishes under its own agent's name and
-    removes its entry when it is reset. The env does not read it.
+    The env owns one (``env.description.plans``); a policy publishes under its own agent's name
+    (:meth:`publish`) and withdraws its plan when it is reset (:meth:`withdraw`); the others read
+    what has reached them (:meth:`received`). ``plans`` holds what each agent published last.
+    The env does not read it.
+
+    The link is the scenario's ``[disturbances]`` ``plan_delay`` (s: a message published at ``t``
+    arrives at ``t + delay``) and ``plan_loss`` (each message is lost with this probability, drawn
+    from the generator the env gives :meth:`reset` from its reset seed). A reader keeps the last
+    plan that reached it until a newer one arrives: a lost message leaves it flying an older plan.
+    With neither, :meth:`received` is the plan just published.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, delay: float = 0.0, loss: float = 0.0) -> None:
         self.plans: dict[str, Any] = {}
+        self.delay, self.loss = float(delay), float(loss)
+        self._in_flight: dict[str, list[tuple[float, Any]]] = {}
+        self._arrived: dict[str, Any] = {}
+        self._rng: Any = None
+        self.sent = self.lost = 0
+
+    @property
+    def link(self) -> bool:
+        """Whether messages are delayed or lost."""
+        return self.delay > 0 or self.loss > 0
+
+    def reset(self, rng: Any = None) -> None:
+        """Empty the board and the link for a new episode; ``rng`` (a NumPy generator) draws the losses."""
+        self.plans.clear()
+        self._in_flight.clear()
+        self._arrived.clear()
+        self._rng, self.sent, self.lost = rng, 0, 0
+
+    def publish(self, agent: str, plan: Any, t: float) -> None:
+        """``agent``'s new plan, sent at time ``t`` (s)."""
+        self.plans[agent] = plan
+        if not self.link:
+            return
+        self.sent += 1
+        if self.loss > 0:
+            if self._rng is None:
+                raise RuntimeError("PlanBoard.publish() on a lossy link before reset(rng)")
+            if self._rng.random() < self.loss:
+                self.lost += 1
+                return
+        self._in_flight.setdefault(agent, []).append((t + self.delay, plan))
+
+    def received(self, agent: str, t: float) -> Any:
+        """The newest plan of ``agent`` that has reached a reader by time ``t`` (None: none yet)."""
+        if not self.link:
+            return self.plans.get(agent)
+        queue = self._in_flight.get(agent)
+        while queue and queue[0][0] <= t + 1e-9:
+            self._arrived[agent] = queue.pop(0)[1]
+        return self._arrived.get(agent)
+
+    def withdraw(self, agent: str) -> None:
+        """``agent`` has no plan any more (its policy was reset): nothing of it is read from now on."""
+        self.plans.pop(agent, None)
+        self._in_flight.pop(agent, None)
+        self._arrived.pop(agent, None)
 
     def __repr__(self) -> str:
-        return f"PlanBoard(agents={sorted(self.plans)})"
+        link = f", delay={self.delay:g}, loss={self.loss:g}" if self.link else ""
+        return f"PlanBoard(agents={sorted(self.plans)}{link})"
 
 
 @dataclass(frozen=True)

@@ -273,7 +273,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self.odometry_noise = cfg.odometry_sigma
         self.metadata = {**self.metadata, "render_fps": int(round(self.control_rate))}
 
-        self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt)
+        self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt, control_dt=self.control_dt)
         self.actuation = Actuation(self.scenario.quadrotor, cfg.action_type)
         self._perception = Perception(self.sim, cfg.perception, cfg.overlap_grid, scene_depth=cfg.baseline_control)
         self.overlap, self._sfm, self._predicted = self._perception.overlap, self._perception.sfm, \
@@ -298,7 +298,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self.baseline_command = BaselineCommand(self.formation, self.scenario.baseline_range,
                                                 self.scenario.baseline_rate) if cfg.baseline_control else None
         self._description = EnvDescription(tuple(self.possible_agents), cfg.action_type, self.control_rate,
-                                           self.scenario.quadrotor, self._path, self.formation, PlanBoard(),
+                                           self.scenario.quadrotor, self._path, self.formation, PlanBoard(
+                                               self.scenario.disturbances.plan_delay, self.scenario.disturbances.plan_loss),
                                            self.scenario.camera, self.baseline_command)
         self._step_kernel_request = cfg.step_kernel
         self._bind_step()
@@ -331,6 +332,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         if seed is not None or self._np_random is None:
             self._np_random, self._np_random_seed = seeding.np_random(seed)
         self.sim.reset(self._np_random)
+        board = self._description.plans  # a lossy link draws from its own generator, seeded from this episode's
+        board.reset(np.random.default_rng(int(self._np_random.integers(2**63))) if board.loss > 0 else None)
         self.formation.reset()
         if self.baseline_command is not None:
             self.baseline_command.reset()

@@ -322,6 +322,8 @@ class CompiledStep:
             staged[:] = validate_actions(actions, agents)  # raises with the reason
             if not kernel.actuate():
                 raise RuntimeError("the step kernel refused actions that passed validation")
+        if sim.air is not None:  # the air's drag, held over the control step
+            sim.air.apply(sim.data)
         if self.needs_rate_loop:  # the rate loop reads the body rates every substep
             mujoco.mj_step(sim.model, sim.data)
             for _ in range(self.substeps - 1):

@@ -36,12 +36,15 @@ class PythonStep:
         sim, actuation = self.sim, self.actuation
         actions_array = validate_actions(actions, agents)
         if actuation.needs_rate_loop:  # the rate loop reads the body rates every substep
-            for _ in range(self.substeps):
+            for k in range(self.substeps):
                 rates = sim.data.qvel[sim.qvel_index[:, 3:]]
                 sim.set_all_rotor_thrusts(actuation.rotor_thrusts(actions_array, rates))
+                if k == 0:
+                    sim.apply_air()  # the air's drag, held over the control step
                 sim.step(1)
         else:
             sim.set_all_rotor_thrusts(actuation.rotor_thrusts(actions_array, None))
+            sim.apply_air()
             sim.step(self.substeps)
 
     def observe(self, overlap: float, weights: RewardWeights, safe_distance: float) -> tuple[np.ndarray, np.ndarray,

@@ -30,14 +30,19 @@ of wind bit for bit.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
+from flexrig_env.validation import Rule, validate
+
 ROTOR_DRAG_COEFFICIENT = 8.06428e-5  # N s / (m rad): RotorS, hummingbird.xacro
 MIN_CARRY_SPEED = 1.0  # m/s: the speed the frozen turbulence passes the rig at, at least
 FEET = 0.3048  # m
+MAX_AIR_SPEED = 50.0  # m/s: a storm; more is a unit mistake (and far beyond what a 0.5 kg drone flies in)
+MAX_TIME = 86400.0  # s: as a scenario's longest duration
 
 
 @dataclass(frozen=True)
@@ -48,15 +53,15 @@ class Gust:
     duration: float
     speed: tuple[float, float, float]
 
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "start": (lambda v: 0 <= v <= MAX_TIME, f"a time in [0, {MAX_TIME:g}] s"),
+        "duration": (lambda v: 0 < v <= MAX_TIME, f"a duration in (0, {MAX_TIME:g}] s"),
+        "speed": (lambda v: all(abs(c) <= MAX_AIR_SPEED for c in v),
+                  f"3 finite numbers within {MAX_AIR_SPEED:g} m/s (world frame)"),
+    }
+
     def __post_init__(self) -> None:
-        speed = tuple(float(v) for v in np.asarray(self.speed, dtype=float).reshape(-1))
-        if len(speed) != 3 or not all(math.isfinite(v) for v in speed):
-            raise ValueError(f"gust speed = {self.speed!r}: expected 3 finite numbers (m/s)")
-        if not (math.isfinite(self.start) and self.start >= 0):
-            raise ValueError(f"gust start = {self.start!r}: expected a time >= 0 (s)")
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"gust duration = {self.duration!r}: expected a duration > 0 (s)")
-        object.__setattr__(self, "speed", speed)
+        validate(self, self._RULES)
 
     def at(self, t: float) -> np.ndarray:
         """The gust's air velocity (m/s) at ``t``."""
@@ -187,11 +192,11 @@ def dryden_psd(component: int, omega: np.ndarray, sigma: float, length: float, s
 
 def rotor_drag(rotor_speeds: np.ndarray, body_z: np.ndarray, air_velocity: np.ndarray,
                coefficient: float = ROTOR_DRAG_COEFFICIENT) -> np.ndarray:
-    """The drag force (N, world) on a drone whose rotors spin at ``rotor_speeds`` (rad/s, any
-    shape) with body z axis ``body_z`` (unit, world), moving at ``air_velocity`` relative to the air
-    (its velocity minus the wind's): ``-sum_i Omega_i c v_perp``, ``v_perp`` the part of the air
-    velocity across the rotor discs (their axis is the body z)."""
+    """The drag force (N, world) on a drone whose rotors spin at ``rotor_speeds`` (rad/s, the last
+    axis its rotors) with body z axis ``body_z`` (unit, world), moving at ``air_velocity`` relative
+    to the air (its velocity minus the wind's): ``-sum_i Omega_i c v_perp``, ``v_perp`` the part of
+    the air velocity across the rotor discs (their axis is the body z). Leading axes are drones."""
     z = np.asarray(body_z, dtype=float)
     v = np.asarray(air_velocity, dtype=float)
-    across = v - (v @ z) * z
-    return -float(np.sum(np.abs(rotor_speeds))) * coefficient * across
+    across = v - np.sum(v * z, axis=-1, keepdims=True) * z
+    return -(coefficient * np.sum(np.abs(rotor_speeds), axis=-1))[..., None] * across

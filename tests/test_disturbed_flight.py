@@ -1,0 +1,240 @@
+"""The [disturbances] table in flight: wind, weak rotors, motor lag and the plan link change the
+flight in the documented direction, seeded; offset-free MPC and the integral reference controller
+hold the formation through them (the issue's targets on the paper's experiment, shortened)."""
+
+import pickle
+import re
+
+import numpy as np
+import pytest
+from helpers import hover_action
+
+import flexrig_env
+from flexrig_env.controllers import MPCPolicy, ReferenceController
+from flexrig_env.controllers.mpc import MPCConfig
+from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
+from flexrig_env.disturbances import Disturbances, Gust, RotorEfficiency
+from flexrig_env.envs.description import PlanBoard
+from flexrig_env.metrics import FlightRecorder, formation_metrics
+from flexrig_env.scenario import Scenario, builtin_scenario, tomllib
+
+GUSTY = Disturbances(wind=(1.0, 2.0, 0.0), turbulence=1.0, gusts=(Gust(0.5, 1.0, (0.0, 0.0, 1.0)),))
+
+
+def env_with(disturbances: Disturbances, scenario: Scenario | None = None, **kwargs):
+    sc = (scenario or Scenario()).replace(disturbances=disturbances)
+    return flexrig_env.parallel_env(scenario=sc, perception=None, **kwargs)
+
+
+def open_loop(env, steps: int, seed: int = 0) -> np.ndarray:
+    """The leader held at hover thrust, the follower's rotors off: the leader's qpos per step."""
+    env.reset(seed=seed)
+    hover = hover_action(env)
+    off = env.actuation.action_from_inputs([0.0, 0.0, 0.0, 0.0]).astype(np.float32)
+    rows = []
+    for _ in range(steps):
+        env.step({"leader": hover, "follower": off})
+        rows.append(env.data.qpos[env.sim.handles["leader"].qpos].copy())
+    return np.array(rows)
+
+
+def test_still_air_is_the_model_without_the_table():
+    env = env_with(Disturbances())
+    assert env.sim.air is None and env.model.na == 0
+    assert np.all(env.model.actuator_gainprm[:, 0] == 1.0) and np.all(env.model.actuator_dyntype == 0)
+    assert not env.description.plans.link and not Disturbances().active
+    np.testing.assert_array_equal(open_loop(env, 50), open_loop(env_with(Disturbances()), 50))
+
+
+def test_wind_from_plus_y_pushes_a_hovering_drone_toward_minus_y():
+    still = open_loop(env_with(Disturbances()), 200)
+    windy_env = env_with(Disturbances(wind=(0.0, -3.0, 0.0)))  # the air moves toward -y: wind from +y
+    windy = open_loop(windy_env, 200)
+    drift = windy[-1, 1] - still[-1, 1]
+    assert drift < -0.1  # 2 s of 0.39 m/s^2 at the start: about 0.6 m, less as it picks up speed
+    assert abs(windy[-1, 0] - still[-1, 0]) < 0.02  # nothing along x
+    np.testing.assert_array_equal(windy_env.sim.air_velocity, [0.0, -3.0, 0.0])
+
+
+def test_a_weak_rotor_rolls_and_yaws_the_drone():
+    from flexrig_env.rotations import euler_from_quat
+
+    weak = Disturbances(rotor_efficiency=RotorEfficiency(leader=(1.0, 1.0, 1.0, 0.8)))
+    env = env_with(weak)
+    assert env.model.actuator_gainprm[env.sim.handles["leader"].actuators[3], 0] == pytest.approx(0.8)
+    still = np.array([euler_from_quat(q[3:]) for q in open_loop(env_with(Disturbances()), 30)])
+    faulty = np.array([euler_from_quat(q[3:]) for q in open_loop(env, 30)])
+    change = faulty[-1] - faulty[0]
+    assert np.abs(still[-1] - still[0]).max() < 1e-9  # the start's yaw noise stays as it was
+    assert np.hypot(change[0], change[1]) > 0.05  # the lost thrust tips it
+    assert abs(change[2]) > 1e-3  # and its lost drag torque yaws it
+
+
+def test_a_motor_lag_is_a_first_order_response_of_the_thrust():
+    tau = 0.05
+    env = env_with(Disturbances(motor_time_constant=tau))
+    env.reset(seed=0)
+    hover = env.scenario.quadrotor.hover_thrust / 4
+    leader = env.sim.handles["leader"].actuators
+    np.testing.assert_allclose(env.data.act[env.model.actuator_actadr[leader]], hover)  # airborne: spinning
+    follower = env.sim.handles["follower"].actuators
+    assert np.all(env.data.act[env.model.actuator_actadr[follower]] == 0.0)  # on the floor: still
+    full = env.actuation.action_from_inputs([4 * hover * 1.2, 0.0, 0.0, 0.0]).astype(np.float32)
+    steps = int(round(tau / env.control_dt))
+    for _ in range(steps):
+        env.step({"leader": full, "follower": full})
+    response = env.data.act[env.model.actuator_actadr[follower]] / env.data.ctrl[follower]
+    np.testing.assert_allclose(response, 1.0 - np.exp(-1.0), rtol=0.02)  # 63% after one time constant
+
+
+def test_one_seed_gives_one_disturbed_trajectory_bit_for_bit_on_both_step_paths():
+    d = Disturbances(wind=(0.0, 3.0, 0.0), turbulence=1.0, plan_loss=0.3, plan_delay=0.05)
+    runs = {}
+    for kernel in ("c", "python"):
+        for seed in (3, 3, 4):
+            env = env_with(d, step_kernel=kernel)
+            pol = {a: ReferenceController(env, a, integral_gain=DISTURBANCE_INTEGRAL_GAIN) for a in env.possible_agents}
+            obs, infos = env.reset(seed=seed)
+            rows = []
+            for _ in range(150):
+                obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+                rows.append(np.concatenate([env.data.qpos, env.sim.air_velocity]))
+            runs.setdefault(kernel, []).append(np.array(rows))
+    for a, b, c in runs.values():
+        np.testing.assert_array_equal(a, b)
+        assert np.abs(a[:, -3:] - c[:, -3:]).max() > 0.05  # another seed, another gust of wind
+    np.testing.assert_allclose(runs["c"][0], runs["python"][0], atol=1e-9)
+
+
+def test_the_turbulence_leaves_the_reset_seeds_other_draws_alone():
+    """Turbulence draws from its own generator: the initial poses of a seed do not change with it."""
+    a, b = env_with(Disturbances()), env_with(GUSTY)
+    a.reset(seed=11)
+    b.reset(seed=11)
+    np.testing.assert_array_equal(a.data.qpos, b.data.qpos)
+
+
+def test_the_plan_link_delays_and_loses_messages():
+    board = PlanBoard(delay=0.1)
+    board.reset()
+    board.publish("leader", "plan-0", 0.0)
+    assert board.plans["leader"] == "plan-0" and board.received("leader", 0.05) is None
+    board.publish("leader", "plan-1", 0.07)
+    assert board.received("leader", 0.1) == "plan-0" and board.received("leader", 0.17) == "plan-1"
+
+    lossy = PlanBoard(loss=1.0)
+    with pytest.raises(RuntimeError, match="before reset"):
+        lossy.publish("leader", "x", 0.0)
+    lossy.reset(np.random.default_rng(0))
+    lossy.publish("leader", "x", 0.0)
+    assert lossy.received("leader", 1.0) is None and (lossy.sent, lossy.lost) == (1, 1)
+
+
+def test_plan_loss_freezes_the_followers_copy_of_the_plan():
+    env = env_with(Disturbances(plan_loss=0.5), scenario=builtin_scenario("paper_in_formation"), max_cycles=150)
+    pol = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    board = env.description.plans
+    stale = 0
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+        held = board.received("leader", env.sim.time)
+        stale += held is not None and held is not board.plans["leader"]
+    assert 0 < board.lost < board.sent and stale > 0
+    again = env_with(Disturbances(plan_loss=0.5), scenario=builtin_scenario("paper_in_formation"), max_cycles=150)
+    pol = {a: MPCPolicy(again, a) for a in again.possible_agents}
+    obs, infos = again.reset(seed=0)
+    while again.agents:
+        obs, _, _, _, infos = again.step({a: pol[a].act(obs[a], infos[a]) for a in again.agents})
+    assert again.description.plans.lost == board.lost  # the losses are drawn from the reset seed
+
+
+def test_a_disturbed_env_pickles_and_flies_on_identically():
+    env = env_with(GUSTY)
+    env.reset(seed=5)
+    hover = hover_action(env)
+    for _ in range(20):
+        env.step({"leader": hover, "follower": hover})
+    copy = pickle.loads(pickle.dumps(env))
+    for e in (env, copy):
+        for _ in range(20):
+            e.step({"leader": hover, "follower": hover})
+    np.testing.assert_array_equal(env.data.qpos, copy.data.qpos)
+
+
+def test_the_table_round_trips_and_names_bad_values():
+    sc = Scenario(disturbances=Disturbances(wind=(2.0, 0.0, 0.0), turbulence=0.5,
+                                            gusts=(Gust(15.0, 2.0, (0.0, 3.0, 0.0)),),
+                                            rotor_efficiency=RotorEfficiency(follower=(1.0, 1.0, 1.0, 0.8))))
+    text = sc.to_toml()
+    assert "gusts = [{ start = 15.0, duration = 2.0, speed = [0.0, 3.0, 0.0] }]" in text
+    assert Scenario.from_dict(tomllib.loads(text)) == sc
+    partial = Scenario.from_dict({"disturbances": {"rotor_efficiency": {"follower": [1, 1, 1, 0.8]}}})
+    assert partial.disturbances.rotor_efficiency.leader == (1.0, 1.0, 1.0, 1.0)
+    bad = {"disturbances": {"plan_loss": 1.5, "gusts": [{"start": -1.0, "duration": 1.0, "speed": [0, 1, 0]},
+                                                        {"start": 1.0}],
+                            "rotor_efficiency": {"follower": [1, 1, 1, 2]}, "motor_time_constant": -0.1}}
+    with pytest.raises(ValueError) as err:
+        Scenario.from_dict(bad)
+    message = str(err.value)
+    for part in ("disturbances.plan_loss = 1.5", "disturbances.gusts[0].start = -1.0",
+                 "missing key 'disturbances.gusts[1].duration'", "disturbances.rotor_efficiency.follower",
+                 "disturbances.motor_time_constant = -0.1"):
+        assert part in message, part
+    with pytest.raises(ValueError, match=re.escape("unknown key 'disturbances.wnd'")):
+        Scenario.from_dict({"disturbances": {"wnd": [1, 0, 0]}})
+
+
+def _flight(disturbances: Disturbances, policies, seed: int = 0, steps: int = 1500):
+    env = env_with(disturbances, max_cycles=steps)
+    pol = {a: policies(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=seed)
+    rec = FlightRecorder()
+    rec.record(infos)
+    while env.agents:
+        obs, _, term, _, infos = env.step({a: pol[a].act(obs[a], infos[a]) for a in env.agents})
+        rec.record(infos)
+    crashed = any(term.values())
+    return crashed, formation_metrics(rec.arrays()), pol
+
+
+def robust_mpc(env, agent):
+    return MPCPolicy(env, agent, config=MPCConfig.for_disturbances())
+
+
+def test_offset_free_mpc_holds_the_formation_in_side_wind_and_turbulence():
+    """The issue's wind target (3 m/s from the side, turbulence 1 m/s) on 15 s of the paper's flight."""
+    crashed, m, pol = _flight(Disturbances(wind=(0.0, 3.0, 0.0), turbulence=1.0), robust_mpc)
+    assert not crashed and m["time_to_formation"] is not None
+    assert m["baseline_rmse"] <= 0.05
+    assert max(m["roll_mad"], m["pitch_mad"], m["yaw_mad"]) <= 0.02
+    # the leader's estimate holds the drag the wind exerts: toward +y, 0.067 N per m/s on 0.51 kg
+    d = np.asarray(pol["leader"].last_info["disturbance"])
+    assert 0.2 < d[1] < 0.8 and abs(d[0]) < 0.3
+
+
+def test_offset_free_mpc_flies_a_follower_with_a_weak_rotor_and_a_lossy_link():
+    crashed, m, _ = _flight(Disturbances(rotor_efficiency=RotorEfficiency(follower=(1.0, 1.0, 1.0, 0.8))),
+                            robust_mpc)
+    assert not crashed and m["baseline_rmse"] is not None and m["baseline_rmse"] <= 0.10
+    crashed, m, _ = _flight(Disturbances(plan_delay=0.1, plan_loss=0.2), robust_mpc)
+    assert not crashed and m["time_to_formation"] is not None
+
+
+def test_the_observer_is_what_holds_the_weak_rotor():
+    """Without the observer and the floor term, the weak rotor tips the follower into the floor
+    at take-off (the default MPC's figures are still-air ones)."""
+    crashed, _, _ = _flight(Disturbances(rotor_efficiency=RotorEfficiency(follower=(1.0, 1.0, 1.0, 0.8))),
+                            MPCPolicy, steps=200)
+    assert crashed
+
+
+def test_integral_action_removes_the_reference_controllers_wind_offset():
+    wind = Disturbances(wind=(0.0, 3.0, 0.0))
+    _, plain, _ = _flight(wind, ReferenceController)
+    _, integral, _ = _flight(wind, lambda env, a: ReferenceController(env, a, integral_gain=DISTURBANCE_INTEGRAL_GAIN))
+    # without it the wind holds the follower outside the formation's tolerance; the leader off its path
+    assert plain["time_to_formation"] is None and integral["time_to_formation"] is not None
+    assert integral["leader_path_rmse_after_formation"] < 0.5 * plain["leader_path_rmse"]
+    with pytest.raises(ValueError, match="integral_gain"):
+        ReferenceController(env_with(Disturbances()), "leader", integral_gain=-1.0)

@@ -7,7 +7,8 @@ Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``benchmarks/results/env_throughput.json``, ``<!-- predicted-table -->`` from
 ``benchmarks/results/predicted_map.json`` (and ``env_throughput_predicted.json``) and
 ``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json`` and ``<!-- colmap-table -->``
-from ``benchmarks/results/colmap_compare.json``.
+from ``benchmarks/results/colmap_compare.json``, ``<!-- disturbance-table -->`` from
+``benchmarks/results/disturbance_targets.json``.
 """
 
 from __future__ import annotations
@@ -251,6 +252,36 @@ def colmap_table(c: dict) -> str:
                                "pipeline's wall time is the whole flight: simulation, rendering and the pipeline.")
 
 
+DISTURBANCE_CASES = (("still_air", "still air"), ("wind_3_turbulence_1", "3 m/s side wind + 1 m/s turbulence"),
+                     ("follower_rotor_80", "one follower rotor at 80%"),
+                     ("plan_delay_0.1_loss_0.2", "plan delayed 0.1 s, 20% lost"),
+                     ("motor_lag_20ms", "20 ms motor lag (no target)"))
+DISTURBANCE_CONTROLLERS = (("mpc", "offset-free NMPC (`MPCConfig.for_disturbances()`)"),
+                           ("mpc_still_air", "default NMPC"),
+                           ("reference", "reference controller + integral"))
+
+
+def disturbance_table(d: dict) -> str:
+    """The issue's disturbance targets on the paper's experiment (benchmarks/disturbance_targets.py)."""
+    lines = ["| case | controller | crashes | formation reached | baseline RMSE median / max | "
+             "largest attitude difference | target |", "|---|---|---|---|---|---|---|"]
+    for case, label in DISTURBANCE_CASES:
+        for controller, name in DISTURBANCE_CONTROLLERS:
+            e = d["summary"].get(controller, {}).get(case)
+            if e is None:
+                continue
+            rmse = "n/a" if e["baseline_rmse_median"] is None else \
+                f"{1000 * e['baseline_rmse_median']:.1f} / {1000 * e['baseline_rmse_max']:.1f} mm"
+            att = "n/a" if e["attitude_mad_max"] is None else f"{e['attitude_mad_max']:.4f} rad"
+            target = "-" if "target" not in e else ("met" if e["target"]["met"] else "not met")
+            n = e["flights"]
+            lines.append(f"| {label} | {name} | {e['crashes']}/{n} | {e['formation_reached']}/{n} | {rmse} | {att} "
+                         f"| {target} |")
+    return "\n".join(lines) + (f"\n\n{len(d['seeds'])} seeds ({d['seeds'][0]}-{d['seeds'][-1]}) of the "
+                               f"{d['duration_s']:g} s flight per row; {d['wall_s'] / 60:.0f} min on "
+                               f"{d['machine'].get('cores', 2)} cores (2 processes).")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -275,6 +306,9 @@ def main() -> None:
     colmap = ROOT / "benchmarks/results/colmap_compare.json"
     if colmap.exists():
         text = fill(text, "colmap-table", colmap_table(json.loads(colmap.read_text())))
+    disturbances = ROOT / "benchmarks/results/disturbance_targets.json"
+    if disturbances.exists():
+        text = fill(text, "disturbance-table", disturbance_table(json.loads(disturbances.read_text())))
     atomic_write_text(readme, text)
     print("updated", readme)
 

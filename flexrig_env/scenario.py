@@ -27,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 
 from flexrig_env.disturbances.table import Disturbances
+from flexrig_env.sensors.table import Sensors
 from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
@@ -246,8 +247,6 @@ class Scenario:
     """A complete mission: world, drones, cameras, path, baseline, start, duration.
 
     ``baseline`` is the paper's Dy (m): the follower's desired lateral offset from the leader.
-    ``odometry_noise`` (m) is the standard deviation of the noise on the baseline length that the
-    structure-from-motion pipeline takes from odometry as its scale (the paper's external source).
     ``baseline_schedule`` optionally changes it during flight: ``((t0, dy0), (t1, dy1), ...)`` holds
     ``dy_k`` from ``t_k`` on (piecewise constant), ``baseline`` before the first entry.
     ``baseline_range`` (m) and ``baseline_rate`` (m/s) bound a baseline that the leader commands
@@ -255,7 +254,11 @@ class Scenario:
     onto the range, and the slot moves toward it at most at the rate.
     ``disturbances`` (:class:`~flexrig_env.disturbances.Disturbances`, the ``[disturbances]``
     table; ``docs/scenarios.md``): wind, turbulence, gusts, motor lag, damaged rotors, a delayed or
-    lossy plan link; all off by default.
+    lossy plan link; all off by default. ``sensors`` (:class:`~flexrig_env.sensors.Sensors`, the
+    ``[sensors]`` table): the odometry the structure-from-motion pipeline takes its poses and scale
+    from (the paper's external source: exact, or a drifting VIO), lost frames, image noise and
+    blur; off by default. The old top-level ``odometry_noise`` key is read as
+    ``sensors.baseline_noise`` (with a ``FutureWarning`` that says so).
 
     Construction refuses what cannot be flown (:mod:`flexrig_env.scenario_checks`): a baseline at
     which the rotors touch, a start outside the flight volume, inside a cube or on the partner, a
@@ -266,7 +269,6 @@ class Scenario:
     name: str = "paper_sinusoid"
     duration: float = 40.0
     baseline: float = 1.0
-    odometry_noise: float = 0.0
     baseline_schedule: tuple[tuple[float, float], ...] = ()
     baseline_range: tuple[float, float] = (0.6, 4.0)
     baseline_rate: float = 0.5
@@ -277,12 +279,12 @@ class Scenario:
     quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
     camera: CameraParams = field(default_factory=CameraParams)
     disturbances: Disturbances = field(default_factory=Disturbances)
+    sensors: Sensors = field(default_factory=Sensors)
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "name": (lambda v: 0 < len(v) <= 200 and v.isprintable(), "a non-empty printable string"),
         "duration": (lambda v: 0 < v <= MAX_DURATION, f"a finite duration in (0, {MAX_DURATION:g}] seconds"),
         "baseline": (_positive, "a finite number > 0 metres"),
-        "odometry_noise": (_non_negative, "a finite number >= 0 metres"),
         "baseline_schedule": (lambda s: all(dy > 0 and t >= 0 for t, dy in s),
                               "(time >= 0 s, baseline > 0 m) pairs of finite numbers"),
         "baseline_range": (lambda r: 0 < r[0] < r[1], "(lowest, highest): 2 finite numbers, 0 < lowest < highest (m)"),
@@ -338,7 +340,7 @@ class Scenario:
                 the value and what was expected: an unknown key, a value of the wrong type, a value
                 out of range, a scenario that cannot be flown.
         """
-        return from_plain(cls, data, "")
+        return from_plain(cls, _renamed_keys(data), "")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
@@ -356,6 +358,26 @@ class Scenario:
 
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
+
+
+def _renamed_keys(data: Any) -> Any:
+    """``data`` with the keys that moved read at their new place (a warning names each)."""
+    if not isinstance(data, dict) or "odometry_noise" not in data:
+        return data
+    import warnings
+
+    data = dict(data)
+    noise = data.pop("odometry_noise")
+    sensors = data.get("sensors")
+    sensors = dict(sensors) if isinstance(sensors, dict) else {}
+    if "baseline_noise" in sensors and sensors["baseline_noise"] != noise:
+        raise ConfigError([Problem("odometry_noise", noise, "", text=(
+            f"odometry_noise = {noise!r} and sensors.baseline_noise = {sensors['baseline_noise']!r}: odometry_noise "
+            "is the old name of sensors.baseline_noise; give one"))])
+    warnings.warn("the scenario key 'odometry_noise' is now 'sensors.baseline_noise' (read as that)", FutureWarning,
+                  stacklevel=3)
+    data["sensors"] = {**sensors, "baseline_noise": noise}
+    return data
 
 
 # -- built-in scenarios (flexrig_env.missions) --------------------------------------------------

@@ -115,6 +115,12 @@ class RigEnvBase:
     def _overlap_value(self, value: float) -> None:
         self._perception.overlap_value = value
 
+    def map_report(self) -> dict | None:
+        """With ``perception="sfm"``: the map against the truth as built and after one rigid
+        alignment of the keyframe poses, the odometry's drift and the skipped frames
+        (:meth:`~flexrig_env.envs.sfm_task.SfMTask.report`); else None."""
+        return None if self._sfm is None else self._sfm.report(self.sim.world)
+
     @property
     def predicted(self):
         """The predicted map's task (:class:`~flexrig_env.envs.predicted_task.PredictedTask`: the map

@@ -114,7 +114,7 @@ class EnvConfig:
     @property
     def odometry_sigma(self) -> float:
         """``odometry_noise``, or the scenario's."""
-        return float(self.scenario.odometry_noise if self.odometry_noise is None else self.odometry_noise)
+        return float(self.scenario.sensors.baseline_noise if self.odometry_noise is None else self.odometry_noise)
 
 
 

@@ -343,7 +343,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self._failures = dict.fromkeys(self.possible_agents)
         if isinstance(self._stepper, CompiledStep):
             self._stepper.reset(self.reward_weights, self.safe_distance)
-        self._perception.reset()
+        self._perception.reset(self._np_random)
         self._camera_tick()
         obs_array, info, _ = self._compute()
         obs, _, infos = self._package(obs_array, info, dict.fromkeys(self.possible_agents))

@@ -33,7 +33,7 @@ class Perception:
     def __init__(self, sim, mode: str | None, overlap_grid: tuple[int, int], scene_depth: bool = False) -> None:
         camera = sim.camera_model
         self.overlap = GeometricOverlap(sim.model, camera, overlap_grid) if mode in ("geometric", "sfm") else None
-        self.sfm = SfMTask(camera.K, camera.dist) if mode == "sfm" else None
+        self.sfm = SfMTask(camera.K, camera.dist, sim.scenario.sensors) if mode == "sfm" else None
         self.predicted = PredictedTask(sim) if mode in ("sfm", "predicted") else None
         # 24 rays a tick, a fifth of the predicted map's cost: only where a baseline is decided on it
         self.scene_depth = SceneDepth(sim.model, camera) if self.predicted is not None and scene_depth else None
@@ -44,10 +44,12 @@ class Perception:
     def needs_images(self) -> bool:
         return self.sfm is not None
 
-    def reset(self) -> None:
-        for task in (self.sfm, self.predicted):
-            if task is not None:
-                task.reset()
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """A new episode; ``rng`` (the env's generator) seeds the sensors' own generator when they draw."""
+        if self.sfm is not None:
+            self.sfm.reset(rng)
+        if self.predicted is not None:
+            self.predicted.reset()
 
     def camera_tick(self, sim, kernel, offset: np.ndarray, images: dict[str, np.ndarray], rng: np.random.Generator,
                     odometry_noise: float) -> None:

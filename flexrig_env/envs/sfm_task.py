@@ -2,8 +2,11 @@
 
 With ``perception="sfm"`` the env hands every camera tick to :meth:`SfMTask.camera_tick`. The
 pipeline runs once the drones fly in formation (the paper activates the sensor then) with odometry
-as the paper's external scale source, made explicit: the true camera poses, the baseline length
-perturbed by ``odometry_noise``. It yields the ``coverage`` and ``match_overlap`` reward terms and
+as the paper's external scale source, made explicit: the camera poses and the baseline length
+between them from the scenario's ``[sensors]`` odometry (exact: the truth; ``"vio"``: each
+drone's drifting estimate, :class:`~flexrig_env.sensors.VioOdometry`), the length perturbed by
+``odometry_noise``; its frames through the cameras' sensor model (lost frames, noise, blur:
+:class:`~flexrig_env.sensors.CameraSensor`). It yields the ``coverage`` and ``match_overlap`` reward terms and
 the ``infos[agent]["map"]`` summary.
 """
 
@@ -13,7 +16,15 @@ from typing import Any
 
 import numpy as np
 
+import mujoco
+
+from flexrig_env.assets.world import AGENTS, WORLD_GROUP
+from flexrig_env.perception.bundle import rotation_vector
+from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.pipeline import SfMPipeline
+from flexrig_env.sensors import CameraSensor, Sensors, VioOdometry
+
+WORLD_ONLY = np.array([int(g == WORLD_GROUP) for g in range(6)], dtype=np.uint8)  # mj_ray's geom groups
 
 # New map voxels in one keyframe that earn the full coverage term: on the paper's flight a keyframe
 # adds about 480 on average (features and block matching, merged along rays), the first ones
@@ -35,37 +46,104 @@ def map_returns(sfm: SfMTask | None, predicted) -> tuple[dict[str, float] | None
 
 class SfMTask:
     """The SfM pipeline of one env (``pipeline``, new at every :meth:`reset`), its reward terms
-    (``terms``) and its map summary (``info``)."""
+    (``terms``) and its map summary (``info``), fed through the scenario's ``sensors``."""
 
-    def __init__(self, K: np.ndarray, dist: np.ndarray) -> None:
+    def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None) -> None:
         self.K, self.dist = K, dist
+        self.sensors = sensors or Sensors()
+        self.vio = VioOdometry(self.sensors, AGENTS) if self.sensors.odometry == "vio" else None
+        self.camera = CameraSensor(self.sensors, float(K[0, 0])) if self.sensors.active else None
         self.pipeline: SfMPipeline | None = None
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info: dict[str, Any] = {}
+        self.keyframe_poses: list[tuple[CameraPose, CameraPose]] = []
+        self._last_tick: float | None = None
 
-    def reset(self) -> None:
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """A new map. With sensors that draw (a drift, lost frames, noise), one draw from ``rng`` (the
+        env's generator) seeds their own generator; exact sensors leave ``rng`` untouched."""
         self.pipeline = SfMPipeline(self.K, self.dist)
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
+        self.keyframe_poses = []  # (true, estimated) left camera pose of each keyframe
+        self._last_tick = None
+        if self.sensors.active:
+            own = np.random.default_rng(int((rng or np.random.default_rng()).integers(2**63)))
+            if self.vio is not None:
+                self.vio.reset(own)
+            self.camera.reset(own)
 
     def camera_tick(self, sim, gate_open: bool, images: dict[str, np.ndarray], rng: np.random.Generator,
                     odometry_noise: float) -> None:
         """One camera tick: ``gate_open``: the follower in formation now
-        (:func:`~flexrig_env.formation.formation_gate`); ``rng`` draws the odometry noise (the env's
+        (:func:`~flexrig_env.formation.formation_gate`); ``rng`` draws the baseline's noise (the env's
         generator, so that an episode repeats from its seed)."""
+        if self.vio is not None:  # the odometry drifts from the start, flying in formation or not
+            now = sim.time
+            self.vio.step(0.0 if self._last_tick is None else now - self._last_tick)
+            self._last_tick = now
         if not gate_open:
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
             return
-        pl, pf = sim.camera_pose("leader"), sim.camera_pose("follower")
+        sfm = self.pipeline
+        true_l, true_f = sim.camera_pose("leader"), sim.camera_pose("follower")
+        if self.camera is not None and (self.camera.dropped() | self.camera.dropped()):  # both drawn, always
+            res = sfm.skip("frame dropped")
+            self._summarise(res)
+            return
+        left, right = images["leader"], images["follower"]
+        if self.camera is not None and self.sensors.images:
+            left, right = (self.camera.deliver(images[a], *camera_motion(sim, a, pose))
+                           for a, pose in (("leader", true_l), ("follower", true_f)))
+        pl, pf = true_l, true_f
+        if self.vio is not None:  # the poses and the scale the rig believes in
+            pl, pf = self.vio.estimate("leader", true_l), self.vio.estimate("follower", true_f)
         baseline = float(np.linalg.norm(pf.position - pl.position))
         if odometry_noise > 0:
             baseline = max(1e-3, baseline + float(rng.normal(0.0, odometry_noise)))
+        res = sfm.process(left, right, pl, baseline, right_pose=pf)
+        if res.keyframe:
+            self.keyframe_poses.append((true_l, pl))
+        self._summarise(res)
+
+    def _summarise(self, res) -> None:
         sfm = self.pipeline
-        res = sfm.process(images["leader"], images["follower"], pl, baseline, right_pose=pf)
         coverage = min(1.0, res.new_voxels / COVERAGE_VOXELS) if res.keyframe else 0.0
         if res.reconstruction is not None:
             self.info["match_overlap"] = min(1.0, res.inliers / max(1, sfm.n_features))
         self.terms = {"coverage": coverage, "match_overlap": self.info["match_overlap"]}
         self.info.update({"points": res.map_points, "keyframes": sfm.keyframes, "last_reason": res.reason,
                           "keyframe": res.keyframe, "new_voxels": res.new_voxels})
+
+    def report(self, world) -> dict[str, Any]:
+        """The map against the truth two ways: as built (``world_frame``: what the rig believes, the
+        odometry's drift included) and after one rigid alignment of the keyframes' estimated camera
+        poses to the true ones (``aligned``, ETH3D and Tanks-and-Temples style); the odometry's
+        drift and the frames skipped, by reason."""
+        from flexrig_env.perception.evaluation import map_report, rigid_alignment
+
+        voxels = self.pipeline.map
+        out: dict[str, Any] = {"world_frame": map_report(voxels, world)}
+        rotation, shift = rigid_alignment([e for _, e in self.keyframe_poses], [t for t, _ in self.keyframe_poses])
+        out["aligned"] = map_report(voxels, world, transform=(rotation, shift))
+        out["alignment"] = {"rotation_deg": float(np.degrees(np.linalg.norm(rotation_vector(rotation)))),
+                            "translation_m": float(np.linalg.norm(shift)), "keyframes": len(self.keyframe_poses)}
+        out["odometry"] = {"mode": self.sensors.odometry,
+                           "drift": self.vio.drift() if self.vio is not None else None}
+        out["skipped_frames"] = dict(self.pipeline.skipped)
+        out["frames"] = self.pipeline.frames
+        return out
+
+
+def camera_motion(sim, agent: str, pose: CameraPose) -> tuple[np.ndarray, np.ndarray, float]:
+    """``agent``'s camera velocity (m/s) and rates (rad/s) in its own (OpenCV) frame, and the depth
+    of the surface on its optical axis (m; 100 m when it sees none)."""
+    h = sim.handles[agent]
+    qvel = sim.data.qvel[h.qvel]
+    body = sim.data.xmat[h.body].reshape(3, 3)
+    velocity = pose.rotation.T @ qvel[:3]  # the body's: the camera sits 11 cm off its centre
+    rates = pose.rotation.T @ (body @ qvel[3:])
+    geomid = np.zeros(1, np.int32)
+    depth = mujoco.mj_ray(sim.model, sim.data, pose.position, pose.rotation[:, 2], WORLD_ONLY, 1, -1, geomid)
+    return velocity, rates, (depth if depth > 0 else 100.0)

@@ -24,14 +24,41 @@ def map_accuracy(points: np.ndarray, world: WorldGeometry, taus: tuple[float, ..
             **{f"precision_{int(round(t * 100))}cm": float((d <= t).mean()) for t in taus}}
 
 
-def map_report(voxel_map, world: WorldGeometry, keyframes: int | None = None) -> dict:
+def map_report(voxel_map, world: WorldGeometry, keyframes: int | None = None, transform=None) -> dict:
     """:func:`map_accuracy` of every voxel of a :class:`~flexrig_env.perception.map.VoxelMap`, with
-    the same for its confirmed part (voxels seen by two or more keyframes) under ``"confirmed"``."""
+    the same for its confirmed part (voxels seen by two or more keyframes) under ``"confirmed"``;
+    ``transform`` (R, t) moves the map (``R p + t``) first."""
     points = voxel_map.points
+    if transform is not None:
+        points = points @ np.asarray(transform[0]).T + np.asarray(transform[1])
     report = {**map_accuracy(points, world), "confirmed": map_accuracy(points[voxel_map.confirmed(2)], world)}
     if keyframes is not None:
         report["keyframes"] = int(keyframes)
     return report
+
+
+ROTATION_WEIGHT = 1.0  # m²: one radian of camera attitude weighs as one metre of camera position
+
+
+def rigid_alignment(estimated: list, true: list) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation R and translation t that best move the ``estimated`` camera poses onto the
+    ``true`` ones (:class:`~flexrig_env.perception.camera.CameraPose` lists): least squares over
+    the centres, ``|R c_e + t - c_t|^2``, and the orientations, ``ROTATION_WEIGHT |R R_e - R_t|_F^2``
+    (a rig flying along a line constrains the roll about it by the attitudes alone): Kabsch's
+    solution of the summed cross-covariance. No scale: the rig's scale is its baseline. Identity
+    for fewer than one pose."""
+    if not estimated:
+        return np.eye(3), np.zeros(3)
+    ce = np.array([p.position for p in estimated])
+    ct = np.array([p.position for p in true])
+    me, mt = ce.mean(axis=0), ct.mean(axis=0)
+    h = (ce - me).T @ (ct - mt)
+    for e, t in zip(estimated, true):
+        h = h + ROTATION_WEIGHT * (np.asarray(e.rotation) @ np.asarray(t.rotation).T)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return rotation, mt - rotation @ me
 
 
 def relative_pose_error(R_est: np.ndarray, t_est: np.ndarray, R_true: np.ndarray,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -150,6 +150,7 @@ class SfMPipeline:
         self._last_dense: DenseCloud | None = None  # the dense cloud of the last _integrate
         self.frames = 0
         self.keyframes = 0
+        self.skipped: Counter[str] = Counter()  # frames not used, by reason (a lost frame, a bad image, bad odometry)
         self.last_odometry: tuple[CameraPose, float, CameraPose | None] | None = None  # the last process()'s
         self.last_result: FrameResult | None = None
         self._gray: np.ndarray | None = None
@@ -167,12 +168,20 @@ class SfMPipeline:
         self.last_result = self._process(left, right, left_pose, baseline, right_pose)
         return self.last_result
 
+    def skip(self, reason: str) -> FrameResult:
+        """A frame pair that never arrived (``reason``: e.g. a lost frame): counted, nothing else."""
+        self.frames += 1
+        self.skipped[reason] += 1
+        self.last_result = FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
+        return self.last_result
+
     def _process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float,
                  right_pose: CameraPose | None) -> FrameResult:
         start = time.perf_counter()
         self.frames += 1
         reason = check_image(left) or check_image(right) or self._odometry_reason(left_pose, baseline, right_pose)
         if reason is not None:
+            self.skipped[reason] += 1
             return FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
         gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         tracked = self._track_features(gray)

@@ -29,6 +29,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import _flights
 import numpy as np
 from _common import machine, write_json
 
@@ -51,37 +52,8 @@ CONTROLLERS = ("mpc", "mpc_still_air", "reference")
 
 
 def fly(job: tuple[str, str, int, int]) -> dict:
-    import flexrig_env
-    from flexrig_env.controllers import MPCPolicy, ReferenceController
-    from flexrig_env.controllers.mpc import MPCConfig
-    from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
-    from flexrig_env.metrics import FlightRecorder, formation_metrics
-    from flexrig_env.scenario import Scenario
-
     controller, case, seed, steps = job
-    scenario = Scenario.from_dict({"disturbances": CASES[case]})
-    env = flexrig_env.parallel_env(scenario=scenario, perception=None, max_cycles=steps)
-    if controller == "reference":
-        policies = {a: ReferenceController(env, a, integral_gain=DISTURBANCE_INTEGRAL_GAIN)
-                    for a in env.possible_agents}
-    else:
-        config = MPCConfig.for_disturbances() if controller == "mpc" else MPCConfig()
-        policies = {a: MPCPolicy(env, a, config=config) for a in env.possible_agents}
-    start = time.perf_counter()
-    obs, infos = env.reset(seed=seed)
-    recorder = FlightRecorder()
-    recorder.record(infos)
-    reason = None
-    while env.agents:
-        obs, _, term, _, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
-        recorder.record(infos)
-        if any(term.values()):
-            reason = {a: infos[a]["termination_reason"] for a in infos}
-    m = formation_metrics(recorder.arrays())
-    return {"controller": controller, "case": case, "seed": seed, "crashed": reason is not None,
-            "failure": reason, "steps": env.step_count, "wall_s": time.perf_counter() - start,
-            **{k: m[k] for k in ("time_to_formation", "baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad",
-                                 "follower_position_rmse")}}
+    return {**_flights.fly(controller, {"disturbances": CASES[case]}, seed, steps), "case": case}
 
 
 def summarise(flights: list[dict]) -> dict:

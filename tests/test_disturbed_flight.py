@@ -238,3 +238,45 @@ def test_integral_action_removes_the_reference_controllers_wind_offset():
     assert integral["leader_path_rmse_after_formation"] < 0.5 * plain["leader_path_rmse"]
     with pytest.raises(ValueError, match="integral_gain"):
         ReferenceController(env_with(Disturbances()), "leader", integral_gain=-1.0)
+
+
+def test_randomization_draws_each_episodes_conditions_from_the_seed():
+    from flexrig_env.disturbances.randomize import Randomization
+
+    env = flexrig_env.parallel_env(randomize="default", perception=None, max_cycles=50)
+    drawn, states = [], []
+    for seed in (0, 1, 0):
+        env.reset(seed=seed)
+        drawn.append(env.conditions.episode_scenario)
+        hover = hover_action(env)
+        for _ in range(50):
+            env.step({"leader": hover, "follower": hover})
+        states.append(env.data.qpos.copy())
+    assert drawn[0] == drawn[2] and drawn[0] != drawn[1]
+    np.testing.assert_array_equal(states[0], states[2])
+    d = drawn[2].disturbances  # the episode flown last
+    gains = env.model.actuator_gainprm[env.sim.ctrl_index, 0]
+    np.testing.assert_array_equal(gains, d.rotor_efficiency.leader + d.rotor_efficiency.follower)
+    assert env.model.actuator_dynprm[env.sim.ctrl_index[0], 0] == pytest.approx(d.motor_time_constant)
+    assert env.scenario.disturbances == Disturbances()  # the scenario itself is untouched
+
+    r = Randomization()
+    rng = np.random.default_rng(3)
+    draws = [r.draw(rng) for _ in range(300)]
+    speeds = np.array([np.hypot(*d.wind[:2]) for d, _ in draws])
+    assert speeds.min() >= 0 and speeds.max() <= 3.0 and speeds.std() > 0.5
+    effs = np.array([d.rotor_efficiency.leader + d.rotor_efficiency.follower for d, _ in draws])
+    assert effs.min() >= 0.8 and 0.1 < np.mean(effs.min(axis=1) < 0.95) < 0.3  # a damaged rotor in a fifth
+    assert all(s.odometry == "vio" and 0 <= s.frame_drop <= 0.05 for _, s in draws)
+    still = Randomization(wind=(0.0, 0.0), turbulence=(0.0, 0.0), motor_time_constant=(0.0, 0.0))
+    assert flexrig_env.parallel_env(randomize=still, perception=None).model.na == 0  # no lag: no act states
+    with pytest.raises(ValueError, match="randomize"):
+        flexrig_env.parallel_env(randomize="stormy")
+    with pytest.raises(ValueError, match=re.escape("randomize.wind = (3.0, 1.0)")):
+        Randomization(wind=(3.0, 1.0))
+
+
+def test_a_randomized_env_passes_the_official_checkers():
+    from pettingzoo.test import parallel_api_test
+
+    parallel_api_test(flexrig_env.parallel_env(randomize="default", perception=None, max_cycles=30), num_cycles=30)

@@ -13,6 +13,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
+from flexrig_env.disturbances.randomize import RANDOMIZATIONS, Randomization
 from flexrig_env.envs.actuation import ACTION_TYPES
 from flexrig_env.envs.rewards import RewardWeights
 from flexrig_env.params import PHYSICS_DT
@@ -48,6 +49,7 @@ class EnvConfig:
     overlap_grid: tuple[int, int] = (12, 9)
     step_kernel: Literal["auto", "c", "python"] = "auto"
     baseline_control: bool = False
+    randomize: Randomization | None = None
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "obs_type": (None, f"one of {list(OBS_TYPES)}"),
@@ -65,6 +67,7 @@ class EnvConfig:
                          f"(columns, rows): 2 integers in [1, {MAX_OVERLAP_RAYS}]"),
         "step_kernel": (None, f"one of {list(STEP_KERNELS)}"),
         "baseline_control": (None, "True or False"),
+        "randomize": (None, f"None, one of {sorted(RANDOMIZATIONS)} or a Randomization"),
     }
 
     def __post_init__(self) -> None:

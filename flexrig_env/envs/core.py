@@ -16,6 +16,7 @@ import numpy as np
 from flexrig_env.assets.drone import ROTORS, rest_height
 from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
 from flexrig_env.disturbances.air import AirLoads
+from flexrig_env.disturbances.table import Disturbances
 from flexrig_env.params import PHYSICS_DT
 from flexrig_env.perception.camera import CameraModel, CameraPose
 from flexrig_env.scenario import Scenario
@@ -23,6 +24,7 @@ from flexrig_env.scenario import Scenario
 # Floor contact is a landing, not a crash, when gentle and upright.
 LANDING_SPEED = 0.75  # m/s
 LANDING_TILT = math.radians(30.0)
+MIN_LAG = 1e-6  # s: the motor lag that stands for none in a model built with one
 DIVERGENCE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -81,15 +83,12 @@ class FlexRigSim:
         self.warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
         self._warnings = [0] * len(DIVERGENCE_WARNINGS)
         self.flight_volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
-        faults = scenario.disturbances
-        self._lagged = faults.motor_time_constant > 0  # each rotor's thrust is an act state
+        self._lagged = scenario.disturbances.motor_time_constant > 0  # each rotor's thrust is an act state
         self._act_index = self.model.actuator_actadr[self.ctrl_index] if self._lagged else None
+        self._air_dt = physics_dt if control_dt is None else control_dt
         self.air: AirLoads | None = None
-        if faults.air:
-            thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(AGENTS), ROTORS)
-            self.air = AirLoads(faults, np.array([self.handles[a].body for a in AGENTS]), self.qvel_index[:, :3],
-                                thrust_index, self._lagged, scenario.quadrotor.thrust_coefficient,
-                                physics_dt if control_dt is None else control_dt, scenario.initial.leader.position[2])
+        self.conditions = scenario.disturbances
+        self.apply_conditions(scenario.disturbances)
 
     def _lookup(self, agent: str) -> DroneHandle:
         m = self.model
@@ -100,6 +99,24 @@ class FlexRigSim:
         geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_contype[g]])
         return DroneHandle(body, slice(qadr, qadr + 7), slice(vadr, vadr + 6), actuators,
                            m.camera(f"{agent}/camera").id, geoms)
+
+    def apply_conditions(self, faults: Disturbances) -> None:
+        """Fly under ``faults`` from the next reset on (an episode's draw of domain randomization):
+        the rotors' gains and lag, the air. A lag needs a model built with one (its ``act`` states)."""
+        if faults.motor_time_constant > 0 and not self._lagged:
+            raise ValueError("a motor lag needs a model built with one: give the scenario a motor_time_constant > 0")
+        for k, agent in enumerate(AGENTS):
+            ids = self.ctrl_index[k * ROTORS:(k + 1) * ROTORS]
+            self.model.actuator_gainprm[ids, 0] = faults.rotor_efficiency.of(agent)
+        if self._lagged:  # a lag of 0 in a lagged model: as good as instantaneous (MuJoCo's exact filter)
+            self.model.actuator_dynprm[self.ctrl_index, 0] = max(faults.motor_time_constant, MIN_LAG)
+        self.air = None
+        if faults.air:
+            thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(AGENTS), ROTORS)
+            self.air = AirLoads(faults, np.array([self.handles[a].body for a in AGENTS]), self.qvel_index[:, :3],
+                                thrust_index, self._lagged, self.scenario.quadrotor.thrust_coefficient, self._air_dt,
+                                self.scenario.initial.leader.position[2])
+        self.conditions = faults
 
     # -- state ------------------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> None:

@@ -25,6 +25,8 @@ from flexrig_env.envs.baseline_command import LEADER_ACTION_SIZE, BaselineComman
 from flexrig_env.envs.base import RigEnvBase
 from flexrig_env.envs.config import EnvConfig
 from flexrig_env.envs.core import FlexRigSim
+from flexrig_env.disturbances.randomize import Randomization, resolve_randomization
+from flexrig_env.envs.conditions import EpisodeConditions
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.envs.kernel import CompiledStep
 from flexrig_env.envs.layout import BASELINE_OBS_FIELDS, INFO_LAYOUT, STATE_SIZE, observation_layout, \
@@ -222,6 +224,10 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
     - ``baseline_control`` (False): the leader's action commands the baseline (above).
+    - ``randomize`` (None): domain randomization, ``"default"`` or a
+      :class:`~flexrig_env.disturbances.randomize.Randomization`: every reset draws the episode's
+      ``[disturbances]`` and ``[sensors]`` tables from documented ranges (from the reset seed), in
+      place of the scenario's; ``env.conditions.episode_scenario`` is what the episode flies.
     - ``step_kernel``: ``"auto"`` (default), ``"c"`` or ``"python"``. The step's arithmetic (thrusts,
       observations, rewards, infos, failure checks) runs in a small C library compiled with the
       system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
@@ -256,13 +262,14 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         overlap_grid: tuple[int, int] = (12, 9),
         step_kernel: Literal["auto", "c", "python"] = "auto",
         baseline_control: bool = False,
+        randomize: str | Randomization | None = None,
     ) -> None:
         self.config = cfg = EnvConfig(
             scenario=resolve_scenario(scenario), obs_type=obs_type, action_type=action_type, control_rate=control_rate,
             physics_dt=physics_dt, max_cycles=max_cycles, render_mode=render_mode,
             reward_weights=RewardWeights() if reward_weights is None else reward_weights, safe_distance=safe_distance,
             perception=perception, odometry_noise=odometry_noise, overlap_grid=overlap_grid, step_kernel=step_kernel,
-            baseline_control=baseline_control)
+            baseline_control=baseline_control, randomize=resolve_randomization(randomize))
         self.scenario = cfg.scenario
         self.obs_type, self.action_type, self.perception = cfg.obs_type, cfg.action_type, cfg.perception
         self.control_rate = cfg.control_rate
@@ -273,7 +280,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self.odometry_noise = cfg.odometry_sigma
         self.metadata = {**self.metadata, "render_fps": int(round(self.control_rate))}
 
-        self.sim = FlexRigSim(self.scenario, physics_dt=cfg.physics_dt, control_dt=self.control_dt)
+        self.conditions = EpisodeConditions(self.scenario, cfg.randomize)
+        self.sim = FlexRigSim(self.conditions.model_scenario(), physics_dt=cfg.physics_dt, control_dt=self.control_dt)
         self.actuation = Actuation(self.scenario.quadrotor, cfg.action_type)
         self._perception = Perception(self.sim, cfg.perception, cfg.overlap_grid, scene_depth=cfg.baseline_control)
         self.overlap, self._sfm, self._predicted = self._perception.overlap, self._perception.sfm, \
@@ -331,8 +339,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         """Start an episode. ``options`` is accepted for API compatibility and not used."""
         if seed is not None or self._np_random is None:
             self._np_random, self._np_random_seed = seeding.np_random(seed)
-        self.sim.reset(self._np_random)
-        board = self._description.plans  # a lossy link draws from its own generator, seeded from this episode's
+        board = self._description.plans
+        self.conditions.reset(self._np_random, self.sim, board, self._perception)  # randomize: this episode's
+        self.sim.reset(self._np_random)  # a lossy link draws from its own generator, seeded from this episode's
         board.reset(np.random.default_rng(int(self._np_random.integers(2**63))) if board.loss > 0 else None)
         self.formation.reset()
         if self.baseline_command is not None:

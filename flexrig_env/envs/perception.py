@@ -44,6 +44,11 @@ class Perception:
     def needs_images(self) -> bool:
         return self.sfm is not None
 
+    def set_sensors(self, sensors) -> None:
+        """The SfM's sensors from the next reset on (an episode's draw of domain randomization)."""
+        if self.sfm is not None:
+            self.sfm.set_sensors(sensors)
+
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """A new episode; ``rng`` (the env's generator) seeds the sensors' own generator when they draw."""
         if self.sfm is not None:

@@ -50,14 +50,18 @@ class SfMTask:
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None) -> None:
         self.K, self.dist = K, dist
-        self.sensors = sensors or Sensors()
-        self.vio = VioOdometry(self.sensors, AGENTS) if self.sensors.odometry == "vio" else None
-        self.camera = CameraSensor(self.sensors, float(K[0, 0])) if self.sensors.active else None
+        self.set_sensors(sensors or Sensors())
         self.pipeline: SfMPipeline | None = None
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info: dict[str, Any] = {}
         self.keyframe_poses: list[tuple[CameraPose, CameraPose]] = []
         self._last_tick: float | None = None
+
+    def set_sensors(self, sensors: Sensors) -> None:
+        """The sensors from the next :meth:`reset` on."""
+        self.sensors = sensors
+        self.vio = VioOdometry(sensors, AGENTS) if sensors.odometry == "vio" else None
+        self.camera = CameraSensor(sensors, float(self.K[0, 0])) if sensors.active else None
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """A new map. With sensors that draw (a drift, lost frames, noise), one draw from ``rng`` (the

@@ -162,6 +162,7 @@ def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos,
         env.sfm.map.write_ply(path / "map.ply")
         metrics["map"] = map_report(env.sfm.map, env.world, env.sfm.keyframes)  # the world frame, as before
         metrics["map"].update(env.map_report())  # + world_frame, aligned, odometry drift, skipped frames
+        metrics["processing_time"] = env.sfm.times.summary(1.0 / env.scenario.camera.rate)
         metrics["map"]["completeness"] = map_completeness(env, keyframe_poses)
         write_json(path / "metrics.json", metrics)
         save_reconstruction_figure(path / "figures" / "reconstruction.png", env.sfm.map.points, env.world)

@@ -8,6 +8,8 @@ task, its spaces, ``reset`` and ``step`` are in ``formation_v0.py``.
 
 from __future__ import annotations
 
+import time
+
 import gymnasium
 import numpy as np
 from gymnasium.utils import seeding
@@ -171,8 +173,11 @@ class RigEnvBase:
 
     # -- onboard images (rendered at camera ticks, on demand in between) -------------------------
     def _render_images(self, tick: int) -> None:
+        start = time.perf_counter()
         self._images = {a: self.sim.render_camera(a) for a in self.possible_agents}
         self._image_tick = tick
+        if self._sfm is not None and self._sfm.pipeline is not None:  # the perception's processing time
+            self._sfm.pipeline.times.add("render", time.perf_counter() - start)
 
     def camera_image(self, agent: str) -> np.ndarray:
         """The agent's onboard image (H, W, 3) uint8 at the latest camera tick (do not modify it)."""

@@ -87,6 +87,7 @@ class SfMTask:
             self.vio.step(0.0 if self._last_tick is None else now - self._last_tick)
             self._last_tick = now
         if not gate_open:
+            self.pipeline.times.end_frame()  # the frame's rendering, spent waiting for the formation
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
             return

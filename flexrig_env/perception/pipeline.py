@@ -28,6 +28,7 @@ from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
 from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
+from flexrig_env.perception.timing import StageTimes
 
 
 
@@ -150,6 +151,7 @@ class SfMPipeline:
         self._last_dense: DenseCloud | None = None  # the dense cloud of the last _integrate
         self.frames = 0
         self.keyframes = 0
+        self.times = StageTimes()  # seconds per stage per frame (processing time against the budgets)
         self.skipped: Counter[str] = Counter()  # frames not used, by reason (a lost frame, a bad image, bad odometry)
         self.last_odometry: tuple[CameraPose, float, CameraPose | None] | None = None  # the last process()'s
         self.last_result: FrameResult | None = None
@@ -166,6 +168,7 @@ class SfMPipeline:
         The odometry and the result stay in ``last_odometry`` and ``last_result`` (for exports)."""
         self.last_odometry = (left_pose, baseline, right_pose)
         self.last_result = self._process(left, right, left_pose, baseline, right_pose)
+        self.times.end_frame(self.frames if self.last_result.keyframe else None)
         return self.last_result
 
     def skip(self, reason: str) -> FrameResult:
@@ -173,6 +176,7 @@ class SfMPipeline:
         self.frames += 1
         self.skipped[reason] += 1
         self.last_result = FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
+        self.times.end_frame()
         return self.last_result
 
     def _process(self, left: np.ndarray, right: np.ndarray, left_pose: CameraPose, baseline: float,
@@ -183,8 +187,9 @@ class SfMPipeline:
         if reason is not None:
             self.skipped[reason] += 1
             return FrameResult(False, f"frame skipped: {reason}", 0, map_points=len(self.map))
-        gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
-        tracked = self._track_features(gray)
+        with self.times.stage("tracking"):
+            gray = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+            tracked = self._track_features(gray)
         self._since += 1
         if (self._track is not None and tracked >= self.keyframe_ratio * self._track_start
                 and self._since < self.max_interval):
@@ -196,8 +201,10 @@ class SfMPipeline:
         fusing = bool(self.rotation_window and odometry is not None)
         # When fusing, the one bundle adjustment runs in _fuse(), with the fused rotation.
         rec = reconstruct_pair(left, right, self.K, self.dist, baseline, left_pose, n_features=self.n_features,
-                               odometry_pose=odometry, adjust=not fusing, feature_grid=self.feature_grid)
-        self._start_tracking(gray)
+                               odometry_pose=odometry, adjust=not fusing, feature_grid=self.feature_grid,
+                               times=self.times)
+        with self.times.stage("tracking"):
+            self._start_tracking(gray)
         self._since = 0
         if not rec.ok:
             return FrameResult(False, rec.reason, tracked, map_points=len(self.map), matches=rec.matches,
@@ -224,7 +231,9 @@ class SfMPipeline:
         # Settled once either estimator has enough measurements (a hovering leader measures nothing
         # by its motion, and the provisional keyframes must not wait for it forever).
         settling = max(len(self._motion_bias), len(self._bias)) < self._settle
-        merged = [self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images)]
+        with self.times.stage("adjustment"):
+            fused_rec = self._fuse(rec, odometry, baseline, left_pose)
+        merged = [self._integrate(fused_rec, left_pose, images)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
             self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images, self._last_dense))
         elif self._provisional:
@@ -309,14 +318,17 @@ class SfMPipeline:
             # widen it to the matcher's limit)
             nearest = float(np.percentile(depth, 2)) if len(depth) else self.dense_min_depth
             depths = (max(0.5, min(self.dense_min_depth, 0.9 * nearest)), self.dense.max_depth or self.max_depth)
-            if matched is not None and matched.rays is not None:
-                cloud = retriangulate(matched, rec.R, rec.t, left_pose, *depths)
-            else:
-                cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose, *depths, self.dense)
+            with self.times.stage("block_matching"):
+                if matched is not None and matched.rays is not None:
+                    cloud = retriangulate(matched, rec.R, rec.t, left_pose, *depths)
+                else:
+                    cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose, *depths, self.dense)
             self._last_dense = cloud
             rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
             points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
-        stats = self.map.integrate(points, colors, icp=self.icp, origin=left_pose.position, reach=self.merge_reach)
+        with self.times.stage("map_merge"):
+            stats = self.map.integrate(points, colors, icp=self.icp, origin=left_pose.position,
+                                       reach=self.merge_reach)
         rec.voxels_added, rec.icp_accepted = stats.voxels_added, stats.icp_accepted
         rec.merged_points, rec.merged_colors, rec.merged_codes = stats.merged, colors, stats.codes
         return rec

@@ -9,6 +9,7 @@ the world. The relative orientation comes from the images alone.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,8 +66,9 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
                      adjust: bool = True, odometry_pose: tuple[np.ndarray, np.ndarray] | None = None,
                      max_direction_error_deg: float = 20.0, adjusted_direction_error_deg: float = 20.0,
                      subpixel: bool = True, loss: str = "huber", loss_scale_px: float = 1.0,
-                     feature_grid: tuple[int, int] | None = (16, 12)) -> PairReconstruction:
-    """Sparse 3D points (world frame) seen by both cameras of one synchronised pair.
+                     feature_grid: tuple[int, int] | None = (16, 12), times=None) -> PairReconstruction:
+    """Sparse 3D points (world frame) seen by both cameras of one synchronised pair (``times``: a
+    :class:`~flexrig_env.perception.timing.StageTimes` the stages' seconds go to).
 
     Args:
         left, right: RGB uint8 images (H, W, 3) of the leader's and the follower's camera.
@@ -96,34 +98,38 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
         return PairReconstruction(False, f"left camera {why}")
     if odometry_pose is not None and CameraPose(*(np.asarray(v, dtype=float) for v in odometry_pose)).reason():
         return PairReconstruction(False, "relative pose from odometry: not a finite rotation and translation")
-    fa, fb = detect(left, n_features, grid=feature_grid), detect(right, n_features, grid=feature_grid)
-    for name, f in (("left", fa), ("right", fb)):
-        if f.reason is not None:
-            return PairReconstruction(False, f"{name} frame: {f.reason}")
-    pairs = match(fa, fb, ratio=ratio)
-    if len(pairs) < MIN_POINTS:
-        return PairReconstruction(False, f"{len(pairs)} matches, at least {MIN_POINTS} needed", matches=len(pairs))
-    p2 = fb.points[pairs[:, 1]]
-    if subpixel:
-        p2, _ = refine_subpixel(left, right, fa.points[pairs[:, 0]], p2)
-    x1 = undistort(fa.points[pairs[:, 0]], K, dist)
-    x2 = undistort(p2, K, dist)
-    pose = relative_pose(x1, x2, threshold=1.5 / K[0, 0])
-    if not pose.ok:
-        return PairReconstruction(False, pose.reason, matches=len(pairs))
-    R, t, from_odometry = pose.R, pose.t, False
-    if odometry_pose is not None:
-        R_odo, t_odo = (np.asarray(a, dtype=float) for a in odometry_pose)
-        e = t_odo / max(np.linalg.norm(t_odo), 1e-12)
-        if _angle_deg(pose.t, e) > max_direction_error_deg:
-            # Odometry's basin; the 5-parameter epipolar refinement converges where the full bundle
-            # adjustment, with its hundreds of points, would stall in the flat valley along the way.
-            R, t = refine_pose(R_odo, e, x1[pose.inliers], x2[pose.inliers], 1.5 / K[0, 0])
-            from_odometry = True
+    timed = times.stage if times is not None else _untimed
+    with timed("matching"):
+        fa, fb = detect(left, n_features, grid=feature_grid), detect(right, n_features, grid=feature_grid)
+        for name, f in (("left", fa), ("right", fb)):
+            if f.reason is not None:
+                return PairReconstruction(False, f"{name} frame: {f.reason}")
+        pairs = match(fa, fb, ratio=ratio)
+        if len(pairs) < MIN_POINTS:
+            return PairReconstruction(False, f"{len(pairs)} matches, at least {MIN_POINTS} needed", matches=len(pairs))
+        p2 = fb.points[pairs[:, 1]]
+        if subpixel:
+            p2, _ = refine_subpixel(left, right, fa.points[pairs[:, 0]], p2)
+        x1 = undistort(fa.points[pairs[:, 0]], K, dist)
+        x2 = undistort(p2, K, dist)
+    with timed("two_view"):
+        pose = relative_pose(x1, x2, threshold=1.5 / K[0, 0])
+        if not pose.ok:
+            return PairReconstruction(False, pose.reason, matches=len(pairs))
+        R, t, from_odometry = pose.R, pose.t, False
+        if odometry_pose is not None:
+            R_odo, t_odo = (np.asarray(a, dtype=float) for a in odometry_pose)
+            e = t_odo / max(np.linalg.norm(t_odo), 1e-12)
+            if _angle_deg(pose.t, e) > max_direction_error_deg:
+                # Odometry's basin; the 5-parameter epipolar refinement converges where the full bundle
+                # adjustment, with its hundreds of points, would stall in the flat valley along the way.
+                R, t = refine_pose(R_odo, e, x1[pose.inliers], x2[pose.inliers], 1.5 / K[0, 0])
+                from_odometry = True
     inl = pose.inliers
-    rec = structure(x1[inl], x2[inl], fa.colors[pairs[inl, 0]], R, t * baseline, baseline, K, left_pose,
-                    adjust=adjust or from_odometry, loss=loss, loss_scale_px=loss_scale_px,
-                    max_error_px=6.0 if from_odometry else 2.0)
+    with timed("adjustment"):  # triangulation and (unless fusing later) the bundle adjustment
+        rec = structure(x1[inl], x2[inl], fa.colors[pairs[inl, 0]], R, t * baseline, baseline, K, left_pose,
+                        adjust=adjust or from_odometry, loss=loss, loss_scale_px=loss_scale_px,
+                        max_error_px=6.0 if from_odometry else 2.0)
     rec.matches, rec.inliers, rec.from_odometry = len(pairs), int(inl.sum()), from_odometry
     if from_odometry and rec.reason is not None:
         rec.reason += " (started from odometry)"
@@ -133,6 +139,9 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: n
             return PairReconstruction(False, f"adjusted translation disagrees with odometry by {angle:.0f} degrees",
                                       matches=len(pairs), inliers=int(inl.sum()))
     return rec
+
+
+_untimed = contextlib.nullcontext
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:

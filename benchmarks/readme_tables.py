@@ -282,6 +282,77 @@ def disturbance_table(d: dict) -> str:
                                f"{d['machine'].get('cores', 2)} cores (2 processes).")
 
 
+ROBUSTNESS_LABELS = {"mpc": "offset-free NMPC", "reference": "reference + integral",
+                     "ppo_follower": "PPO follower (NMPC leader)"}
+
+
+def robustness_table(d: dict) -> str:
+    """Each disturbance on its own axis (benchmarks/robustness.py): per level and controller, the
+    flights that held the formation and the median baseline RMSE; the map on the sensor axes."""
+    s = d["summary"]
+    controllers = [c for c in ROBUSTNESS_LABELS if any(c in a["controllers"] for a in s.values())]
+    head = ("| axis | level | " + " | ".join(ROBUSTNESS_LABELS[c] for c in controllers)
+            + " | map median: aligned / as built |")
+    lines = [head, "|" + "---|" * (3 + len(controllers))]
+    for axis, a in s.items():
+        for i, level in enumerate(a["levels"]):
+            cells = []
+            for c in controllers:
+                rows = [r for r in a["controllers"].get(c, []) if r["level"] == level]
+                if not rows:
+                    cells.append("-")
+                    continue
+                r = rows[0]
+                rmse = "n/a" if r["baseline_rmse_median"] is None else f"{1000 * r['baseline_rmse_median']:.1f} mm"
+                cells.append(f"{round(100 * r['formation_held'])}% held, {rmse}")
+            mpc = [r for r in a["controllers"].get("mpc", []) if r["level"] == level]
+            map_cell = "-"
+            if mpc and "map_aligned_median" in mpc[0] and mpc[0]["map_aligned_median"] is not None:
+                map_cell = f"{cm(mpc[0]['map_aligned_median'])} / {cm(mpc[0]['map_world_frame_median'])}"
+            name = f"{axis.replace('_', ' ')} ({a['unit']})" if i == 0 else ""
+            lines.append(f"| {name} | {level:g} | " + " | ".join(cells) + f" | {map_cell} |")
+    return "\n".join(lines) + (f"\n\n`{d['scenario']}`, {d['duration_s']:g} s flights; {d['seeds']} seeds per level "
+                               f"on the flight axes, {d['map_seeds']} on the sensor axes (the real SfM map, flown by "
+                               f"the NMPC); {d['wall_s'] / 60:.0f} min on 2 cores (target: 20).")
+
+
+def processing_table(p: dict) -> str:
+    """The pipeline's stages against their budgets (benchmarks/processing_time.py)."""
+    names = {"render": "rendering (both cameras)", "tracking": "tracking", "frame_total": "every frame (the two above)",
+             "matching": "keyframe: matching", "two_view": "keyframe: two-view geometry",
+             "block_matching": "keyframe: block matching", "adjustment": "keyframe: triangulation and adjustment",
+             "map_merge": "keyframe: map merge", "keyframe_total": "every keyframe (the five above)"}
+    lines = ["| stage | runs | median | p99 | budget |", "|---|---|---|---|---|"]
+    for key, label in names.items():
+        st = p["stages"].get(key)
+        if st is None:
+            continue
+        budget = "-" if st["budget_ms"] is None else f"{st['budget_ms']:.0f} ms"
+        lines.append(f"| {label} | {st['samples']} | {st['median_ms']:.1f} ms | {st['p99_ms']:.1f} ms | {budget} |")
+    t = p["target"]
+    return "\n".join(lines) + (f"\n\nThe {p['duration_s']:g} s flight took {p['flight_wall_s']:.1f} s; rendering its "
+                               f"{p['frames']} frames alone {p['render_alone_s']:.1f} s: {p['ratio']:.2f}x (target "
+                               f"{t['ratio']}x, {'met' if t['met'] else 'not met'}).")
+
+
+def sensor_table(d: dict) -> str:
+    """The map with exact and with the issue's sensors (benchmarks/sensor_targets.py)."""
+    s = d["summary"]
+    lines = ["| sensors | median, as built | precision at 5 cm, as built | median, aligned "
+             "| precision at 5 cm, aligned |", "|---|---|---|---|---|"]
+    for name, label in (("exact", "exact odometry, perfect frames"), ("typical", "`Sensors.typical()`")):
+        r = s[name]
+        lines.append(f"| {label} | {cm(r['world_frame_median'])} | {r['world_frame_precision_5cm']:.2f} | "
+                     f"{cm(r['aligned_median'])} | {r['aligned_precision_5cm']:.2f} |")
+    t = d["targets"]
+    return "\n".join(lines) + (f"\n\nMedians over seeds {', '.join(str(x) for x in d['seeds'])}. The odometry had "
+                               f"drifted {cm(s['typical']['position_drift_m'])} and "
+                               f"{s['typical']['attitude_error_deg']:.2f} deg (the larger drone's, median) by the end. "
+                               f"Targets: aligned median <= 2 cm "
+                               f"({'met' if t['aligned_median']['met'] else 'not met'}), precision at 5 cm >= 0.9 "
+                               f"({'met' if t['aligned_precision_5cm']['met'] else 'not met'}).")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -306,6 +377,12 @@ def main() -> None:
     colmap = ROOT / "benchmarks/results/colmap_compare.json"
     if colmap.exists():
         text = fill(text, "colmap-table", colmap_table(json.loads(colmap.read_text())))
+    for tag, name, fn in (("robustness-table", "robustness.json", robustness_table),
+                          ("processing-table", "processing_time.json", processing_table),
+                          ("sensor-table", "sensor_targets.json", sensor_table)):
+        path = ROOT / "benchmarks/results" / name
+        if path.exists():
+            text = fill(text, tag, fn(json.loads(path.read_text())))
     disturbances = ROOT / "benchmarks/results/disturbance_targets.json"
     if disturbances.exists():
         text = fill(text, "disturbance-table", disturbance_table(json.loads(disturbances.read_text())))

@@ -69,12 +69,14 @@ def _load_scenario(text: str):
 
 
 def _policy(env, agent: str, spec: str, baseline=None):
-    from flexrig_env.controllers import MPCPolicy, ReferenceController
+    from flexrig_env.controllers import MPCConfig, MPCPolicy, ReferenceController
+    from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
 
-    if spec == "mpc":
-        return MPCPolicy(env, agent, baseline=baseline)
-    if spec == "reference":
-        return ReferenceController(env, agent, baseline=baseline)
+    if spec in ("mpc", "mpc_offset_free"):  # offset-free: MPCConfig.for_disturbances()
+        return MPCPolicy(env, agent, config=MPCConfig.for_disturbances() if spec != "mpc" else None, baseline=baseline)
+    if spec in ("reference", "reference_integral"):
+        gain = DISTURBANCE_INTEGRAL_GAIN if spec != "reference" else 0.0
+        return ReferenceController(env, agent, integral_gain=gain, baseline=baseline)
     if spec.endswith(".zip"):
         from flexrig_env.policies import SB3Policy
 
@@ -135,7 +137,7 @@ def fly(args: argparse.Namespace) -> int:
                          f"--perception sfm or predicted, not {perception}")
     if auto and leader not in POLICY_CHOICES:
         raise ValueError(f"--baseline auto: the leader's baseline comes from the adaptive rule, which "
-                         f"{' and '.join(POLICY_CHOICES)} append; --leader {leader!r} cannot take it")
+                         f"{', '.join(POLICY_CHOICES)} append; --leader {leader!r} cannot take it")
     if args.baseline is not None and not auto:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:

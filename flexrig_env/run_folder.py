@@ -21,7 +21,7 @@ import numpy as np
 
 from flexrig_env.validation import Problem, is_integer, is_real, raise_if_any
 
-POLICY_CHOICES = ("mpc", "reference")
+POLICY_CHOICES = ("mpc", "mpc_offset_free", "reference", "reference_integral")  # the last two: for disturbances
 PERCEPTION_CHOICES = ("geometric", "none", "sfm", "predicted")
 STAGING = ".flexrig-new-"
 RETIRED = ".flexrig-old-"

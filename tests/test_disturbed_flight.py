@@ -280,3 +280,13 @@ def test_a_randomized_env_passes_the_official_checkers():
     from pettingzoo.test import parallel_api_test
 
     parallel_api_test(flexrig_env.parallel_env(randomize="default", perception=None, max_cycles=30), num_cycles=30)
+
+
+def test_the_command_line_flies_the_disturbance_controllers():
+    from flexrig_env.cli import _policy
+
+    env = env_with(Disturbances(wind=(0.0, 3.0, 0.0)))
+    assert _policy(env, "leader", "mpc_offset_free").config == MPCConfig.for_disturbances()
+    assert _policy(env, "leader", "mpc").config == MPCConfig()
+    assert _policy(env, "follower", "reference_integral").ki == DISTURBANCE_INTEGRAL_GAIN
+    assert _policy(env, "follower", "reference").ki == 0.0

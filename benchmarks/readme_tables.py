@@ -347,7 +347,10 @@ def sensor_table(d: dict) -> str:
     t = d["targets"]
     return "\n".join(lines) + (f"\n\nMedians over seeds {', '.join(str(x) for x in d['seeds'])}. The odometry had "
                                f"drifted {cm(s['typical']['position_drift_m'])} and "
-                               f"{s['typical']['attitude_error_deg']:.2f} deg (the larger drone's, median) by the end. "
+                               f"{s['typical']['attitude_error_deg']:.2f} deg (the larger drone's, median) by the "
+                               f"end; the baseline given to SfM as its scale was off by "
+                               f"{100 * s['typical']['baseline_error_median']:.1f}% (median over the keyframes), "
+                               f"which scales every depth by as much. "
                                f"Targets: aligned median <= 2 cm "
                                f"({'met' if t['aligned_median']['met'] else 'not met'}), precision at 5 cm >= 0.9 "
                                f"({'met' if t['aligned_precision_5cm']['met'] else 'not met'}).")

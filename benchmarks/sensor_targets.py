@@ -43,6 +43,7 @@ def fly(sensors: Sensors, seed: int) -> dict:
             **{f"{frame}_{k}": r[frame][k] for frame in ("world_frame", "aligned")
                for k in ("points", "median", "precision_5cm")},
             "alignment": r["alignment"], "drift": r["odometry"]["drift"], "skipped_frames": r["skipped_frames"],
+            "baseline_error_median": r["odometry"]["baseline_error_median"],
             "frames": r["frames"]}
 
 
@@ -67,6 +68,7 @@ def main() -> None:
                for name, fs in runs.items()}
     summary["typical"]["position_drift_m"] = float(np.median([max(d["position"] for d in f["drift"].values())
                                                               for f in typical]))
+    summary["typical"]["baseline_error_median"] = float(np.median([f["baseline_error_median"] for f in typical]))
     summary["typical"]["attitude_error_deg"] = float(np.median([max(d["attitude"] for d in f["drift"].values())
                                                                 for f in typical]))
     result = {"machine": machine(), "seeds": args.seeds, "sensors": Sensors.typical().__dict__, "runs": runs,

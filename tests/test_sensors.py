@@ -133,7 +133,10 @@ def test_with_vio_the_pipeline_is_given_the_estimate_and_scored_against_the_trut
     true, est = task.keyframe_poses[-1]
     left, _, _ = env.sfm.last_odometry
     assert not np.allclose(left.position, true.position)  # the pipeline never saw the truth
-    drift = env.map_report()["odometry"]["drift"]
+    odometry = env.map_report()["odometry"]
+    assert odometry["baseline_error_median"] > 0  # the scale the map was given is the estimate's
+    drift = odometry["drift"]
     assert drift["leader"]["attitude"] == pytest.approx(1.0, abs=1e-9)  # no attitude walk: the bias alone
     exact = _sfm_run(Sensors(), 60).map_report()
     assert exact["odometry"]["drift"] is None and exact["alignment"]["rotation_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert exact["odometry"]["baseline_error_median"] == pytest.approx(0.0, abs=1e-12)

@@ -55,6 +55,7 @@ class SfMTask:
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info: dict[str, Any] = {}
         self.keyframe_poses: list[tuple[CameraPose, CameraPose]] = []
+        self.keyframe_baselines: list[tuple[float, float]] = []
         self._last_tick: float | None = None
 
     def set_sensors(self, sensors: Sensors) -> None:
@@ -70,6 +71,7 @@ class SfMTask:
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
         self.keyframe_poses = []  # (true, estimated) left camera pose of each keyframe
+        self.keyframe_baselines: list[tuple[float, float]] = []  # (true, given to SfM) baseline length (m)
         self._last_tick = None
         if self.sensors.active:
             own = np.random.default_rng(int((rng or np.random.default_rng()).integers(2**63)))
@@ -110,6 +112,7 @@ class SfMTask:
         res = sfm.process(left, right, pl, baseline, right_pose=pf)
         if res.keyframe:
             self.keyframe_poses.append((true_l, pl))
+            self.keyframe_baselines.append((float(np.linalg.norm(true_f.position - true_l.position)), baseline))
         self._summarise(res)
 
     def _summarise(self, res) -> None:
@@ -134,8 +137,11 @@ class SfMTask:
         out["aligned"] = map_report(voxels, world, transform=(rotation, shift))
         out["alignment"] = {"rotation_deg": float(np.degrees(np.linalg.norm(rotation_vector(rotation)))),
                             "translation_m": float(np.linalg.norm(shift)), "keyframes": len(self.keyframe_poses)}
-        out["odometry"] = {"mode": self.sensors.odometry,
-                           "drift": self.vio.drift() if self.vio is not None else None}
+        scale = [abs(given / true - 1.0) for true, given in self.keyframe_baselines]
+        out["odometry"] = {"mode": self.sensors.odometry, "drift": self.vio.drift() if self.vio is not None else None,
+                           # the scale error the map inherits: each keyframe's given baseline against the true one
+                           "baseline_error_median": float(np.median(scale)) if scale else None,
+                           "baseline_error_max": float(np.max(scale)) if scale else None}
         out["skipped_frames"] = dict(self.pipeline.skipped)
         out["frames"] = self.pipeline.frames
         return out

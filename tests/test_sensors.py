@@ -128,13 +128,14 @@ def test_lost_frames_are_skipped_and_reported_never_raised():
 
 
 def test_with_vio_the_pipeline_is_given_the_estimate_and_scored_against_the_truth():
-    env = _sfm_run(Sensors(odometry="vio", position_random_walk=0.05, attitude_bias=1.0), 60)
+    env = _sfm_run(Sensors(odometry="vio", position_random_walk=0.05, attitude_bias=1.0), 150)
     task = env._sfm
     true, est = task.keyframe_poses[-1]
     left, _, _ = env.sfm.last_odometry
     assert not np.allclose(left.position, true.position)  # the pipeline never saw the truth
     odometry = env.map_report()["odometry"]
-    assert odometry["baseline_error_median"] > 0  # the scale the map was given is the estimate's
+    assert len(task.keyframe_baselines) >= 2  # the first at the start, before any drift
+    assert odometry["baseline_error_max"] > 0  # the scale the map was given is the estimate's
     drift = odometry["drift"]
     assert drift["leader"]["attitude"] == pytest.approx(1.0, abs=1e-9)  # no attitude walk: the bias alone
     exact = _sfm_run(Sensors(), 60).map_report()

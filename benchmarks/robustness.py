@@ -17,11 +17,12 @@ both drones starting in formation): the PPO follower was trained there and does 
 (issue 17); the take-off under disturbances is ``benchmarks/disturbance_targets.py``'s. The map
 axes are flown by the NMPC only (the map depends on the sensors, not on who flies the formation).
 
-Per flight, from the simulator's true states: crash, formation held (reached within its tolerance
-and kept), baseline RMSE, the largest mean absolute attitude difference; on the sensor axes the map's
-median distance to the true surfaces and precision at 5 cm, as built (world frame: what the rig
-believes) and after one rigid alignment. Writes ``benchmarks/results/robustness.json`` and
-``benchmarks/results/robustness.png`` (``--quick``: 2 seeds of 10 s, one map seed, into ``runs/``).
+Per flight, from the simulator's true states: crash, formation held (no crash, and the formation
+reached: within its tolerance for 1 s), baseline RMSE, the largest mean absolute attitude
+difference; on the sensor axes the map's median distance to the true surfaces and precision at
+5 cm, as built (world frame: what the rig believes) and after one rigid alignment. Writes
+``benchmarks/results/robustness.json`` and ``benchmarks/results/robustness.png`` (``--quick``: 2
+seeds of 10 s, one map seed, into ``runs/``).
 """
 
 from __future__ import annotations

@@ -297,6 +297,14 @@ class Scenario:
         validate(self, self._RULES, "", lambda: scenario_problems(self))
         warn_of_hazards(self)
 
+    @property
+    def odometry_noise(self) -> float:
+        """The old name of ``sensors.baseline_noise`` (m), read only."""
+        import warnings
+
+        warnings.warn("Scenario.odometry_noise is now Scenario.sensors.baseline_noise", FutureWarning, stacklevel=2)
+        return self.sensors.baseline_noise
+
     # -- mission geometry -------------------------------------------------------------------------
     def baseline_at(self, t: float) -> float:
         """Desired baseline Dy (m) at time ``t``."""
@@ -368,8 +376,10 @@ def _renamed_keys(data: Any) -> Any:
 
     data = dict(data)
     noise = data.pop("odometry_noise")
-    sensors = data.get("sensors")
-    sensors = dict(sensors) if isinstance(sensors, dict) else {}
+    sensors = data.get("sensors", {})
+    if not isinstance(sensors, dict):  # not a table: from_plain names it
+        return data
+    sensors = dict(sensors)
     if "baseline_noise" in sensors and sensors["baseline_noise"] != noise:
         raise ConfigError([Problem("odometry_noise", noise, "", text=(
             f"odometry_noise = {noise!r} and sensors.baseline_noise = {sensors['baseline_noise']!r}: odometry_noise "

@@ -70,6 +70,17 @@ def test_a_weak_rotor_rolls_and_yaws_the_drone():
     assert abs(change[2]) > 1e-3  # and its lost drag torque yaws it
 
 
+def test_a_lag_of_almost_nothing_flies_as_no_lag():
+    """A model built with the lag's states and a 1 us lag (domain randomization's zero) flies as
+    the model without: the filtered thrust acts in the step it is commanded (actearly)."""
+    from flexrig_env.envs.core import MIN_LAG
+
+    plain, lagged = env_with(Disturbances()), env_with(Disturbances(motor_time_constant=0.02))
+    lagged.sim.apply_conditions(Disturbances(motor_time_constant=MIN_LAG))
+    rows = [open_loop(e, 100) for e in (plain, lagged)]
+    np.testing.assert_allclose(rows[0], rows[1], atol=1e-12)
+
+
 def test_a_motor_lag_is_a_first_order_response_of_the_thrust():
     tau = 0.05
     env = env_with(Disturbances(motor_time_constant=tau))
@@ -87,12 +98,13 @@ def test_a_motor_lag_is_a_first_order_response_of_the_thrust():
     np.testing.assert_allclose(response, 1.0 - np.exp(-1.0), rtol=0.02)  # 63% after one time constant
 
 
-def test_one_seed_gives_one_disturbed_trajectory_bit_for_bit_on_both_step_paths():
-    d = Disturbances(wind=(0.0, 3.0, 0.0), turbulence=1.0, plan_loss=0.3, plan_delay=0.05)
+@pytest.mark.parametrize("action_type, lag", [("thrust_torque", 0.0), ("thrust_rates", 0.01)])
+def test_one_seed_gives_one_disturbed_trajectory_bit_for_bit_on_both_step_paths(action_type, lag):
+    d = Disturbances(wind=(0.0, 3.0, 0.0), turbulence=1.0, plan_loss=0.3, plan_delay=0.05, motor_time_constant=lag)
     runs = {}
     for kernel in ("c", "python"):
         for seed in (3, 3, 4):
-            env = env_with(d, step_kernel=kernel)
+            env = env_with(d, step_kernel=kernel, action_type=action_type)
             pol = {a: ReferenceController(env, a, integral_gain=DISTURBANCE_INTEGRAL_GAIN) for a in env.possible_agents}
             obs, infos = env.reset(seed=seed)
             rows = []
@@ -106,12 +118,19 @@ def test_one_seed_gives_one_disturbed_trajectory_bit_for_bit_on_both_step_paths(
     np.testing.assert_allclose(runs["c"][0], runs["python"][0], atol=1e-9)
 
 
-def test_the_turbulence_leaves_the_reset_seeds_other_draws_alone():
-    """Turbulence draws from its own generator: the initial poses of a seed do not change with it."""
+def test_the_turbulence_draws_once_from_the_reset_seed_and_still_air_never():
+    """Turbulence draws from its own generator, seeded by one draw from the episode's; still air
+    leaves the episode's generator where it was (so every other draw of a seed is unchanged)."""
     a, b = env_with(Disturbances()), env_with(GUSTY)
     a.reset(seed=11)
     b.reset(seed=11)
     np.testing.assert_array_equal(a.data.qpos, b.data.qpos)
+    fresh = env_with(Disturbances(), max_cycles=1)
+    fresh.reset(seed=11)
+    state = fresh.np_random.bit_generator.state
+    assert a.np_random.bit_generator.state == state  # still air: not one draw
+    fresh.np_random.integers(2**63)
+    assert b.np_random.bit_generator.state == fresh.np_random.bit_generator.state  # turbulence: exactly one
 
 
 def test_the_plan_link_delays_and_loses_messages():

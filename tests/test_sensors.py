@@ -131,8 +131,7 @@ def test_with_vio_the_pipeline_is_given_the_estimate_and_scored_against_the_trut
     env = _sfm_run(Sensors(odometry="vio", position_random_walk=0.05, attitude_bias=1.0), 150)
     task = env._sfm
     true, est = task.keyframe_poses[-1]
-    left, _, _ = env.sfm.last_odometry
-    assert not np.allclose(left.position, true.position)  # the pipeline never saw the truth
+    assert not np.allclose(est.position, true.position)  # the pipeline was given the estimate, not the truth
     odometry = env.map_report()["odometry"]
     assert len(task.keyframe_baselines) >= 2  # the first at the start, before any drift
     assert odometry["baseline_error_max"] > 0  # the scale the map was given is the estimate's

@@ -100,6 +100,7 @@ def build_drone(params: QuadrotorParams, camera: CameraParams, rgba: tuple[float
         if motor_time_constant > 0:
             act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
             act.dynprm[0] = float(motor_time_constant)
+            act.actearly = True  # the force of a step from the filtered thrust at its end: no extra step of delay
 
     for name, kind in (("gyro", mujoco.mjtSensor.mjSENS_GYRO),
                        ("accelerometer", mujoco.mjtSensor.mjSENS_ACCELEROMETER),

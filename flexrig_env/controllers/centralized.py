@@ -3,7 +3,9 @@
 The follower's targets are the leader's own decision variables plus the offset, and the vision
 constraint ``vec(q_L* ⊗ q_F)`` couples the two attitudes at every stage: the paper's Eq. 13 as
 written (still a soft penalty). ``docs/decisions.md`` ("Centralized variant") compares it with the
-default leader-follower scheme.
+default leader-follower scheme. One problem plans both drones, so the scenario's plan link (its
+delay and loss) does not apply; it has no disturbance observer (``MPCConfig.for_disturbances()``
+is refused).
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ class CentralizedMPCProblem(MPCProblem):
     def __init__(self, params: QuadrotorParams, config: MPCConfig | None = None) -> None:
         self.params = params
         self.config = config = config or MPCConfig()
+        if config.disturbance_observer or config.floor_weight > 0:
+            raise ValueError("the centralized MPC has no disturbance observer and no floor term: use MPCPolicy "
+                             "with MPCConfig.for_disturbances() (or a config without them)")
         n = self.n = config.horizon
         step = rk4_step(params, config.dt)
         mixer = params.mixer

@@ -36,6 +36,9 @@ class DisturbanceObserver:
     """The disturbance estimate of one drone flown at control period ``dt`` (s)."""
 
     def __init__(self, params: QuadrotorParams, dt: float, time_constant: float, angular: bool = True) -> None:
+        if not (np.isfinite(dt) and dt > 0 and np.isfinite(time_constant) and time_constant > 0):
+            raise ValueError(f"DisturbanceObserver: dt = {dt!r} and time_constant = {time_constant!r} must be "
+                             "finite numbers > 0 (s)")
         self.params, self.dt = params, float(dt)
         self.gain = min(1.0, self.dt / float(time_constant))
         self.angular = angular

@@ -3,7 +3,7 @@
 ``flexrig_env.parallel_env(randomize="default")`` (or a :class:`Randomization`) draws, at every
 reset and from the reset seed, a :class:`~flexrig_env.disturbances.Disturbances` and a
 :class:`~flexrig_env.sensors.Sensors` that replace the scenario's for that episode
-(``env.episode_scenario`` is what was flown), for training policies that survive the conditions
+(``env.conditions.episode_scenario`` is what was flown), for training policies that survive the conditions
 of :mod:`flexrig_env.disturbances` (Tobin et al., "Domain randomization for transferring deep
 neural networks from simulation to the real world", IROS 2017; Peng et al., ICRA 2018 for
 dynamics). Each range is ``(low, high)``, drawn uniformly; the defaults span still air and an
@@ -23,6 +23,7 @@ ideal rig up to the issue's targets (3 m/s of wind, 1 m/s of turbulence, a rotor
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
 from dataclasses import dataclass
@@ -80,8 +81,12 @@ class Randomization:
         """Whether some episode may have a motor lag (the model must carry its state)."""
         return self.motor_time_constant[1] > 0
 
-    def draw(self, rng: np.random.Generator) -> tuple[Disturbances, Sensors]:
-        """One episode's conditions, every draw from ``rng`` in a fixed order."""
+    def draw(self, rng: np.random.Generator, base: Disturbances | None = None,
+             base_sensors: Sensors | None = None) -> tuple[Disturbances, Sensors]:
+        """One episode's conditions, every draw from ``rng`` in a fixed order: ``base``'s and
+        ``base_sensors``' (the scenario's tables) with the randomized fields drawn; what is not
+        randomized (gusts, the baseline's noise; the sensors when ``sensors`` is False) is kept."""
+        base, base_sensors = base or Disturbances(), base_sensors or Sensors()
         u = rng.uniform
         heading = u(0.0, 2.0 * math.pi)
         speed = u(*self.wind)
@@ -92,14 +97,15 @@ class Randomization:
             float(u(*self.damaged_efficiency))
         if damaged:
             rotors[agent][rotor] = efficiency
-        disturbances = Disturbances(wind=wind, turbulence=float(u(*self.turbulence)),
-                                    motor_time_constant=float(u(*self.motor_time_constant)),
-                                    rotor_efficiency=RotorEfficiency(**{a: tuple(r) for a, r in rotors.items()}),
-                                    plan_delay=float(u(*self.plan_delay)), plan_loss=float(u(*self.plan_loss)))
+        disturbances = dataclasses.replace(
+            base, wind=wind, turbulence=float(u(*self.turbulence)),
+            motor_time_constant=float(u(*self.motor_time_constant)),
+            rotor_efficiency=RotorEfficiency(**{a: tuple(r) for a, r in rotors.items()}),
+            plan_delay=float(u(*self.plan_delay)), plan_loss=float(u(*self.plan_loss)))
         draws = {k: float(u(*getattr(self, k))) for k in ("position_random_walk", "attitude_random_walk",
                                                           "attitude_bias", "frame_drop", "image_noise",
                                                           "exposure_time")}
-        sensors = Sensors(odometry="vio", **draws) if self.sensors else Sensors()
+        sensors = dataclasses.replace(base_sensors, odometry="vio", **draws) if self.sensors else base_sensors
         return disturbances, sensors
 
 

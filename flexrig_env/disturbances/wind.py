@@ -106,7 +106,7 @@ def _discretise(a: np.ndarray, b: np.ndarray, dt: float, intensity: float) -> tu
     f = e[n:, n:].T
     cov = f @ e[:n, n:]
     cov = 0.5 * (cov + cov.T)
-    return f, np.linalg.cholesky(cov + 1e-300 * np.eye(n))
+    return f, _square_root(cov)
 
 
 @dataclass
@@ -178,7 +178,17 @@ def _stationary_draw(f: np.ndarray, g: np.ndarray, rng: np.random.Generator) -> 
     """A state drawn from the stationary distribution of ``x' = F x + G n`` (its Lyapunov covariance)."""
     cov = scipy.linalg.solve_discrete_lyapunov(f, g @ g.T)
     cov = 0.5 * (cov + cov.T)
-    return np.linalg.cholesky(cov + 1e-300 * np.eye(len(f))) @ rng.standard_normal(len(f))
+    return _square_root(cov) @ rng.standard_normal(len(f))
+
+
+def _square_root(cov: np.ndarray) -> np.ndarray:
+    """A square root ``S`` of ``cov`` (``S S^T = cov``): Cholesky's, or, for a covariance singular to
+    rounding (a filter state the step barely excites), the symmetric one with negative rounding clipped."""
+    try:
+        return np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        w, v = np.linalg.eigh(cov)
+        return v * np.sqrt(np.clip(w, 0.0, None))
 
 
 def dryden_psd(component: int, omega: np.ndarray, sigma: float, length: float, speed: float) -> np.ndarray:

@@ -120,8 +120,10 @@ class RigEnvBase:
     def map_report(self) -> dict | None:
         """With ``perception="sfm"``: the map against the truth as built and after one rigid
         alignment of the keyframe poses, the odometry's drift and the skipped frames
-        (:meth:`~flexrig_env.envs.sfm_task.SfMTask.report`); else None."""
-        return None if self._sfm is None else self._sfm.report(self.sim.world)
+        (:meth:`~flexrig_env.envs.sfm_task.SfMTask.report`); else (or before the first reset) None."""
+        if self._sfm is None or self._sfm.pipeline is None:  # no SfM, or no episode yet
+            return None
+        return self._sfm.report(self.sim.world)
 
     @property
     def predicted(self):

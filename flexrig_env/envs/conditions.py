@@ -37,9 +37,10 @@ class EpisodeConditions:
         """Draw this episode's conditions (randomization only: one draw from ``rng``) and set them."""
         if self.randomization is None:
             return self.scenario
-        disturbances, sensors = self.randomization.draw(np.random.default_rng(int(rng.integers(2**63))))
+        disturbances, sensors = self.randomization.draw(np.random.default_rng(int(rng.integers(2**63))),
+                                                        self.scenario.disturbances, self.scenario.sensors)
         sim.apply_conditions(disturbances)
-        board.delay, board.loss = disturbances.plan_delay, disturbances.plan_loss
+        board.set_link(disturbances.plan_delay, disturbances.plan_loss)
         perception.set_sensors(sensors)
         self.episode_scenario = self.scenario.replace(disturbances=disturbances, sensors=sensors)
         return self.episode_scenario

@@ -101,8 +101,9 @@ class FlexRigSim:
                            m.camera(f"{agent}/camera").id, geoms)
 
     def apply_conditions(self, faults: Disturbances) -> None:
-        """Fly under ``faults`` from the next reset on (an episode's draw of domain randomization):
-        the rotors' gains and lag, the air. A lag needs a model built with one (its ``act`` states)."""
+        """Fly under ``faults`` from now on (domain randomization sets each episode's before its
+        reset): the rotors' gains and lag at once, the air (its generator is seeded at the next
+        reset). A lag needs a model built with one (its ``act`` states)."""
         if faults.motor_time_constant > 0 and not self._lagged:
             raise ValueError("a motor lag needs a model built with one: give the scenario a motor_time_constant > 0")
         for k, agent in enumerate(AGENTS):
@@ -111,6 +112,7 @@ class FlexRigSim:
         if self._lagged:  # a lag of 0 in a lagged model: as good as instantaneous (MuJoCo's exact filter)
             self.model.actuator_dynprm[self.ctrl_index, 0] = max(faults.motor_time_constant, MIN_LAG)
         self.air = None
+        self.data.xfrc_applied[[self.handles[a].body for a in AGENTS]] = 0.0  # no drag left from the last air
         if faults.air:
             thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(AGENTS), ROTORS)
             self.air = AirLoads(faults, np.array([self.handles[a].body for a in AGENTS]), self.qvel_index[:, :3],

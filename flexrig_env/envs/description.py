@@ -10,6 +10,8 @@ share their plans (the leader's MPC plan for the follower) and a pickled env kee
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,11 +38,18 @@ class PlanBoard:
 
     def __init__(self, delay: float = 0.0, loss: float = 0.0) -> None:
         self.plans: dict[str, Any] = {}
-        self.delay, self.loss = float(delay), float(loss)
-        self._in_flight: dict[str, list[tuple[float, Any]]] = {}
+        self.set_link(delay, loss)
+        self._in_flight: dict[str, deque[tuple[float, Any]]] = {}
         self._arrived: dict[str, Any] = {}
         self._rng: Any = None
         self.sent = self.lost = 0
+
+    def set_link(self, delay: float, loss: float) -> None:
+        """The link's latency (s) and loss probability (an episode's draw of domain randomization)."""
+        if not (math.isfinite(delay) and delay >= 0 and 0 <= loss <= 1):
+            raise ValueError(f"PlanBoard: delay = {delay!r} (a latency >= 0 s) and loss = {loss!r} (a probability "
+                             "in [0, 1])")
+        self.delay, self.loss = float(delay), float(loss)
 
     @property
     def link(self) -> bool:
@@ -55,10 +64,11 @@ class PlanBoard:
         self._rng, self.sent, self.lost = rng, 0, 0
 
     def publish(self, agent: str, plan: Any, t: float) -> None:
-        """``agent``'s new plan, sent at time ``t`` (s)."""
+        """``agent``'s new plan, sent at time ``t`` (s; the times of one episode never decrease)."""
         self.plans[agent] = plan
         if not self.link:
             return
+        self._deliver(agent, t)  # what has arrived by now leaves the link, read or not
         self.sent += 1
         if self.loss > 0:
             if self._rng is None:
@@ -66,16 +76,19 @@ class PlanBoard:
             if self._rng.random() < self.loss:
                 self.lost += 1
                 return
-        self._in_flight.setdefault(agent, []).append((t + self.delay, plan))
+        self._in_flight.setdefault(agent, deque()).append((t + self.delay, plan))
 
     def received(self, agent: str, t: float) -> Any:
         """The newest plan of ``agent`` that has reached a reader by time ``t`` (None: none yet)."""
         if not self.link:
             return self.plans.get(agent)
+        self._deliver(agent, t)
+        return self._arrived.get(agent)
+
+    def _deliver(self, agent: str, t: float) -> None:
         queue = self._in_flight.get(agent)
         while queue and queue[0][0] <= t + 1e-9:
-            self._arrived[agent] = queue.pop(0)[1]
-        return self._arrived.get(agent)
+            self._arrived[agent] = queue.popleft()[1]
 
     def withdraw(self, agent: str) -> None:
         """``agent`` has no plan any more (its policy was reset): nothing of it is read from now on."""

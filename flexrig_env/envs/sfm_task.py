@@ -135,8 +135,11 @@ class SfMTask:
         out: dict[str, Any] = {"world_frame": map_report(voxels, world)}
         rotation, shift = rigid_alignment([e for _, e in self.keyframe_poses], [t for t, _ in self.keyframe_poses])
         out["aligned"] = map_report(voxels, world, transform=(rotation, shift))
+        centre = np.mean([e.position for _, e in self.keyframe_poses], axis=0) if self.keyframe_poses else np.zeros(3)
         out["alignment"] = {"rotation_deg": float(np.degrees(np.linalg.norm(rotation_vector(rotation)))),
-                            "translation_m": float(np.linalg.norm(shift)), "keyframes": len(self.keyframe_poses)}
+                            # how far the alignment moves the keyframes' centroid (not the world origin)
+                            "translation_m": float(np.linalg.norm(rotation @ centre + shift - centre)),
+                            "keyframes": len(self.keyframe_poses)}
         scale = [abs(given / true - 1.0) for true, given in self.keyframe_baselines]
         out["odometry"] = {"mode": self.sensors.odometry, "drift": self.vio.drift() if self.vio is not None else None,
                            # the scale error the map inherits: each keyframe's given baseline against the true one

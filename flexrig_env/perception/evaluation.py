@@ -46,7 +46,9 @@ def rigid_alignment(estimated: list, true: list) -> tuple[np.ndarray, np.ndarray
     the centres, ``|R c_e + t - c_t|^2``, and the orientations, ``ROTATION_WEIGHT |R R_e - R_t|_F^2``
     (a rig flying along a line constrains the roll about it by the attitudes alone): Kabsch's
     solution of the summed cross-covariance. No scale: the rig's scale is its baseline. Identity
-    for fewer than one pose."""
+    for no poses."""
+    if len(estimated) != len(true):
+        raise ValueError(f"rigid_alignment: {len(estimated)} estimated poses against {len(true)} true ones")
     if not estimated:
         return np.eye(3), np.zeros(3)
     ce = np.array([p.position for p in estimated])
@@ -56,7 +58,7 @@ def rigid_alignment(estimated: list, true: list) -> tuple[np.ndarray, np.ndarray
     for e, t in zip(estimated, true):
         h = h + ROTATION_WEIGHT * (np.asarray(e.rotation) @ np.asarray(t.rotation).T)
     u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
     rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
     return rotation, mt - rotation @ me
 

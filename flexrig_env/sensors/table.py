@@ -31,7 +31,8 @@ class Sensors:
         attitude_bias: a constant attitude error per drone (deg, about an axis drawn from the seed).
         baseline_noise: noise on the baseline length given to SfM as its scale (m, standard
             deviation per frame; the scenario's old ``odometry_noise``).
-        frame_drop: the probability that a camera frame is lost (the pair is skipped).
+        frame_drop: the probability that one camera's frame is lost, each camera on its own; the
+            pair is skipped when either is (a pair is lost with probability ``1 - (1 - p)^2``).
         image_noise: Gaussian sensor noise (grey levels, standard deviation).
         exposure_time: the exposure (s): the image is blurred along the drone's motion during it.
     """

@@ -1,6 +1,6 @@
 """The disturbance targets of issue 16 (section 1), measured on the paper's experiment.
 
-    python benchmarks/disturbance_targets.py [--seeds 10] [--workers 2] [--quick]
+    python benchmarks/disturbance_targets.py [--seeds 10] [--workers 2] [--quick] [--cases CASE ...]
 
 The paper's 40 s flight (the follower takes off from the floor 4 m behind the leader, yaw pi/2,
 and joins at Dy = 1 m) under each disturbance of the issue's targets, over seeds 0-9, flown by
@@ -95,12 +95,15 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2, help="processes (each flight is single-threaded)")
     ap.add_argument("--quick", action="store_true", help="2 seeds of 10 s (a smoke test; not written to results)")
+    ap.add_argument("--cases", nargs="+", choices=list(CASES), default=None,
+                    help="fly only these cases and replace their flights in the existing results (the others kept)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if args.seeds < 1 or args.workers < 1:
         raise SystemExit("--seeds and --workers must be >= 1")
     seeds, steps = (2, 1000) if args.quick else (args.seeds, 4000)
-    jobs = [(c, case, s, steps) for c in CONTROLLERS for case in CASES for s in range(seeds)]
+    cases = args.cases or list(CASES)
+    jobs = [(c, case, s, steps) for c in CONTROLLERS for case in cases for s in range(seeds)]
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         flights = []
@@ -109,10 +112,18 @@ def main() -> None:
             print(f"[{k}/{len(jobs)}] {flight['controller']} {flight['case']} seed {flight['seed']}: "
                   f"{'crash ' + str(flight['failure']) if flight['crashed'] else 'ok'}, "
                   f"baseline RMSE {flight['baseline_rmse']}", flush=True)
-    result = {"machine": machine(), "seeds": list(range(seeds)), "duration_s": steps / 100.0,
-              "wall_s": time.perf_counter() - start, "cases": CASES, "summary": summarise(flights),
-              "flights": flights}
     out = args.out or (ROOT / "runs" / "disturbance_targets_quick.json" if args.quick else OUT)
+    wall = time.perf_counter() - start
+    runs = [{"cases": cases, "wall_s": wall}]
+    if args.cases is not None and out.exists():  # the other cases' flights from the last full run
+        import json
+
+        old = json.loads(out.read_text())
+        flights = [f for f in old["flights"] if f["case"] not in cases] + flights
+        runs = old.get("runs", [{"cases": [c for c in CASES if c not in cases], "wall_s": old["wall_s"]}]) + runs
+    result = {"machine": machine(), "seeds": list(range(seeds)), "duration_s": steps / 100.0,
+              "wall_s": sum(r["wall_s"] for r in runs), "runs": runs, "cases": CASES, "summary": summarise(flights),
+              "flights": flights}
     write_json(out, result)
     print("wrote", out)
 

@@ -279,7 +279,15 @@ def disturbance_table(d: dict) -> str:
                          f"| {target} |")
     return "\n".join(lines) + (f"\n\n{len(d['seeds'])} seeds ({d['seeds'][0]}-{d['seeds'][-1]}) of the "
                                f"{d['duration_s']:g} s flight per row; {d['wall_s'] / 60:.0f} min on "
-                               f"{d['machine'].get('cores', 2)} cores (2 processes).")
+                               f"{d['machine'].get('cores', 2)} cores (2 processes)" + _reruns(d) + ".")
+
+
+def _reruns(d: dict) -> str:
+    runs = d.get("runs", [])
+    if len(runs) < 2:
+        return ""
+    return "; " + ", then ".join(f"{' and '.join(r['cases'])} ({r['wall_s'] / 60:.0f} min)" for r in runs[1:]) + \
+        " flown again alone (`--cases`)"
 
 
 ROBUSTNESS_LABELS = {"mpc": "offset-free NMPC", "reference": "reference + integral",

@@ -2,7 +2,8 @@
 
 Shared by ``disturbance_targets.py`` and ``robustness.py``. Controllers:
 
-- ``mpc``: both drones on the NMPC with :meth:`MPCConfig.for_disturbances` (offset-free);
+- ``mpc``: both drones on the NMPC with :meth:`MPCConfig.for_disturbances` (offset-free), told the
+  scenario's motor lag (``motor_time_constant``: the motors' identified time constant);
 - ``mpc_still_air``: both on the default NMPC (the still-air figures' configuration);
 - ``reference``: both on the reference controller with its integral action;
 - ``ppo_follower``: the shipped PPO follower (``baselines/checkpoints/ppo_follower.zip``,
@@ -29,9 +30,11 @@ def policies_for(controller: str, env) -> dict[str, Any]:
     if controller == "ppo_follower":
         from flexrig_env.policies import SB3Policy
 
-        return {"leader": MPCPolicy(env, "leader", config=MPCConfig.for_disturbances()),
+        lag = env.scenario.disturbances.motor_time_constant
+        return {"leader": MPCPolicy(env, "leader", config=MPCConfig.for_disturbances(motor_time_constant=lag)),
                 "follower": SB3Policy.load(PPO_FOLLOWER, env=env, agent="follower")}
-    config = {"mpc": MPCConfig.for_disturbances(), "mpc_still_air": MPCConfig()}[controller]
+    lag = env.scenario.disturbances.motor_time_constant
+    config = {"mpc": MPCConfig.for_disturbances(motor_time_constant=lag), "mpc_still_air": MPCConfig()}[controller]
     return {a: MPCPolicy(env, a, config=config) for a in env.possible_agents}
 
 

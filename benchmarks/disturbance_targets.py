@@ -6,7 +6,8 @@ The paper's 40 s flight (the follower takes off from the floor 4 m behind the le
 and joins at Dy = 1 m) under each disturbance of the issue's targets, over seeds 0-9, flown by
 
 - ``mpc``: both drones on the NMPC with :meth:`MPCConfig.for_disturbances` (offset-free: a
-  disturbance observer fed back into its model; level near the floor);
+  disturbance observer fed back into its model; level near the floor), told the motors' time
+  constant where the scenario has a lag;
 - ``mpc_still_air``: the default NMPC (the still-air figures' configuration), to show what the
   observer is for;
 - ``reference``: the geometric reference controller with its integral action
@@ -14,11 +15,11 @@ and joins at Dy = 1 m) under each disturbance of the issue's targets, over seeds
 
 Cases: still air; 3 m/s of mean wind from the side (toward +y) with 1 m/s of Dryden turbulence;
 one follower rotor at 80% thrust; the plan delayed 0.1 s and 20% of its messages lost; and a
-20 ms motor lag (no target: it shows the limit of a model without motor dynamics). Per flight,
+20 ms motor lag (not the issue's target; ours: the wind's). Per flight,
 from the simulator's true states after the formation is reached: crash, formation reached, baseline
 RMSE, mean absolute roll/pitch/yaw differences. Targets (the issue's): no crash in 10 seeds and,
 in wind, baseline RMSE <= 5 cm and every attitude difference <= 0.02 rad; with the weak rotor no
-crash and baseline RMSE <= 10 cm; with the lossy link no crash. Writes
+crash and baseline RMSE <= 10 cm; with the lossy link no crash; with the motor lag, as in wind. Writes
 ``benchmarks/results/disturbance_targets.json`` (``--quick``: 2 seeds of 10 s, into ``runs/``).
 """
 
@@ -47,6 +48,7 @@ TARGETS = {  # case: (baseline RMSE bound (m) or None, attitude bound (rad) or N
     "wind_3_turbulence_1": (0.05, 0.02),
     "follower_rotor_80": (0.10, None),
     "plan_delay_0.1_loss_0.2": (None, None),
+    "motor_lag_20ms": (0.05, 0.02),  # ours: the still-air figures, as in wind
 }
 CONTROLLERS = ("mpc", "mpc_still_air", "reference")
 
@@ -120,7 +122,9 @@ def main() -> None:
 
         old = json.loads(out.read_text())
         flights = [f for f in old["flights"] if f["case"] not in cases] + flights
-        runs = old.get("runs", [{"cases": [c for c in CASES if c not in cases], "wall_s": old["wall_s"]}]) + runs
+        earlier = old.get("runs", [{"cases": [c for c in CASES if c not in cases], "wall_s": old["wall_s"]}])
+        # a run whose every case is flown again has no flight left in the results
+        runs = [r for r in earlier if not set(r["cases"]) <= set(cases)] + runs
     result = {"machine": machine(), "seeds": list(range(seeds)), "duration_s": steps / 100.0,
               "wall_s": sum(r["wall_s"] for r in runs), "runs": runs, "cases": CASES, "summary": summarise(flights),
               "flights": flights}

@@ -1,6 +1,6 @@
 """How each disturbance and sensor error costs the rig, controller by controller (issue 16, section 4).
 
-    python benchmarks/robustness.py [--seeds 10] [--map-seeds 2] [--workers 2] [--quick]
+    python benchmarks/robustness.py [--seeds 10] [--map-seeds 2] [--workers 2] [--axes wind ...] [--quick]
 
 One axis at a time from the undisturbed flight, every other at zero:
 
@@ -22,7 +22,7 @@ reached: within its tolerance for 1 s), baseline RMSE, the largest mean absolute
 difference; on the sensor axes the map's median distance to the true surfaces and precision at
 5 cm, as built (world frame: what the rig believes) and after one rigid alignment. Writes
 ``benchmarks/results/robustness.json`` and ``benchmarks/results/robustness.png`` (``--quick``: 2
-seeds of 10 s, one map seed, into ``runs/``).
+seeds of 10 s, one map seed, into ``runs/``; ``--axes``: only those axes).
 """
 
 from __future__ import annotations
@@ -71,28 +71,31 @@ def fly(job: tuple) -> dict:
             "axis": axis, "level": level}
 
 
-def jobs(seeds: int, map_seeds: int, steps: int) -> list[tuple]:
-    """Every (axis, level, controller, seed, steps) to fly; the undisturbed level (each axis' first)
-    is flown once for the flight axes and once for the sensor axes, and shared."""
+def jobs(seeds: int, map_seeds: int, steps: int, axes: tuple[str, ...] = tuple(AXES)) -> list[tuple]:
+    """Every (axis, level, controller, seed, steps) to fly on ``axes``; the undisturbed level (each
+    axis' first) is flown once for the flight axes and once for the sensor axes, and shared."""
     out = []
     for axis, (_, levels, _, map_axis) in AXES.items():
-        shared = _first_axis(map_axis)
+        if axis not in axes:
+            continue
+        shared = _first_axis(map_axis, axes)
         for level in levels if axis == shared else levels[1:]:
             for controller in (("mpc",) if map_axis else CONTROLLERS):
                 out += [(axis, level, controller, s, steps) for s in range(map_seeds if map_axis else seeds)]
     return out
 
 
-def _first_axis(map_axis: bool) -> str:
-    return next(a for a, spec in AXES.items() if spec[3] == map_axis)
+def _first_axis(map_axis: bool, axes: tuple[str, ...]) -> str | None:
+    """The axis of its kind (flight or sensor) among ``axes`` that flies the undisturbed level."""
+    return next((a for a, spec in AXES.items() if spec[3] == map_axis and a in axes), None)
 
 
-def _with_shared(flights: list[dict]) -> list[dict]:
+def _with_shared(flights: list[dict], axes: tuple[str, ...] = tuple(AXES)) -> list[dict]:
     """The undisturbed flights listed under every axis of their kind (each axis starts from them)."""
     out = list(flights)
     for axis, (_, levels, _, map_axis) in AXES.items():
-        shared = _first_axis(map_axis)
-        if axis != shared:
+        shared = _first_axis(map_axis, axes)
+        if axis in axes and axis != shared:
             out += [{**f, "axis": axis, "level": levels[0]} for f in flights
                     if f["axis"] == shared and f["level"] == AXES[shared][1][0]]
     return out
@@ -101,6 +104,8 @@ def _with_shared(flights: list[dict]) -> list[dict]:
 def summarise(flights: list[dict]) -> dict:
     out: dict = {}
     for axis, (unit, levels, _, map_axis) in AXES.items():
+        if not any(f["axis"] == axis for f in flights):
+            continue
         out[axis] = {"unit": unit, "levels": list(levels), "controllers": {}}
         for controller in CONTROLLERS:
             rows = []
@@ -138,7 +143,7 @@ def figure(summary: dict, path: Path) -> None:
 
     from flexrig_env.runs import save_figure
 
-    axes_names = list(AXES)
+    axes_names = list(summary)
     fig, grid = plt.subplots(3, len(axes_names), figsize=(3.2 * len(axes_names), 8.0), squeeze=False)
     for j, axis in enumerate(axes_names):
         s = summary[axis]
@@ -177,16 +182,27 @@ def figure(summary: dict, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=10, help="seeds per level on the flight axes")
-    ap.add_argument("--map-seeds", type=int, default=2, help="seeds per level on the sensor (SfM) axes")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds per level on the flight axes (10; --quick: 2)")
+    ap.add_argument("--map-seeds", type=int, default=None,
+                    help="seeds per level on the sensor (SfM) axes (2; --quick: 1)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="2 seeds of 10 s, one map seed (a smoke test, into runs/)")
-    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--axes", nargs="+", choices=list(AXES), default=list(AXES), help="the axes to fly (default: all)")
+    ap.add_argument("--quick", action="store_true",
+                    help="flights of 10 s, 2 seeds, one map seed (a smoke test, into runs/)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="the JSON (the figure beside it); default: benchmarks/results/robustness.json for the full "
+                         "grid, runs/robustness_quick.json or runs/robustness_partial.json otherwise")
     args = ap.parse_args()
-    if min(args.seeds, args.map_seeds, args.workers) < 1:
+    seeds = args.seeds if args.seeds is not None else (2 if args.quick else 10)
+    map_seeds = args.map_seeds if args.map_seeds is not None else (1 if args.quick else 2)
+    steps = 1000 if args.quick else 4000
+    if min(seeds, map_seeds, args.workers) < 1:
         raise SystemExit("--seeds, --map-seeds and --workers must be >= 1")
-    seeds, map_seeds, steps = (2, 1, 1000) if args.quick else (args.seeds, args.map_seeds, 4000)
-    todo = jobs(seeds, map_seeds, steps)
+    axes = tuple(a for a in AXES if a in args.axes)
+    if args.out is None:
+        full = not args.quick and axes == tuple(AXES)
+        args.out = OUT if full else ROOT / "runs" / f"robustness_{'quick' if args.quick else 'partial'}.json"
+    todo = jobs(seeds, map_seeds, steps, axes)
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together
     start = time.perf_counter()
     flights = []
@@ -196,9 +212,9 @@ def main() -> None:
             extra = "" if "map" not in f else f", map aligned median {f['map']['aligned']['median']}"
             print(f"[{k}/{len(todo)}] {f['axis']}={f['level']} {f['controller']} seed {f['seed']}: "
                   f"{'crash' if f['crashed'] else 'ok'}, baseline RMSE {f['baseline_rmse']}{extra}", flush=True)
-    summary = summarise(_with_shared(flights))
-    out = args.out or (ROOT / "runs" / "robustness_quick.json" if args.quick else OUT)
-    result = {"machine": machine(), "scenario": BASE, "seeds": seeds, "map_seeds": map_seeds,
+    summary = summarise(_with_shared(flights, axes))
+    out = args.out
+    result = {"machine": machine(), "scenario": BASE, "axes": list(axes), "seeds": seeds, "map_seeds": map_seeds,
               "duration_s": steps / 100.0, "wall_s": time.perf_counter() - start, "summary": summary,
               "flights": flights}
     write_json(out, result)

@@ -72,8 +72,11 @@ def _policy(env, agent: str, spec: str, baseline=None):
     from flexrig_env.controllers import MPCConfig, MPCPolicy, ReferenceController
     from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
 
-    if spec in ("mpc", "mpc_offset_free"):  # offset-free: MPCConfig.for_disturbances()
-        return MPCPolicy(env, agent, config=MPCConfig.for_disturbances() if spec != "mpc" else None, baseline=baseline)
+    if spec in ("mpc", "mpc_offset_free"):  # offset-free: for_disturbances(), knowing the motors' lag
+        config = None
+        if spec != "mpc":
+            config = MPCConfig.for_disturbances(motor_time_constant=env.scenario.disturbances.motor_time_constant)
+        return MPCPolicy(env, agent, config=config, baseline=baseline)
     if spec in ("reference", "reference_integral"):
         gain = DISTURBANCE_INTEGRAL_GAIN if spec != "reference" else 0.0
         return ReferenceController(env, agent, integral_gain=gain, baseline=baseline)

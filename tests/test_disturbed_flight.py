@@ -248,6 +248,51 @@ def test_the_observer_is_what_holds_the_weak_rotor():
     assert crashed
 
 
+def test_the_lagged_model_relaxes_the_thrust_from_the_rotors_toward_the_command():
+    from flexrig_env.controllers.dynamics import rk4_lagged_step, rk4_step
+
+    params = Scenario().quadrotor
+    x = np.array([0.0, 0.0, 1.0, 0.3, -0.2, 0.1, 0.99, 0.05, -0.05, 0.1, 0.2, -0.1, 0.3])
+    x[6:10] /= np.linalg.norm(x[6:10])
+    u, u0 = np.array([6.0, 0.01, -0.02, 0.005]), np.array([4.0, 0.0, 0.01, 0.0])
+    plain = np.asarray(rk4_step(params, 0.07)(x, u)).ravel()
+    # rotors already at the command: no lag to follow
+    np.testing.assert_allclose(np.asarray(rk4_lagged_step(params, 0.07, 0.02)(x, u, u)).ravel(), plain, atol=1e-12)
+    # a lag far slower than the step: the thrust stays where the rotors were
+    slow = np.asarray(rk4_lagged_step(params, 0.07, 1e6)(x, u, u0)).ravel()
+    np.testing.assert_allclose(slow, np.asarray(rk4_step(params, 0.07)(x, u0)).ravel(), atol=1e-6)
+    # between: the velocity gained lies between the two (a thrust between u0 and u)
+    mid = np.asarray(rk4_lagged_step(params, 0.07, 0.02)(x, u, u0)).ravel()
+    assert slow[5] < mid[5] < plain[5]
+    with pytest.raises(ValueError, match="time_constant"):
+        rk4_lagged_step(params, 0.07, 0.0)
+
+
+def test_the_mpc_that_knows_the_motor_lag_flies_it_level():
+    """A 20 ms lag: the offset-free MPC whose model has instant thrust oscillates in attitude
+    (its plan's thrust arrives late); told the lag, it flies the paper's still-air figures, and its
+    estimate of the rotors' thrust is the env's actuator state."""
+    lag = Disturbances(motor_time_constant=0.02)
+    _, blind, _ = _flight(lag, robust_mpc)
+    told = MPCConfig.for_disturbances(motor_time_constant=0.02)
+    crashed, m, pol = _flight(lag, lambda env, a: MPCPolicy(env, a, config=told))
+    assert not crashed and m["time_to_formation"] is not None and m["baseline_rmse"] <= 0.05
+    assert max(m["roll_mad"], m["pitch_mad"], m["yaw_mad"]) <= 0.02 < max(blind["roll_mad"], blind["pitch_mad"])
+    env = env_with(lag, max_cycles=50)
+    told = MPCConfig.for_disturbances(motor_time_constant=0.02)
+    mpc = {a: MPCPolicy(env, a, config=told) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    for _ in range(50):
+        obs, _, _, _, infos = env.step({a: mpc[a].act(obs[a], infos[a]) for a in env.agents})
+        for a in env.agents:
+            act = env.data.act[env.model.actuator_actadr[env.sim.handles[a].actuators]]
+            np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="thrust_rates"):
+        MPCPolicy(env_with(lag, action_type="thrust_rates"), "leader", config=MPCConfig(motor_time_constant=0.02))
+    with pytest.raises(ValueError, match="motor_time_constant"):
+        MPCConfig(motor_time_constant=-0.01)
+
+
 def test_integral_action_removes_the_reference_controllers_wind_offset():
     wind = Disturbances(wind=(0.0, 3.0, 0.0))
     _, plain, _ = _flight(wind, ReferenceController)
@@ -306,6 +351,8 @@ def test_the_command_line_flies_the_disturbance_controllers():
 
     env = env_with(Disturbances(wind=(0.0, 3.0, 0.0)))
     assert _policy(env, "leader", "mpc_offset_free").config == MPCConfig.for_disturbances()
+    lagged = env_with(Disturbances(motor_time_constant=0.03))  # the motors' time constant, from the scenario
+    assert _policy(lagged, "leader", "mpc_offset_free").config.motor_time_constant == 0.03
     assert _policy(env, "leader", "mpc").config == MPCConfig()
     assert _policy(env, "follower", "reference_integral").ki == DISTURBANCE_INTEGRAL_GAIN
     assert _policy(env, "follower", "reference").ki == 0.0

@@ -72,6 +72,9 @@ class CascadeConfig:
                 raise ValueError(f"CascadeConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if self.max_accel <= GRAVITY:
             raise ValueError(f"CascadeConfig.max_accel must exceed gravity, got {self.max_accel!r}")
+        if self.inner.motor_time_constant > 0:
+            raise ValueError("CascadeConfig.inner: the cascade does not follow a motor lag (motor_time_constant "
+                             "must be 0); MPCPolicy does")
 
 
 class OuterProblem:

@@ -38,9 +38,9 @@ class CentralizedMPCProblem(MPCProblem):
     def __init__(self, params: QuadrotorParams, config: MPCConfig | None = None) -> None:
         self.params = params
         self.config = config = config or MPCConfig()
-        if config.disturbance_observer or config.floor_weight > 0:
-            raise ValueError("the centralized MPC has no disturbance observer and no floor term: use MPCPolicy "
-                             "with MPCConfig.for_disturbances() (or a config without them)")
+        if config.disturbance_observer or config.floor_weight > 0 or config.motor_time_constant > 0:
+            raise ValueError("the centralized MPC has no disturbance observer, no floor term and no motor lag: use "
+                             "MPCPolicy with MPCConfig.for_disturbances() (or a config without them)")
         n = self.n = config.horizon
         step = rk4_step(params, config.dt)
         mixer = params.mixer

@@ -9,6 +9,10 @@ torques (N m), the env's ``thrust_torque`` interface. Built from the same
     v' = R(q) e3 u1 / m - g e3
     q' = q ⊗ (0, w) / 2
     w' = I^-1 (tau - w x I w)
+
+With a motor lag (:func:`rk4_lagged_step`) the rotors' thrust relaxes toward the command with time
+constant ``T_m``: over a step from ``u0`` under command ``u``, ``u(s) = u + (u0 - u) exp(-s / T_m)``
+(linear in the thrusts, so the same holds for ``u = M f``).
 """
 
 from __future__ import annotations
@@ -74,3 +78,31 @@ def rk4_step(params: QuadrotorParams, dt: float, substeps: int = 1, disturbed: b
         k4 = f(xk + h * k3, u, *extra)
         xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function("quadrotor_rk4", [x, u, *extra], [xk], ["x", "u", *(["d"] if disturbed else [])], ["x_next"])
+
+
+def rk4_lagged_step(params: QuadrotorParams, dt: float, time_constant: float, substeps: int = 1,
+                    disturbed: bool = False) -> ca.Function:
+    """``F(x, u, u0) -> x(t + dt)`` with the input lagging behind the command ``u`` from ``u0`` (the
+    rotors' thrust at the step's start) as a first-order lag of ``time_constant`` (s): the input's
+    exact trajectory ``u + (u0 - u) exp(-s / T_m)`` sampled at the Runge-Kutta nodes (``F(x, u, u0,
+    d)`` when ``disturbed``). The rotors' thrust at the step's end is ``u + (u0 - u) exp(-dt / T_m)``."""
+    if not (np.isfinite(time_constant) and time_constant > 0):
+        raise ValueError(f"rk4_lagged_step: time_constant must be a finite number > 0 (s), got {time_constant!r}")
+    f = dynamics(params, disturbed)
+    x, u, u0 = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("u0", NU)
+    extra = [ca.SX.sym("d", ND)] if disturbed else []
+    h = dt / substeps
+
+    def thrust(s: float):  # the input s seconds into the step
+        return u + (u0 - u) * float(np.exp(-s / time_constant))
+
+    xk = x
+    for k in range(substeps):
+        s0 = k * h
+        k1 = f(xk, thrust(s0), *extra)
+        k2 = f(xk + h / 2 * k1, thrust(s0 + h / 2), *extra)
+        k3 = f(xk + h / 2 * k2, thrust(s0 + h / 2), *extra)
+        k4 = f(xk + h * k3, thrust(s0 + h), *extra)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    names = ["x", "u", "u0", *(["d"] if disturbed else [])]
+    return ca.Function("quadrotor_rk4_lagged", [x, u, u0, *extra], [xk], names, ["x_next"])

@@ -42,7 +42,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from flexrig_env.controllers.dynamics import ND, NU, NX, QUAT, RATE, VEL, body_z, rk4_step
+from flexrig_env.controllers.dynamics import ND, NU, NX, QUAT, RATE, VEL, body_z, rk4_lagged_step, rk4_step
 from flexrig_env.controllers.ocp import MAX_DYNAMICS_GAP, STOPPED_EARLY, StagedOCP
 from flexrig_env.params import QuadrotorParams
 
@@ -91,8 +91,14 @@ class MPCConfig:
             ``max(0, 1 - h / floor_clearance)`` with ``h`` the height above standing: a tilted
             drone's rotors touch the floor, and a weak rotor or a slow motor tilts it more.
         floor_clearance: the height (m) below which the floor penalty acts.
+        motor_time_constant: the rotors' first-order lag (s) that the model knows (the motors'
+            identified time constant; 0: thrust follows the command at once, the paper's model).
+            The plan then carries the rotors' thrust as a state: each stage's thrust relaxes from
+            the last toward its command (:func:`~flexrig_env.controllers.dynamics.rk4_lagged_step`),
+            the first from the policy's estimate of the rotors' thrust now, and the Δu cost is on
+            the command against that thrust.
 
-    :meth:`for_disturbances` switches both on.
+    :meth:`for_disturbances` switches the observer and the floor term on.
     """
 
     horizon: int = 15
@@ -115,6 +121,7 @@ class MPCConfig:
     observer_time_constant: float = 0.2
     floor_weight: float = 0.0
     floor_clearance: float = 0.3
+    motor_time_constant: float = 0.0
 
     @classmethod
     def for_disturbances(cls, **changes) -> MPCConfig:
@@ -151,6 +158,10 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.disturbance_observer must be True or False, got {self.disturbance_observer!r}")
         if not (np.isfinite(self.floor_weight) and self.floor_weight >= 0):
             raise ValueError(f"MPCConfig.floor_weight must be a finite number >= 0, got {self.floor_weight!r}")
+        if not (isinstance(self.motor_time_constant, (int, float)) and np.isfinite(self.motor_time_constant)
+                and self.motor_time_constant >= 0):
+            raise ValueError("MPCConfig.motor_time_constant must be a finite number >= 0 (s), "
+                             f"got {self.motor_time_constant!r}")
 
 
 @dataclass
@@ -176,14 +187,21 @@ class MPCProblem(StagedOCP):
         n = config.horizon
         self.n = n
         disturbed = config.disturbance_observer
-        step = rk4_step(params, config.dt, disturbed=disturbed)
+        lag = config.motor_time_constant
+        if lag > 0:
+            step = rk4_lagged_step(params, config.dt, lag, disturbed=disturbed)
+            decay = float(np.exp(-config.dt / lag))  # of the rotors' thrust toward its command over a stage
+        else:
+            step = rk4_step(params, config.dt, disturbed=disturbed)
         mixer = params.mixer
         lo, hi = params.input_bounds
         span = hi - lo
 
         X = ca.SX.sym("X", NX, n + 1)
         F = ca.SX.sym("F", NU, n)
-        P = ca.SX.sym("P", NU, n + 1)  # P_i: the thrusts of stage i - 1 (P_0 = f_prev)
+        # P_i: the thrusts of stage i - 1 (P_0 = f_prev); under a motor lag, the rotors' thrust at
+        # stage i's start (P_0: the policy's estimate of it now)
+        P = ca.SX.sym("P", NU, n + 1)
         x0 = ca.SX.sym("x0", NX)
         ref_p = ca.SX.sym("ref_p", 3, n)
         ref_v = ca.SX.sym("ref_v", 3, n)
@@ -193,19 +211,24 @@ class MPCProblem(StagedOCP):
         mask = ca.SX.sym("mask", 3)
         d = [ca.SX.sym("d", ND)] if disturbed else []  # the observer's estimate, held over the horizon
 
-        residuals, dynamics = [], []
+        residuals, dynamics, memory = [], [], None if lag <= 0 else []
         for i in range(n):
-            dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i]), *d) - X[:, i + 1])
+            if lag > 0:
+                dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i]), ca.mtimes(mixer, P[:, i]), *d) - X[:, i + 1])
+                memory.append(F[:, i] + decay * (P[:, i] - F[:, i]))
+            else:
+                dynamics.append(step(X[:, i], ca.mtimes(mixer, F[:, i]), *d) - X[:, i + 1])
             residuals += stage_residuals(config, mixer, span, X[:, i + 1], F[:, i], P[:, i], ref_p[:, i],
                                          ref_v[:, i], ref_q[:, i], w_att, mask)
             if config.floor_weight > 0:
                 residuals.append(floor_residual(config, params, X[:, i + 1]))
         p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask, *d)
-        self._build(params, config, ca.vertcat(*residuals), X, P, F, p, dynamics, ca.vertcat(x0, f_prev))
+        self._build(params, config, ca.vertcat(*residuals), X, P, F, p, dynamics, ca.vertcat(x0, f_prev), memory)
 
     def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask, disturbance=None) -> np.ndarray:
-        """The parameter vector; references are (N, 3), (N, 3), (N, 4); ``disturbance`` (6) the
-        observer's estimate (with ``disturbance_observer``; None: zero)."""
+        """The parameter vector; references are (N, 3), (N, 3), (N, 4); ``f_prev`` the last stage's
+        thrusts (under a motor lag: the rotors' thrust now); ``disturbance`` (6) the observer's
+        estimate (with ``disturbance_observer``; None: zero)."""
         extra = []
         if self.config.disturbance_observer:
             extra = [np.zeros(ND) if disturbance is None else np.asarray(disturbance, dtype=float)]

@@ -14,7 +14,10 @@ A policy is built from the env's public :class:`~flexrig_env.envs.description.En
 ``(observation, info)``.
 
 The MPC re-plans every ``config.dt`` (a stage) and applies the planned inputs in between; if a
-solve fails it flies the rest of its previous plan, and hovers when none is left. A failed solve
+solve fails it flies the rest of its previous plan, and hovers when none is left. With
+``config.motor_time_constant`` it keeps an estimate of its rotors' thrust, the commands it sent
+through the same first-order lag (exact for a command held over a control step, as the env's
+actuators hold it), and plans from it. A failed solve
 never raises out of :meth:`MPCPolicy.act` (:attr:`MPCPolicy.last_info` says what happened); a bug
 does.
 """
@@ -31,7 +34,7 @@ from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.controllers.dynamics import NU, QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
-from flexrig_env.controllers.observer import DisturbanceObserver
+from flexrig_env.controllers.observer import AIRBORNE, DisturbanceObserver
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.formation import IN_FORMATION_DISTANCE
 from flexrig_env.rotations import yaw_quat
@@ -137,10 +140,16 @@ class MPCPolicy(MPCBase):
         self.agent = self.description.check_agent(agent)
         self.problem = MPCProblem(self.params, self.config)
         self.board = board or self.description.plans
+        lag = self.config.motor_time_constant
+        if lag > 0 and self.description.action_type == "thrust_rates":
+            raise ValueError("MPCConfig.motor_time_constant: the thrust_rates interface's rate loop sets the rotors' "
+                             "commands, so the MPC cannot follow their lag; use action_type='thrust_torque'")
+        self._rotor_decay = math.exp(-self.control_dt / lag) if lag > 0 else 0.0
         self.observer = None  # offset-free MPC (MPCConfig.disturbance_observer)
         if self.config.disturbance_observer:
             self.observer = DisturbanceObserver(self.params, self.control_dt, self.config.observer_time_constant,
-                                                angular=self.description.action_type != "thrust_rates")
+                                                angular=self.description.action_type != "thrust_rates",
+                                                motor_time_constant=lag)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -148,6 +157,7 @@ class MPCPolicy(MPCBase):
         self._guess: np.ndarray | None = None
         self._next_solve = -math.inf
         self._f_prev = self._hover.copy()
+        self._rotors: np.ndarray | None = None  # the rotors' thrust under a motor lag (set at the first act)
         self._vision = False
         self.board.withdraw(self.agent)
         self.baseline.reset()
@@ -193,6 +203,9 @@ class MPCPolicy(MPCBase):
     # -- acting -------------------------------------------------------------------------------
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         t = float(info["time"])
+        if self._rotor_decay and self._rotors is None:  # the env starts airborne rotors at hover thrust
+            airborne = info["position"][2] - self.params.body_half_extents[2] >= AIRBORNE
+            self._rotors = self._hover.copy() if airborne else np.zeros(NU)
         if self.observer is not None:  # the model's error over the last step, before planning from now
             self._disturbance = self.observer.observe(_state(info))
         if t + 1e-9 >= self._next_solve or self._plan is None:
@@ -202,13 +215,17 @@ class MPCPolicy(MPCBase):
             thrusts = self._hover
             self.last_info["fallback"] = "hover"
         if self.observer is not None:
-            self.observer.applied(thrusts)
+            self.observer.applied(thrusts, self._rotors)
+        if self._rotor_decay:
+            sent = np.clip(thrusts, 0.0, self.params.max_rotor_thrust)
+            self._rotors = sent + self._rotor_decay * (self._rotors - sent)
         return self.baseline.append(self._action(thrusts, self._plan, t), observation, info)
 
     def _replan(self, t: float, info: dict[str, Any]) -> None:
         x0 = _state(info)
         ref_p, ref_v, ref_q, w_att, mask = self._references(t, info)
-        self.last_problem = (x0, ref_p, ref_v, ref_q, self._f_prev.copy(), w_att, mask)  # for replay
+        f_prev = self._f_prev if self._rotors is None else self._rotors
+        self.last_problem = (x0, ref_p, ref_v, ref_q, f_prev.copy(), w_att, mask)  # for replay
         if self.observer is not None:
             self.last_problem += (self._disturbance,)
         params = self.problem.pack(*self.last_problem)

@@ -47,20 +47,23 @@ class SolveOutcome:
 class StagedOCP:
     """Variables, bounds and solver of a multiple-shooting OCP whose stages hold states and thrusts."""
 
-    def _build(self, params: Any, config: Any, r, X, P, F, p, dynamics, initial) -> None:
+    def _build(self, params: Any, config: Any, r, X, P, F, p, dynamics, initial, memory=None) -> None:
         """Bounds and the solver for residuals ``r``.
 
         Stage ``i`` holds the state ``s_i = [X_i, P_i]`` (the drones' states and the previous
         stage's thrusts, so that the Δu cost is local to a stage) and the thrusts ``F_i``; the
         variables are laid out stage by stage ``[s_0, f_0, s_1, f_1, ..., s_N]`` and the
-        constraints ``g_i = [dynamics_i, F_i - P_{i+1}]`` in stage order: the OCP structure HPIPM
-        needs. ``s_0`` is fixed to ``initial`` (an expression of the parameters) by bounds."""
+        constraints ``g_i = [dynamics_i, memory_i - P_{i+1}]`` in stage order: the OCP structure HPIPM
+        needs. ``memory_i``: what stage ``i + 1`` remembers, an expression of ``s_i`` and ``F_i``
+        (default ``F_i``; the rotors' lagged thrust under a motor lag). ``s_0`` is fixed to
+        ``initial`` (an expression of the parameters) by bounds."""
         n = config.horizon
         nx, nu = X.shape[0] + P.shape[0], F.shape[0]
         self.nx, self.nu, self.n_states = nx, nu, X.shape[0]
         S = ca.vertcat(X, P)
         w = ca.vertcat(*[ca.vertcat(S[:, i], F[:, i]) for i in range(n)], S[:, n])
-        g = ca.vertcat(*[ca.vertcat(dynamics[i], F[:, i] - P[:, i + 1]) for i in range(n)])
+        memory = [F[:, i] for i in range(n)] if memory is None else memory
+        g = ca.vertcat(*[ca.vertcat(dynamics[i], memory[i] - P[:, i + 1]) for i in range(n)])
         nlp = {"x": w, "p": p, "f": 0.5 * ca.dot(r, r), "g": g}
         self._initial = ca.Function("initial", [p], [initial])
         self.nw, self.np_, self.ng = w.shape[0], p.shape[0], g.shape[0]

@@ -255,7 +255,7 @@ def colmap_table(c: dict) -> str:
 DISTURBANCE_CASES = (("still_air", "still air"), ("wind_3_turbulence_1", "3 m/s side wind + 1 m/s turbulence"),
                      ("follower_rotor_80", "one follower rotor at 80%"),
                      ("plan_delay_0.1_loss_0.2", "plan delayed 0.1 s, 20% lost"),
-                     ("motor_lag_20ms", "20 ms motor lag (no target)"))
+                     ("motor_lag_20ms", "20 ms motor lag (the offset-free NMPC told it; target: the wind's)"))
 DISTURBANCE_CONTROLLERS = (("mpc", "offset-free NMPC (`MPCConfig.for_disturbances()`)"),
                            ("mpc_still_air", "default NMPC"),
                            ("reference", "reference controller + integral"))

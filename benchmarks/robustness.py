@@ -156,6 +156,7 @@ def figure(summary: dict, path: Path) -> None:
                 for frame, style in (("aligned", "o-"), ("world_frame", "s--")):
                     med = [np.nan if r[f"map_{frame}_median"] is None else 100 * r[f"map_{frame}_median"] for r in rows]
                     grid[2, j].plot(x, med, style, label=f"{frame.replace('_', ' ')}")
+                grid[2, j].set_ylim(bottom=0)  # the error's size, not its wiggle
         grid[0, j].set_title(axis.replace("_", " "))
         grid[2, j].set_xlabel(s["unit"])
         grid[0, j].set_yscale("log")

@@ -24,9 +24,11 @@ def test_quick_grid_measures_what_each_axis_costs(tmp_path):
     for controller, rows in wind["controllers"].items():
         assert [r["level"] for r in rows] == [0.0, 1.0, 3.0, 5.0] and all(r["flights"] == 2 for r in rows)
         assert rows[0]["formation_held"] == 1.0, controller  # still air: every controller holds it
-    # 5 m/s from the side costs the reference controller, whose integral acts slowly, baseline accuracy
-    ref = wind["controllers"]["reference"]
-    assert ref[-1]["baseline_rmse_median"] > 2 * ref[0]["baseline_rmse_median"]
+    # 5 m/s from the side costs the PPO follower, trained in still air, the formation or much of its
+    # baseline accuracy; the offset-free NMPC holds it
+    ppo, mpc = wind["controllers"]["ppo_follower"], wind["controllers"]["mpc"]
+    assert ppo[-1]["formation_held"] < 1.0 or ppo[-1]["baseline_rmse_median"] > 2 * ppo[0]["baseline_rmse_median"]
+    assert mpc[-1]["baseline_rmse_median"] < 0.01
     # the sensor axis: the real map, flown by the NMPC only; lost frames are skipped, never raise
     drop = d["summary"]["frame_drop"]["controllers"]
     assert set(drop) == {"mpc"} and [r["level"] for r in drop["mpc"]] == [0.0, 0.05, 0.2]

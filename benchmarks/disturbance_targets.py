@@ -107,7 +107,8 @@ def main() -> None:
     cases = args.cases or list(CASES)
     jobs = [(c, case, s, steps) for c in CONTROLLERS for case in cases for s in range(seeds)]
     start = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+    with ProcessPoolExecutor(max_workers=args.workers, initializer=_flights.worker_setup,
+                             initargs=(args.workers,)) as pool:
         flights = []
         for k, flight in enumerate(pool.map(fly, jobs), 1):
             flights.append(flight)

@@ -207,7 +207,8 @@ def main() -> None:
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together
     start = time.perf_counter()
     flights = []
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+    with ProcessPoolExecutor(max_workers=args.workers, initializer=_flights.worker_setup,
+                             initargs=(args.workers,)) as pool:
         for k, f in enumerate(pool.map(fly, todo), 1):
             flights.append(f)
             extra = "" if "map" not in f else f", map aligned median {f['map']['aligned']['median']}"

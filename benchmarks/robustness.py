@@ -192,7 +192,8 @@ def main() -> None:
                     help="flights of 10 s, 2 seeds, one map seed (a smoke test, into runs/)")
     ap.add_argument("--out", type=Path, default=None,
                     help="the JSON (the figure beside it); default: benchmarks/results/robustness.json for the full "
-                         "grid, runs/robustness_quick.json or runs/robustness_partial.json otherwise")
+                         "grid with the default seeds, runs/robustness_quick.json or runs/robustness_partial.json "
+                         "otherwise")
     args = ap.parse_args()
     seeds = args.seeds if args.seeds is not None else (2 if args.quick else 10)
     map_seeds = args.map_seeds if args.map_seeds is not None else (1 if args.quick else 2)
@@ -201,7 +202,7 @@ def main() -> None:
         raise SystemExit("--seeds, --map-seeds and --workers must be >= 1")
     axes = tuple(a for a in AXES if a in args.axes)
     if args.out is None:
-        full = not args.quick and axes == tuple(AXES)
+        full = not args.quick and axes == tuple(AXES) and (seeds, map_seeds) == (10, 2)
         args.out = OUT if full else ROOT / "runs" / f"robustness_{'quick' if args.quick else 'partial'}.json"
     todo = jobs(seeds, map_seeds, steps, axes)
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together

@@ -249,7 +249,7 @@ def test_the_observer_is_what_holds_the_weak_rotor():
 
 
 def test_the_lagged_model_relaxes_the_thrust_from_the_rotors_toward_the_command():
-    from flexrig_env.controllers.dynamics import rk4_lagged_step, rk4_step
+    from flexrig_env.controllers.dynamics import lag_substeps, rk4_lagged_step, rk4_step
 
     params = Scenario().quadrotor
     x = np.array([0.0, 0.0, 1.0, 0.3, -0.2, 0.1, 0.99, 0.05, -0.05, 0.1, 0.2, -0.1, 0.3])
@@ -266,6 +266,12 @@ def test_the_lagged_model_relaxes_the_thrust_from_the_rotors_toward_the_command(
     assert slow[5] < mid[5] < plain[5]
     with pytest.raises(ValueError, match="time_constant"):
         rk4_lagged_step(params, 0.07, 0.0)
+    # lags shorter than the step: substeps keep the thrust's impulse (against a fine integration)
+    for tau in (0.02, 0.005, 0.001):
+        fine = np.asarray(rk4_lagged_step(params, 0.07, tau, 256)(x, u, u0)).ravel()
+        coarse = np.asarray(rk4_lagged_step(params, 0.07, tau, lag_substeps(0.07, tau))(x, u, u0)).ravel()
+        gained = fine[5] - slow[5]  # the velocity the command adds over a thrust that stayed at u0
+        assert abs(coarse[5] - fine[5]) < 0.03 * gained, tau
 
 
 def test_the_mpc_that_knows_the_motor_lag_flies_it_level():
@@ -287,6 +293,16 @@ def test_the_mpc_that_knows_the_motor_lag_flies_it_level():
         for a in env.agents:
             act = env.data.act[env.model.actuator_actadr[env.sim.handles[a].actuators]]
             np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
+    # a lag of a microsecond (randomization's zero): its decay over a step underflows, still a lag
+    tiny = env_with(Disturbances(motor_time_constant=1e-6), max_cycles=5)
+    mpc = {a: MPCPolicy(tiny, a, config=MPCConfig.for_disturbances(motor_time_constant=1e-6))
+           for a in tiny.possible_agents}
+    obs, infos = tiny.reset(seed=0)
+    for _ in range(5):
+        obs, _, _, _, infos = tiny.step({a: mpc[a].act(obs[a], infos[a]) for a in tiny.agents})
+    for a in tiny.possible_agents:
+        act = tiny.data.act[tiny.model.actuator_actadr[tiny.sim.handles[a].actuators]]
+        np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="thrust_rates"):
         MPCPolicy(env_with(lag, action_type="thrust_rates"), "leader", config=MPCConfig(motor_time_constant=0.02))
     with pytest.raises(ValueError, match="motor_time_constant"):

@@ -14,8 +14,9 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.slow
 def test_quick_grid_measures_what_each_axis_costs(tmp_path):
     out = tmp_path / "robustness.json"
-    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "robustness.py"), "--quick", "--axes", "wind",
-                    "frame_drop", "--out", str(out)], check=True, cwd=ROOT, capture_output=True, text=True)
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "robustness.py"), "--quick", "--axes", "wind",
+                          "frame_drop", "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-4000:]
     d = json.loads(out.read_text())
     assert d["axes"] == ["wind", "frame_drop"] and d["seeds"] == 2 and d["map_seeds"] == 1
     assert out.with_suffix(".png").stat().st_size > 10_000  # the figure beside it

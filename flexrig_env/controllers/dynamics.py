@@ -17,6 +17,8 @@ constant ``T_m``: over a step from ``u0`` under command ``u``, ``u(s) = u + (u0 
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -80,12 +82,22 @@ def rk4_step(params: QuadrotorParams, dt: float, substeps: int = 1, disturbed: b
     return ca.Function("quadrotor_rk4", [x, u, *extra], [xk], ["x", "u", *(["d"] if disturbed else [])], ["x_next"])
 
 
+def lag_substeps(dt: float, time_constant: float, most: int = 8) -> int:
+    """Runge-Kutta substeps of a step of ``dt`` under a lag of ``time_constant``: one per time
+    constant, at most ``most`` (a lag under dt / most then loses under 2% of a thrust step's
+    impulse where it loses none)."""
+    return max(1, min(most, math.ceil(dt / time_constant - 1e-9)))
+
+
 def rk4_lagged_step(params: QuadrotorParams, dt: float, time_constant: float, substeps: int = 1,
                     disturbed: bool = False) -> ca.Function:
     """``F(x, u, u0) -> x(t + dt)`` with the input lagging behind the command ``u`` from ``u0`` (the
     rotors' thrust at the step's start) as a first-order lag of ``time_constant`` (s): the input's
     exact trajectory ``u + (u0 - u) exp(-s / T_m)`` sampled at the Runge-Kutta nodes (``F(x, u, u0,
-    d)`` when ``disturbed``). The rotors' thrust at the step's end is ``u + (u0 - u) exp(-dt / T_m)``."""
+    d)`` when ``disturbed``). The rotors' thrust at the step's end is ``u + (u0 - u) exp(-dt / T_m)``.
+    A step longer than the lag needs :func:`lag_substeps` substeps: each Runge-Kutta step gives its
+    first node (the thrust at its start) a sixth of its weight, so one step over 70 ms flies a 1 ms
+    lag as if it were 12 ms."""
     if not (np.isfinite(time_constant) and time_constant > 0):
         raise ValueError(f"rk4_lagged_step: time_constant must be a finite number > 0 (s), got {time_constant!r}")
     f = dynamics(params, disturbed)

@@ -42,7 +42,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from flexrig_env.controllers.dynamics import ND, NU, NX, QUAT, RATE, VEL, body_z, rk4_lagged_step, rk4_step
+from flexrig_env.controllers.dynamics import (ND, NU, NX, QUAT, RATE, VEL, body_z, lag_substeps, rk4_lagged_step,
+                                             rk4_step)
 from flexrig_env.controllers.ocp import MAX_DYNAMICS_GAP, STOPPED_EARLY, StagedOCP
 from flexrig_env.params import QuadrotorParams
 
@@ -189,7 +190,7 @@ class MPCProblem(StagedOCP):
         disturbed = config.disturbance_observer
         lag = config.motor_time_constant
         if lag > 0:
-            step = rk4_lagged_step(params, config.dt, lag, disturbed=disturbed)
+            step = rk4_lagged_step(params, config.dt, lag, lag_substeps(config.dt, lag), disturbed=disturbed)
             decay = float(np.exp(-config.dt / lag))  # of the rotors' thrust toward its command over a stage
         else:
             step = rk4_step(params, config.dt, disturbed=disturbed)

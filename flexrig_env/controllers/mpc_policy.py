@@ -34,7 +34,8 @@ from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.controllers.dynamics import NU, QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
-from flexrig_env.controllers.observer import AIRBORNE, DisturbanceObserver
+from flexrig_env.assets.drone import rest_height
+from flexrig_env.controllers.observer import DisturbanceObserver
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.formation import IN_FORMATION_DISTANCE
 from flexrig_env.rotations import yaw_quat
@@ -144,6 +145,7 @@ class MPCPolicy(MPCBase):
         if lag > 0 and self.description.action_type == "thrust_rates":
             raise ValueError("MPCConfig.motor_time_constant: the thrust_rates interface's rate loop sets the rotors' "
                              "commands, so the MPC cannot follow their lag; use action_type='thrust_torque'")
+        self._lagged = lag > 0  # (the decay underflows to 0 for a lag of microseconds: a lag all the same)
         self._rotor_decay = math.exp(-self.control_dt / lag) if lag > 0 else 0.0
         self.observer = None  # offset-free MPC (MPCConfig.disturbance_observer)
         if self.config.disturbance_observer:
@@ -203,9 +205,9 @@ class MPCPolicy(MPCBase):
     # -- acting -------------------------------------------------------------------------------
     def act(self, observation: Any, info: dict[str, Any]) -> np.ndarray:
         t = float(info["time"])
-        if self._rotor_decay and self._rotors is None:  # the env starts airborne rotors at hover thrust
-            airborne = info["position"][2] - self.params.body_half_extents[2] >= AIRBORNE
-            self._rotors = self._hover.copy() if airborne else np.zeros(NU)
+        if self._lagged and self._rotors is None:  # the env starts rotors at hover thrust unless on the floor
+            standing = info["position"][2] <= rest_height(self.params) + 1e-9
+            self._rotors = np.zeros(NU) if standing else self._hover.copy()
         if self.observer is not None:  # the model's error over the last step, before planning from now
             self._disturbance = self.observer.observe(_state(info))
         if t + 1e-9 >= self._next_solve or self._plan is None:
@@ -216,7 +218,7 @@ class MPCPolicy(MPCBase):
             self.last_info["fallback"] = "hover"
         if self.observer is not None:
             self.observer.applied(thrusts, self._rotors)
-        if self._rotor_decay:
+        if self._lagged:
             sent = np.clip(thrusts, 0.0, self.params.max_rotor_thrust)
             self._rotors = sent + self._rotor_decay * (self._rotors - sent)
         return self.baseline.append(self._action(thrusts, self._plan, t), observation, info)

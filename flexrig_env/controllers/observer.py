@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flexrig_env.controllers.dynamics import ND, RATE, VEL, rk4_lagged_step, rk4_step
+from flexrig_env.controllers.dynamics import ND, RATE, VEL, lag_substeps, rk4_lagged_step, rk4_step
 from flexrig_env.params import QuadrotorParams
 
 MAX_ACCELERATION = 5.0  # m/s²: about half g; beyond, the estimate is of something the MPC cannot fly through
@@ -46,8 +46,8 @@ class DisturbanceObserver:
         self.gain = min(1.0, self.dt / float(time_constant))
         self.angular = angular
         self.lagged = motor_time_constant > 0
-        self._step = (rk4_lagged_step(params, self.dt, motor_time_constant, disturbed=True) if self.lagged
-                      else rk4_step(params, self.dt, disturbed=True))
+        self._step = (rk4_lagged_step(params, self.dt, motor_time_constant, lag_substeps(self.dt, motor_time_constant),
+                                      disturbed=True) if self.lagged else rk4_step(params, self.dt, disturbed=True))
         self._mixer = params.mixer
         self._standing = params.body_half_extents[2]
         self.reset()

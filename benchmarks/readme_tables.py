@@ -348,8 +348,12 @@ def sensor_table(d: dict) -> str:
     s = d["summary"]
     lines = ["| sensors | median, as built | precision at 5 cm, as built | median, aligned "
              "| precision at 5 cm, aligned |", "|---|---|---|---|---|"]
-    for name, label in (("exact", "exact odometry, perfect frames"), ("typical", "`Sensors.typical()`")):
-        r = s[name]
+    for name, label in (("exact", "exact odometry, perfect frames"), ("typical", "`Sensors.typical()`"),
+                        ("position_drift_only", "`Sensors.typical()` without its attitude drift and bias"),
+                        ("attitude_drift_only", "`Sensors.typical()` without its position drift")):
+        r = s.get(name)
+        if r is None:
+            continue
         lines.append(f"| {label} | {cm(r['world_frame_median'])} | {r['world_frame_precision_5cm']:.2f} | "
                      f"{cm(r['aligned_median'])} | {r['aligned_precision_5cm']:.2f} |")
     t = d["targets"]

@@ -1,6 +1,6 @@
 """How each disturbance and sensor error costs the rig, controller by controller (issue 16, section 4).
 
-    python benchmarks/robustness.py [--seeds 10] [--map-seeds 2] [--workers 2] [--axes wind ...] [--quick]
+    python benchmarks/robustness.py [--seeds 10] [--map-seeds 4] [--workers 2] [--axes wind ...] [--quick]
 
 One axis at a time from the undisturbed flight, every other at zero:
 
@@ -185,7 +185,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=None, help="seeds per level on the flight axes (10; --quick: 2)")
     ap.add_argument("--map-seeds", type=int, default=None,
-                    help="seeds per level on the sensor (SfM) axes (2; --quick: 1)")
+                    help="seeds per level on the sensor (SfM) axes (4; --quick: 1)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--axes", nargs="+", choices=list(AXES), default=list(AXES), help="the axes to fly (default: all)")
     ap.add_argument("--quick", action="store_true",
@@ -196,13 +196,13 @@ def main() -> None:
                          "otherwise")
     args = ap.parse_args()
     seeds = args.seeds if args.seeds is not None else (2 if args.quick else 10)
-    map_seeds = args.map_seeds if args.map_seeds is not None else (1 if args.quick else 2)
+    map_seeds = args.map_seeds if args.map_seeds is not None else (1 if args.quick else 4)
     steps = 1000 if args.quick else 4000
     if min(seeds, map_seeds, args.workers) < 1:
         raise SystemExit("--seeds, --map-seeds and --workers must be >= 1")
     axes = tuple(a for a in AXES if a in args.axes)
     if args.out is None:
-        full = not args.quick and axes == tuple(AXES) and (seeds, map_seeds) == (10, 2)
+        full = not args.quick and axes == tuple(AXES) and (seeds, map_seeds) == (10, 4)
         args.out = OUT if full else ROOT / "runs" / f"robustness_{'quick' if args.quick else 'partial'}.json"
     todo = jobs(seeds, map_seeds, steps, axes)
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together

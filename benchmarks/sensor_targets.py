@@ -7,8 +7,9 @@ issue's (a VIO odometry drifting 0.01 m and 0.05 deg per sqrt(s), biased 0.5 deg
 lost; 2 grey levels of noise; a 10 ms exposure), beside the same flight with exact sensors. Per
 flight: the map's median distance to the true surfaces and precision at 5 cm as built (world frame)
 and after one rigid alignment of the keyframe poses, the odometry's accumulated drift, the frames
-skipped. Targets (the issue's): aligned median <= 2 cm and precision at 5 cm >= 0.9. Writes
-``benchmarks/results/sensor_targets.json``.
+skipped. Targets (the issue's): aligned median <= 2 cm and precision at 5 cm >= 0.9. Two more
+runs take the typical VIO apart: its position drift alone (no attitude walk or bias) and its
+attitude drift alone (no position walk). Writes ``benchmarks/results/sensor_targets.json``.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ from flexrig_env.sensors import Sensors
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "sensor_targets.json"
 TARGETS = {"aligned_median": 0.02, "aligned_precision_5cm": 0.9}
+RUNS = {"exact": Sensors(), "typical": Sensors.typical(),
+        "position_drift_only": Sensors.typical(attitude_random_walk=0.0, attitude_bias=0.0),
+        "attitude_drift_only": Sensors.typical(position_random_walk=0.0)}
 
 
 def fly(sensors: Sensors, seed: int) -> dict:
@@ -53,7 +57,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     runs = {}
-    for name, sensors in (("exact", Sensors()), ("typical", Sensors.typical())):
+    for name, sensors in RUNS.items():
         runs[name] = []
         for seed in args.seeds:
             f = fly(sensors, seed)
@@ -71,7 +75,8 @@ def main() -> None:
     summary["typical"]["baseline_error_median"] = float(np.median([f["baseline_error_median"] for f in typical]))
     summary["typical"]["attitude_error_deg"] = float(np.median([max(d["attitude"] for d in f["drift"].values())
                                                                 for f in typical]))
-    result = {"machine": machine(), "seeds": args.seeds, "sensors": Sensors.typical().__dict__, "runs": runs,
+    result = {"machine": machine(), "seeds": args.seeds, "sensors": {k: v.__dict__ for k, v in RUNS.items()},
+              "runs": runs,
               "summary": summary,
               "targets": {"aligned_median": {"target": TARGETS["aligned_median"], "measured": median,
                                              "met": median <= TARGETS["aligned_median"]},

@@ -274,6 +274,19 @@ def test_the_lagged_model_relaxes_the_thrust_from_the_rotors_toward_the_command(
         assert abs(coarse[5] - fine[5]) < 0.03 * gained, tau
 
 
+def _rotors_follow_the_actuators(lag: float, steps: int) -> None:
+    """The MPC's estimate of its rotors' thrust equals the env's actuator state at every step."""
+    env = env_with(Disturbances(motor_time_constant=lag), max_cycles=steps)
+    told = MPCConfig.for_disturbances(motor_time_constant=lag)
+    mpc = {a: MPCPolicy(env, a, config=told) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    for _ in range(steps):
+        obs, _, _, _, infos = env.step({a: mpc[a].act(obs[a], infos[a]) for a in env.agents})
+        for a in env.agents:
+            act = env.data.act[env.model.actuator_actadr[env.sim.handles[a].actuators]]
+            np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
+
+
 def test_the_mpc_that_knows_the_motor_lag_flies_it_level():
     """A 20 ms lag: the offset-free MPC whose model has instant thrust oscillates in attitude
     (its plan's thrust arrives late); told the lag, it flies the paper's still-air figures, and its
@@ -284,25 +297,8 @@ def test_the_mpc_that_knows_the_motor_lag_flies_it_level():
     crashed, m, pol = _flight(lag, lambda env, a: MPCPolicy(env, a, config=told))
     assert not crashed and m["time_to_formation"] is not None and m["baseline_rmse"] <= 0.05
     assert max(m["roll_mad"], m["pitch_mad"], m["yaw_mad"]) <= 0.02 < max(blind["roll_mad"], blind["pitch_mad"])
-    env = env_with(lag, max_cycles=50)
-    told = MPCConfig.for_disturbances(motor_time_constant=0.02)
-    mpc = {a: MPCPolicy(env, a, config=told) for a in env.possible_agents}
-    obs, infos = env.reset(seed=0)
-    for _ in range(50):
-        obs, _, _, _, infos = env.step({a: mpc[a].act(obs[a], infos[a]) for a in env.agents})
-        for a in env.agents:
-            act = env.data.act[env.model.actuator_actadr[env.sim.handles[a].actuators]]
-            np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
-    # a lag of a microsecond (randomization's zero): its decay over a step underflows, still a lag
-    tiny = env_with(Disturbances(motor_time_constant=1e-6), max_cycles=5)
-    mpc = {a: MPCPolicy(tiny, a, config=MPCConfig.for_disturbances(motor_time_constant=1e-6))
-           for a in tiny.possible_agents}
-    obs, infos = tiny.reset(seed=0)
-    for _ in range(5):
-        obs, _, _, _, infos = tiny.step({a: mpc[a].act(obs[a], infos[a]) for a in tiny.agents})
-    for a in tiny.possible_agents:
-        act = tiny.data.act[tiny.model.actuator_actadr[tiny.sim.handles[a].actuators]]
-        np.testing.assert_allclose(mpc[a]._rotors, act, rtol=1e-5, atol=1e-6)
+    _rotors_follow_the_actuators(0.02, steps=50)
+    _rotors_follow_the_actuators(1e-6, steps=5)  # randomization's zero: the decay underflows, still a lag
     with pytest.raises(ValueError, match="thrust_rates"):
         MPCPolicy(env_with(lag, action_type="thrust_rates"), "leader", config=MPCConfig(motor_time_constant=0.02))
     with pytest.raises(ValueError, match="motor_time_constant"):

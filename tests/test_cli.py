@@ -144,6 +144,18 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
     # map.ply's count property: keyframes that saw each voxel (>= 1), as documented.
     assert vertex["count"].min() >= 1 and vertex["count"].max() <= metrics["map"]["keyframes"]
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
+    # the map two ways (issue 16): with exact odometry, as built is where the truth is
+    m = metrics["map"]
+    assert m["world_frame"]["points"] == m["aligned"]["points"] > 300 and m["skipped_frames"] == {}
+    assert m["alignment"]["rotation_deg"] < 1e-3 and m["alignment"]["translation_m"] < 1e-4
+    assert m["aligned"]["median"] == pytest.approx(m["world_frame"]["median"], abs=1e-4)
+    # the processing time per stage, each against its budget
+    timing = metrics["processing_time"]
+    assert timing["camera_period_ms"] == pytest.approx(50.0)
+    stages = timing["stages"]
+    assert {"render", "tracking", "matching", "two_view", "adjustment", "map_merge"} <= set(stages)
+    assert stages["render"]["samples"] >= stages["matching"]["samples"] >= metrics["map"]["keyframes"] - 1
+    assert all(0 < v["median_ms"] <= v["p99_ms"] and v["budget_ms"] > 0 for v in stages.values())
     # evaluate recomputes the map's accuracy from map.ply and scene.xml alone.
     flown = metrics["map"]["median"]
     (out / "metrics.json").unlink()

@@ -73,9 +73,8 @@ def _policy(env, agent: str, spec: str, baseline=None):
     from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
 
     if spec in ("mpc", "mpc_offset_free"):  # offset-free: for_disturbances(), knowing the motors' lag
-        config = None
-        if spec != "mpc":
-            config = MPCConfig.for_disturbances(motor_time_constant=env.scenario.disturbances.motor_time_constant)
+        lag = env.scenario.disturbances.motor_time_constant
+        config = None if spec == "mpc" else MPCConfig.for_disturbances(motor_time_constant=lag)
         return MPCPolicy(env, agent, config=config, baseline=baseline)
     if spec in ("reference", "reference_integral"):
         gain = DISTURBANCE_INTEGRAL_GAIN if spec != "reference" else 0.0

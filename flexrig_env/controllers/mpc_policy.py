@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.assets.drone import rest_height
 from flexrig_env.controllers.baseline_rules import BaselineEntry
 from flexrig_env.controllers.commands import ActionEncoder
 from flexrig_env.controllers.dynamics import NU, QUAT, RATE, VEL
 from flexrig_env.controllers.mpc import MPCConfig, MPCProblem, MPCResult
-from flexrig_env.assets.drone import rest_height
 from flexrig_env.controllers.observer import DisturbanceObserver
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.formation import IN_FORMATION_DISTANCE

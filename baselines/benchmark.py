@@ -1,8 +1,23 @@
 """MPC vs RL: every follower policy on the same seeds and scenario, beside the same leader.
 
-    python baselines/benchmark.py [--episodes 10] [--out baselines/results]
+    python baselines/benchmark.py [--episodes 10] [--map-episodes 1] [--out baselines/results]
 
-The follower is flown by the MPC, the reference controller, random actions and each SB3
+The main table is the paper's whole experiment (``paper_sinusoid``: the follower takes off from the
+floor 4 m behind the leader, yaw pi/2, joins its slot and holds it over the 40 s sinusoid) beside
+the NMPC leader: the NMPC, the paper's cascade, the reference controller, the take-off PPO follower
+(``ppo_follower_takeoff.zip``), the robust one (``ppo_follower_robust.zip``, trained with domain
+randomization) when shipped, and random actions, each on held-out seeds 1000+: crashes, time to
+formation (within 5 cm and 0.05 rad for 1 s), its ratio to the NMPC's, the formation figures after
+it, compute per step; the SfM map's accuracy (median distance to the true surfaces after one rigid
+alignment, and as built) on the first ``--map-episodes`` seeds, the rendered images through the
+real pipeline. Then the same followers under the robustness benchmark's disturbances: 3 m/s side
+wind with 1 m/s turbulence, and one follower rotor at 80%, beside the offset-free NMPC leader, with
+the NMPC and the reference controller in their offset-free forms (``MPCConfig.for_disturbances``,
+the integral gain). Every follower flies the ``thrust_rates`` interface that the learned ones were
+trained for.
+
+The tables after them hold the formation from its start (``paper_in_formation``). The follower is
+flown by the MPC, the reference controller, random actions and each SB3
 checkpoint found in ``baselines/checkpoints/`` (``ppo_follower.zip``, ``sac_follower.zip``); the
 leader by the reference controller (as in ``FlexRig/Follower-v0``, where the RL followers were
 trained). Scenario ``paper_in_formation`` (the paper's path, starting in formation), action type
@@ -32,6 +47,11 @@ from flexrig_env.runs import atomic_write_text, save_figure, write_json
 HERE = Path(__file__).resolve().parent
 SEEDS_FROM = 1000
 METRICS = ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "follower_position_rmse", "overlap_min")
+PAPER_METRICS = ("time_to_formation", "map_aligned_median", "map_world_median")
+DISTURBED = {  # the robustness benchmark's levels (benchmarks/robustness.py), one disturbance at a time
+    "wind 3 m/s + turbulence 1 m/s": {"wind": [0.0, 3.0, 0.0], "turbulence": 1.0},
+    "follower rotor at 80%": {"rotor_efficiency": {"follower": [1.0, 1.0, 1.0, 0.8]}},
+}
 
 
 def followers(env) -> dict:
@@ -42,6 +62,59 @@ def followers(env) -> dict:
         if ckpt.exists():
             out[name] = lambda ckpt=ckpt: SB3Policy.load(ckpt, env=env, agent="follower")  # checked against env
     return out
+
+
+def paper_followers(env, disturbed: bool = False) -> dict:
+    """The followers of the paper's experiment; ``disturbed``: the NMPC offset-free and the reference
+    controller with its integral action (what holds a formation in wind)."""
+    from flexrig_env.controllers import CascadeMPCPolicy, MPCConfig
+    from flexrig_env.controllers.reference import DISTURBANCE_INTEGRAL_GAIN
+
+    config = MPCConfig.for_disturbances() if disturbed else None
+    gain = DISTURBANCE_INTEGRAL_GAIN if disturbed else 0.0
+    out = {"mpc": lambda: MPCPolicy(env, "follower", config=config),
+           "cascade": lambda: CascadeMPCPolicy(env, "follower"),
+           "reference": lambda: ReferenceController(env, "follower", integral_gain=gain)}
+    for name in ("ppo_takeoff", "ppo_robust"):
+        ckpt = HERE / "checkpoints" / f"ppo_follower_{name[4:]}.zip"
+        if ckpt.exists():
+            out[name] = lambda ckpt=ckpt: SB3Policy.load(ckpt, env=env, agent="follower")
+    out["random"] = lambda: RandomPolicy(env, "follower")
+    return out
+
+
+def paper_experiment(seeds: list[int], map_seeds: list[int], disturbances: dict | None = None,
+                     duration: float | None = None) -> tuple[dict, dict]:
+    """Every follower of :func:`paper_followers` beside the NMPC leader on ``paper_sinusoid`` (with
+    ``disturbances``): per policy, the episodes and their summary row; with ``map_seeds``, the SfM
+    map's figures of those seeds' flights are added to their episodes."""
+    from flexrig_env.controllers import MPCConfig, MPCPolicy
+    from flexrig_env.scenario import Scenario
+
+    base = flexrig_env.builtin_scenario("paper_sinusoid")
+    base = base.replace(duration=duration) if duration else base
+    scenario = Scenario.from_dict({**base.to_dict(), "disturbances": disturbances}) if disturbances else base
+    config = MPCConfig.for_disturbances() if disturbances else None
+    env = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="geometric")
+    per_policy, rows = {}, {}
+    for name, make in paper_followers(env, disturbed=bool(disturbances)).items():
+        per_policy[name] = rollout(env, {"leader": MPCPolicy(env, "leader", config=config), "follower": make()},
+                                   seeds)
+        if map_seeds:
+            mapped = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="sfm")
+            follower = paper_followers(mapped, disturbed=bool(disturbances))[name]()
+            pair = {"leader": MPCPolicy(mapped, "leader", config=config), "follower": follower}
+            for seed in map_seeds:
+                rollout(mapped, pair, [seed])
+                report = mapped.map_report()  # the map two ways: after one rigid alignment, and as built
+                target = next(e for e in per_policy[name] if e["seed"] == seed)
+                target["map_aligned_median"] = report["aligned"]["median"]
+                target["map_world_median"] = report["world_frame"]["median"]
+            mapped.close()
+        rows[name] = summarise(per_policy[name], metrics=(*METRICS, *PAPER_METRICS))
+        print(f"{name:12s} {rows[name]}", flush=True)
+    env.close()
+    return per_policy, rows
 
 
 def pairs(env) -> dict:
@@ -57,11 +130,14 @@ def pairs(env) -> dict:
     return out
 
 
-def summarise(results: list[dict], agents: tuple[str, ...] = ("follower",)) -> dict:
+def summarise(results: list[dict], agents: tuple[str, ...] = ("follower",), metrics: tuple[str, ...] = METRICS
+              ) -> dict:
+    """Medians of ``metrics`` over the episodes that have them (with their count, ``<metric>_n``),
+    the crashes, the mean return and compute per step."""
     row = {"episodes": len(results), "crashes": sum(r["termination_reason"] is not None for r in results),
            "return": float(np.mean([sum(r["return"][a] for a in agents) for r in results])),
            "compute_ms": float(np.mean([sum(r["compute_ms_per_step"][a] for a in agents) for r in results]))}
-    for m in (*METRICS, "leader_path_rmse"):
+    for m in (*metrics, "leader_path_rmse"):
         vals = [r[m] for r in results if r.get(m) is not None]
         row[m] = float(np.median(vals)) if vals else None
         row[f"{m}_n"] = len(vals)
@@ -84,6 +160,29 @@ def table(rows: dict[str, dict], first: str = "follower", leader_column: bool = 
                      f"{f(r['roll_mad'])} | {f(r['pitch_mad'])} | {f(r['yaw_mad'])} | "
                      f"{f(r['overlap_min'], '{:.2f}')} | {r['compute_ms']:.2f} | {f(ratio, '{:.1f}x')} |"
                      + (f" {f(r['leader_path_rmse'])} |" if leader_column else ""))
+    return "\n".join(lines) + "\n"
+
+
+def paper_table(rows: dict[str, dict], maps: bool) -> str:
+    """The paper experiment's table: time to formation and its ratio to the NMPC's beside the
+    formation figures (medians over the episodes that reached it), and the map's when flown."""
+    head = ("| follower | episodes | crashes | formation reached | time to formation (s) | / MPC's | baseline RMSE (m) "
+            "| roll MAD | pitch MAD | yaw MAD (rad) | overlap min | compute (ms/step) |"
+            + (" map median aligned / as built (m) |" if maps else ""))
+    lines = [head, "|" + "---|" * (13 if maps else 12)]
+    ref = rows.get("mpc", {}).get("time_to_formation")
+
+    def f(v, fmt="{:.4f}"):
+        return "n/a" if v is None else fmt.format(v)
+
+    for name, r in rows.items():
+        t = r["time_to_formation"]
+        ratio = None if (t is None or not ref) else t / ref
+        lines.append(f"| {name} | {r['episodes']} | {r['crashes']} | {r['time_to_formation_n']} | {f(t, '{:.2f}')} | "
+                     f"{f(ratio, '{:.1f}x')} | {f(r['baseline_rmse'])} | {f(r['roll_mad'])} | {f(r['pitch_mad'])} | "
+                     f"{f(r['yaw_mad'])} | {f(r['overlap_min'], '{:.2f}')} | {r['compute_ms']:.2f} |"
+                     + (f" {f(r['map_aligned_median'], '{:.3f}')} / {f(r['map_world_median'], '{:.3f}')} |"
+                        if maps else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -124,15 +223,23 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default: the scenario's)")
+    parser.add_argument("--map-episodes", type=int, default=1,
+                        help="seeds of the paper's experiment flown again with the SfM map (0: none)")
     parser.add_argument("--out", default=str(HERE / "results"))
     args = parser.parse_args(argv)
+    if args.episodes < 1 or not 0 <= args.map_episodes <= args.episodes:
+        parser.error("--episodes must be >= 1 and --map-episodes in [0, --episodes]")
     scenario = flexrig_env.builtin_scenario("paper_in_formation")
     if args.duration:
         scenario = scenario.replace(duration=args.duration)
     env = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="geometric")
     seeds = list(range(SEEDS_FROM, SEEDS_FROM + args.episodes))
-    per_policy, rows = {}, {}
     start = time.perf_counter()
+    paper = {"still air": paper_experiment(seeds, seeds[:args.map_episodes], duration=args.duration)}
+    for label, disturbances in DISTURBED.items():
+        print(f"-- {label}", flush=True)
+        paper[label] = paper_experiment(seeds, [], disturbances, args.duration)
+    per_policy, rows = {}, {}
     for name, make in followers(env).items():
         pol = {"leader": ReferenceController(env, "leader"), "follower": make()}
         per_policy[name] = rollout(env, pol, seeds)
@@ -144,10 +251,19 @@ def main(argv: list[str] | None = None) -> int:
         pair_rows[name] = summarise(per_pair[name], agents=tuple(env.possible_agents))
         print(f"both {name:10s} {pair_rows[name]}")
     out = Path(args.out)
-    md = (table(rows) + "\nBoth drones flown by the same kind of policy (return and compute summed over the two):\n\n"
+    md = ("The paper's experiment (`paper_sinusoid`: take-off, join, hold) beside the NMPC leader:\n\n"
+          + paper_table(paper["still air"][1], maps=args.map_episodes > 0))
+    for label in DISTURBED:
+        md += f"\nThe same, {label} (beside the offset-free NMPC leader):\n\n" + paper_table(paper[label][1], False)
+    md += ("\nHolding the formation from its start (`paper_in_formation`), beside the reference leader:\n\n"
+           + table(rows)
+           + "\nBoth drones flown by the same kind of policy (return and compute summed over the two):\n\n"
           + table(pair_rows, first="both drones", leader_column=True))
     atomic_write_text(out / "benchmark.md", md)
-    write_json(out / "benchmark.json", {"scenario": scenario.name, "seeds": seeds, "summary": rows,
+    write_json(out / "benchmark.json", {"paper_experiment": {label: {"disturbances": DISTURBED.get(label),
+                                                                     "summary": r, "episodes": e}
+                                                             for label, (e, r) in paper.items()},
+                                        "scenario": scenario.name, "seeds": seeds, "summary": rows,
                                         "episodes": per_policy, "pairs_summary": pair_rows, "pairs_episodes": per_pair,
                                         "wall_s": time.perf_counter() - start})
     plots(out, per_policy)

@@ -32,6 +32,7 @@ from flexrig_env import checkpoint
 from flexrig_env.runs import atomic_write_text, write_json
 from flexrig_env.scenario import Scenario, dump_toml, resolve_scenario, tomllib
 
+ROOT = Path(__file__).resolve().parent.parent
 EVAL_SEEDS = range(1000, 1003)  # never used in training (training seeds start at the config's seed)
 SURVEY_EVAL_WORLDS = (7, 8, 9)  # the survey's held-out worlds (the paper's and two more; training draws 20-29)
 
@@ -77,6 +78,39 @@ def config_env(cfg: dict):
                                                                                          type(env).__name__)
 
 
+def shaping_wrapper(cfg: dict):
+    """The ``[shaping]`` table as ``make_vec_env``'s wrapper: :class:`~flexrig_env.envs.shaping.FormationShaping`
+    with the table's weights and the learner's discount (``algorithm_kwargs.gamma``, SB3's 0.99 if
+    unset); ``(None, None)`` without the table."""
+    if not cfg.get("shaping"):
+        return None, None
+    if cfg["env_id"] != "FlexRig/Follower-v0":
+        raise ValueError(f"[shaping] shapes the follower's reward: env_id must be FlexRig/Follower-v0, "
+                         f"not {cfg['env_id']!r}")
+    from flexrig_env.envs.shaping import FormationShaping
+
+    gamma = float(cfg.get("algorithm_kwargs", {}).get("gamma", 0.99))
+    return FormationShaping, {"gamma": gamma, **cfg["shaping"]}
+
+
+def warm_start(model, algo, cfg: dict) -> None:
+    """Start from ``init_from``'s network weights (same architecture; the optimiser starts afresh),
+    with the policy's log standard deviation reset to ``init_log_std`` when given: a policy that
+    has converged explores too little for a new task."""
+    import torch
+
+    path = Path(cfg["init_from"])
+    if not path.is_absolute() and not path.exists():
+        path = ROOT / path  # a shipped checkpoint, named from the repository root
+    if not path.is_file():
+        raise ValueError(f"init_from: no checkpoint at {cfg['init_from']!r}")
+    source = algo.load(path, device="cpu")
+    model.policy.load_state_dict(source.policy.state_dict())
+    if "init_log_std" in cfg:
+        with torch.no_grad():
+            model.policy.log_std.fill_(float(cfg["init_log_std"]))
+
+
 def describe_config(cfg: dict) -> dict:
     """The description (:func:`flexrig_env.checkpoint.describe`) of the env that ``cfg`` trains in,
     for the checkpoints it writes."""
@@ -113,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                         "checkpoint ZIP (one trained with this config before checkpoints carried it) and exit")
     parser.add_argument("--timesteps", type=int, help="override total_timesteps (e.g. a smoke test)")
     parser.add_argument("--out", default=None)
-    parser.add_argument("--eval-episodes", type=int, default=len(EVAL_SEEDS))
+    parser.add_argument("--eval-episodes", type=int, default=None,
+                        help="held-out episodes of the evaluation (default: all of its seeds)")
     args = parser.parse_args(argv)
 
     import gymnasium
@@ -138,6 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     if shared:
         from flexrig_env.envs.shared_vec import SharedPolicyVecEnv
 
+        if cfg.get("shaping"):
+            raise ValueError(f"{args.config}: [shaping] shapes the follower's reward of FlexRig/Follower-v0, "
+                             "not a shared policy's")
+
         venv = SharedPolicyVecEnv(int(cfg.get("n_envs", 1)), **kwargs)
         venv.seed(int(cfg.get("seed", 0)))
     else:
@@ -146,11 +185,15 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"{args.config}: vec_env must be 'dummy' or 'subproc', not {vec!r}")
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+        wrapper, wrapper_kwargs = shaping_wrapper(cfg)
         venv = make_vec_env(cfg["env_id"], n_envs=int(cfg.get("n_envs", 1)), seed=int(cfg.get("seed", 0)),
-                            env_kwargs=kwargs, vec_env_cls=SubprocVecEnv if vec == "subproc" else DummyVecEnv)
+                            env_kwargs=kwargs, vec_env_cls=SubprocVecEnv if vec == "subproc" else DummyVecEnv,
+                            wrapper_class=wrapper, wrapper_kwargs=wrapper_kwargs)
     algo = getattr(sb3, cfg["algorithm"].upper())
     model = algo(cfg.get("policy", "MlpPolicy"), venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
                  **cfg.get("algorithm_kwargs", {}))
+    if cfg.get("init_from"):
+        warm_start(model, algo, cfg)
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])
     model.set_logger(configure(str(out), formats))
     every = max(total // (5 * venv.num_envs), 1)  # callback calls count vector-env steps
@@ -171,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint.write(out / f"{name}.zip", description)
 
     if cfg["env_id"] == "FlexRig/Survey-v0":
-        episodes = survey_evaluation(model, kwargs, args.eval_episodes)
+        episodes = survey_evaluation(model, kwargs, args.eval_episodes or len(SURVEY_EVAL_WORLDS))
         summary = {k: float(np.mean([e[k] for e in episodes])) for k in ("return", "predicted_completeness",
                                                                           "predicted_cells_covered", "baseline_mean")}
         write_json(out / "evaluation.json", {"timesteps": total, "episodes": episodes, "mean": summary})
@@ -180,22 +223,50 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     # Held-out evaluation through the common policy interface, beside the built-in leader.
-    from flexrig_env.policies import ReferenceController, SB3Policy, rollout
+    from flexrig_env.policies import SB3Policy, rollout
 
+    evaluation = evaluation_setup(cfg, kwargs, args.eval_episodes)
     if shared:  # the one policy flies both drones
-        par = flexrig_env.parallel_env(**kwargs)
+        par = flexrig_env.parallel_env(**evaluation["env"])
         policies = {"leader": SB3Policy(model), "follower": SB3Policy(model)}
     else:
-        par = gymnasium.make(cfg["env_id"], **kwargs).unwrapped.parallel_env
-        policies = {"leader": ReferenceController(par, "leader"), "follower": SB3Policy(model)}
-    results = rollout(par, policies, list(EVAL_SEEDS)[: args.eval_episodes])
+        par = gymnasium.make(cfg["env_id"], **evaluation["env"]).unwrapped.parallel_env
+        policies = {"leader": evaluation["leader"](par), "follower": SB3Policy(model)}
+    results = rollout(par, policies, evaluation["seeds"])
     summary = {k: float(np.mean([r[k] for r in results if r.get(k) is not None]))
                if any(r.get(k) is not None for r in results) else None
-               for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps")}
-    write_json(out / "evaluation.json", {"timesteps": total, "episodes": results, "mean": summary})
+               for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps",
+                         "time_to_formation")}
+    summary["crashes"] = sum(r["outcome"] == "crashed" for r in results)
+    write_json(out / "evaluation.json", {"timesteps": total, "scenario": par.scenario.name,
+                                         "leader": evaluation["leader_name"], "episodes": results, "mean": summary})
     print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
     venv.close()
     return 0
+
+
+def evaluation_setup(cfg: dict, kwargs: dict, episodes: int | None) -> dict:
+    """Where the trained follower is judged: the training env, or the ``[evaluation]`` table's
+    ``scenario`` (a built-in name, flown whole: the training's ``max_cycles`` and ``[scenario]``
+    changes dropped) beside its ``leader`` (``"reference"``, the default, or ``"mpc"``), on
+    ``seeds`` (default :data:`EVAL_SEEDS`; never the training's), the first ``episodes`` of them (all: None)."""
+    from flexrig_env.policies import MPCPolicy, ReferenceController
+
+    table = cfg.get("evaluation", {})
+    unknown = set(table) - {"scenario", "leader", "seeds"}
+    if unknown:
+        raise ValueError(f"[evaluation]: unknown key(s) {sorted(unknown)}; expected scenario, leader, seeds")
+    env = dict(kwargs)
+    if "scenario" in table:
+        env = {k: v for k, v in env.items() if k != "max_cycles"}
+        env["scenario"] = resolve_scenario(table["scenario"])
+    leaders = {"reference": ReferenceController, "mpc": MPCPolicy}
+    name = table.get("leader", "reference")
+    if name not in leaders:
+        raise ValueError(f"[evaluation] leader must be one of {list(leaders)}, not {name!r}")
+    seeds = [int(s) for s in table.get("seeds", EVAL_SEEDS)]
+    return {"env": env, "leader": lambda par: leaders[name](par, "leader"), "leader_name": name,
+            "seeds": seeds[:episodes]}
 
 
 def survey_evaluation(model, kwargs: dict, episodes: int) -> list[dict]:

@@ -114,7 +114,7 @@ def test_rollout_needs_every_agent():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml", "sac_shared.toml",
-                                    "ppo_follower_rgb.toml"])
+                                    "ppo_follower_rgb.toml", "ppo_follower_takeoff.toml"])
 def test_training_script_smoke(tmp_path, config):
     out = tmp_path / "train"
     proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
@@ -135,11 +135,34 @@ def test_training_script_smoke(tmp_path, config):
     assert periodic and all(checkpoint.read(p)["action_type"] == cfg["env"]["action_type"] for p in periodic)
     description = checkpoint.read(out / model)
     assert description["agent"] == ("both" if cfg.get("shared_policy") else "follower")
-    assert description["scenario_name"] == "paper_in_formation" and description["algorithm"] == cfg["algorithm"]
+    assert description["scenario_name"] == cfg["env"]["scenario"] and description["algorithm"] == cfg["algorithm"]
     policy = SB3Policy.load(out / model, env=env, agent="follower")  # checked against the env: it fits
     for agent in env.possible_agents:  # the shared policy flies either drone
         action = policy.act(obs[agent], infos[agent])
         assert action.shape == (4,) and np.isfinite(action).all()
+
+
+def test_warm_start_copies_the_weights_and_widens_the_exploration():
+    """``init_from``: the new model acts as the checkpoint does; ``init_log_std`` resets its spread;
+    a missing checkpoint is refused by name."""
+    import gymnasium
+    import torch
+
+    sys.path.insert(0, str(ROOT / "baselines"))
+    from train import warm_start
+
+    env = gymnasium.make("FlexRig/Follower-v0", scenario="paper_sinusoid", action_type="thrust_rates", perception=None)
+    model = sb3.PPO("MlpPolicy", env, policy_kwargs={"net_arch": [128, 128]}, device="cpu", seed=3)
+    source = sb3.PPO.load(ROOT / "baselines" / "checkpoints" / "ppo_follower.zip", device="cpu")
+    obs, _ = env.reset(seed=0)
+    assert not np.array_equal(model.predict(obs, deterministic=True)[0], source.predict(obs, deterministic=True)[0])
+    warm_start(model, sb3.PPO, {"init_from": "baselines/checkpoints/ppo_follower.zip", "init_log_std": -1.0})
+    for _ in range(5):
+        assert np.array_equal(model.predict(obs, deterministic=True)[0], source.predict(obs, deterministic=True)[0])
+        obs, *_ = env.step(env.action_space.sample())
+    assert torch.all(model.policy.log_std == -1.0)
+    with pytest.raises(ValueError, match=r"init_from: no checkpoint at 'nowhere\.zip'"):
+        warm_start(model, sb3.PPO, {"init_from": "nowhere.zip"})
 
 
 @pytest.mark.slow
@@ -148,11 +171,18 @@ def test_benchmark_script_writes_table_json_and_plots(tmp_path):
                            "--duration", "3", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     md = (tmp_path / "benchmark.md").read_text()
-    assert md.startswith("| follower |") and "| mpc |" in md and "| random |" in md
+    assert md.startswith("The paper's experiment") and "| mpc |" in md and "| random |" in md
+    assert "time to formation" in md and "wind 3 m/s" in md and "rotor at 80%" in md
     import json
 
-    summary = json.loads((tmp_path / "benchmark.json").read_text())["summary"]
+    result = json.loads((tmp_path / "benchmark.json").read_text())
+    summary = result["summary"]
     assert summary["mpc"]["crashes"] == 0 and summary["mpc"]["episodes"] == 1
+    paper = result["paper_experiment"]
+    assert set(paper) == {"still air", "wind 3 m/s + turbulence 1 m/s", "follower rotor at 80%"}
+    still = paper["still air"]["episodes"]
+    assert still["mpc"][0]["outcome"] == "completed" and still["random"][0]["outcome"] == "crashed"
+    assert 0 < still["mpc"][0]["map_aligned_median"] < 0.2  # the SfM map of the take-off, scored on the truth
     assert (tmp_path / "benchmark.png").stat().st_size > 0
 
 
@@ -182,3 +212,4 @@ def test_shipped_sac_follower_flies_without_crashing():
     on held-out seeds, which random actions do within a second."""
     for r in fly_shipped("sac_follower"):
         assert r["termination_reason"] is None and r["steps"] == 1500
+

@@ -1,0 +1,69 @@
+"""Potential-based reward shaping for learning the follower's take-off and join.
+
+The env's formation term, ``exp(-(e / 0.5 m)^2)``, is flat beyond about 1.5 m: a follower on the
+floor 4.5 m from its slot (the paper's start) sees no gradient towards it. :class:`FormationShaping`
+adds ``F = gamma * Phi(s') - Phi(s)`` to the follower's reward, with the potential
+
+    Phi(s) = -(position * min(|p - p_slot|, max_distance) + attitude * angle(q_follower, q_leader))
+
+(m and rad). Ng, Harada and Russell (ICML 1999) show that such a term leaves the optimal policies of
+the discounted task unchanged while it guides exploration. Terminal states keep their potential
+rather than zero, so an episode's shaping sums to ``gamma^T Phi(s_T) - Phi(s_0)``: a crash far from
+the slot costs more than one beside it, where a zero terminal potential would pay ``-Phi`` for
+crashing early. A training device: evaluation and the benchmark score the env's own reward, and the
+shaping term is reported apart in ``info["shaping"]``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+
+def attitude_angle(q: np.ndarray, p: np.ndarray) -> float:
+    """The rotation angle (rad, in [0, pi]) between unit quaternions ``q`` and ``p`` (w, x, y, z)."""
+    return 2.0 * math.acos(min(1.0, abs(float(np.dot(q, p)))))
+
+
+class FormationShaping(gymnasium.Wrapper):
+    """Adds the potential-based term above to the reward of ``FlexRig/Follower-v0``.
+
+    Args:
+        env: the follower's view (its ``info`` has ``position``, ``quaternion``, ``reference`` and
+            ``partner``).
+        position: weight of the slot distance in the potential (reward per m).
+        attitude: weight of the attitude difference to the leader (reward per rad).
+        gamma: the learner's discount factor (the shaping is policy-invariant only with it).
+        max_distance: the distance (m) beyond which the potential is flat.
+    """
+
+    def __init__(self, env: gymnasium.Env, position: float = 1.0, attitude: float = 0.5, gamma: float = 0.99,
+                 max_distance: float = 6.0) -> None:
+        super().__init__(env)
+        for name, value in (("position", position), ("attitude", attitude), ("max_distance", max_distance)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"FormationShaping: {name} must be a finite number >= 0, got {value!r}")
+        if not 0 < gamma <= 1:
+            raise ValueError(f"FormationShaping: gamma must be in (0, 1], got {gamma!r}")
+        self.position, self.attitude, self.gamma, self.max_distance = position, attitude, gamma, max_distance
+        self._potential = 0.0
+
+    def potential(self, info: dict[str, Any]) -> float:
+        distance = float(np.linalg.norm(np.asarray(info["position"]) - info["reference"]["position"]))
+        angle = attitude_angle(np.asarray(info["quaternion"]), np.asarray(info["partner"]["quaternion"]))
+        return -(self.position * min(distance, self.max_distance) + self.attitude * angle)
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._potential = self.potential(info)
+        return obs, info
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        potential = self.potential(info)
+        shaping = self.gamma * potential - self._potential
+        self._potential = potential
+        return obs, float(reward) + shaping, terminated, truncated, {**info, "shaping": shaping}

@@ -78,6 +78,25 @@ def config_env(cfg: dict):
                                                                                          type(env).__name__)
 
 
+def algorithm_kwargs(cfg: dict) -> dict:
+    """``[algorithm_kwargs]`` for SB3, with ``learning_rate = "lin_3e-4"`` (RL Baselines3 Zoo's
+    spelling) as a rate decaying linearly from 3e-4 to 0 over the run."""
+    kwargs = dict(cfg.get("algorithm_kwargs", {}))
+    rate = kwargs.get("learning_rate")
+    if isinstance(rate, str):
+        try:
+            start = float(rate.removeprefix("lin_")) if rate.startswith("lin_") else None
+        except ValueError:
+            start = None
+        if start is None or not start > 0:
+            raise ValueError(f"algorithm_kwargs.learning_rate: a number or 'lin_<start>' (e.g. 'lin_3e-4'), "
+                             f"not {rate!r}")
+        from stable_baselines3.common.utils import LinearSchedule  # SB3's own: a saved model loads it anywhere
+
+        kwargs["learning_rate"] = LinearSchedule(start, 0.0, 1.0)
+    return kwargs
+
+
 def shaping_wrapper(cfg: dict):
     """The ``[shaping]`` table as ``make_vec_env``'s wrapper: :class:`~flexrig_env.envs.shaping.FormationShaping`
     with the table's weights and the learner's discount (``algorithm_kwargs.gamma``, SB3's 0.99 if
@@ -191,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
                             wrapper_class=wrapper, wrapper_kwargs=wrapper_kwargs)
     algo = getattr(sb3, cfg["algorithm"].upper())
     model = algo(cfg.get("policy", "MlpPolicy"), venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
-                 **cfg.get("algorithm_kwargs", {}))
+                 **algorithm_kwargs(cfg))
     if cfg.get("init_from"):
         warm_start(model, algo, cfg)
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])

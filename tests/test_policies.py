@@ -142,6 +142,19 @@ def test_training_script_smoke(tmp_path, config):
         assert action.shape == (4,) and np.isfinite(action).all()
 
 
+def test_a_linearly_decaying_learning_rate_is_spelled_as_in_rl_zoo():
+    sys.path.insert(0, str(ROOT / "baselines"))
+    from train import algorithm_kwargs
+
+    rate = algorithm_kwargs({"algorithm_kwargs": {"learning_rate": "lin_3e-4", "gamma": 0.9}})
+    assert rate["gamma"] == 0.9
+    assert rate["learning_rate"](1.0) == pytest.approx(3e-4) and rate["learning_rate"](0.25) == pytest.approx(7.5e-5)
+    assert algorithm_kwargs({"algorithm_kwargs": {"learning_rate": 1e-3}})["learning_rate"] == 1e-3
+    for bad in ("fast", "lin_", "lin_-1e-4", "lin_x"):
+        with pytest.raises(ValueError, match=r"algorithm_kwargs\.learning_rate"):
+            algorithm_kwargs({"algorithm_kwargs": {"learning_rate": bad}})
+
+
 def test_warm_start_copies_the_weights_and_widens_the_exploration():
     """``init_from``: the new model acts as the checkpoint does; ``init_log_std`` resets its spread;
     a missing checkpoint is refused by name."""

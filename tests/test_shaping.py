@@ -81,8 +81,23 @@ def test_discounted_shaping_pays_for_closing_on_the_slot():
     assert np.all(bonus[closer] > 0.01 * np.abs([closing.potential(i) for i in infos[1:]])[closer])
 
 
-@pytest.mark.parametrize("kwargs, word", [({"position": -1.0}, "position"), ({"attitude": math.nan}, "attitude"),
-                                          ({"gamma": 0.0}, "gamma"), ({"max_distance": math.inf}, "max_distance")])
+def test_the_precision_term_pays_for_being_at_the_slot_on_top_of_the_potential():
+    """With ``precision`` the step's term is the potential's difference plus precision * exp(-(d/s)^2)."""
+    plain = FormationShaping(gymnasium.make("FlexRig/Follower-v0", **KWARGS), gamma=0.99)
+    sharp = FormationShaping(gymnasium.make("FlexRig/Follower-v0", **KWARGS), gamma=0.99, precision=2.0,
+                             precision_scale=4.0)  # wide enough to pay 4.5 m away, at the start
+    infos, _, bonus = _flown(plain, seed=7, steps=60)
+    sharp_infos, _, sharp_bonus = _flown(sharp, seed=7, steps=60)
+    extra = sharp_bonus - bonus
+    expected = [2.0 * math.exp(-((sharp.distance(i) / 4.0) ** 2)) for i in sharp_infos[1:]]
+    assert extra == pytest.approx(expected, abs=1e-12)
+    assert 0.5 < extra[0] < 2.0  # about 2 exp(-(4.5 / 4)^2)
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"position": -1.0}, "position"), ({"attitude": math.nan}, "attitude"), ({"gamma": 0.0}, "gamma"),
+    ({"max_distance": math.inf}, "max_distance"), ({"precision": -0.1}, "precision"),
+    ({"precision_scale": 0.0}, "precision_scale")])
 def test_bad_weights_are_refused_by_name(kwargs, word):
     with pytest.raises(ValueError, match=word):
         FormationShaping(gymnasium.make("FlexRig/Follower-v0", **KWARGS), **kwargs)

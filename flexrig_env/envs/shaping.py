@@ -10,8 +10,15 @@ adds ``F = gamma * Phi(s') - Phi(s)`` to the follower's reward, with the potenti
 the discounted task unchanged while it guides exploration. Terminal states keep their potential
 rather than zero, so an episode's shaping sums to ``gamma^T Phi(s_T) - Phi(s_0)``: a crash far from
 the slot costs more than one beside it, where a zero terminal potential would pay ``-Phi`` for
-crashing early. A training device: evaluation and the benchmark score the env's own reward, and the
-shaping term is reported apart in ``info["shaping"]``.
+crashing early.
+
+``precision`` adds a second, non-potential term: ``precision * exp(-(|p - p_slot| / precision_scale)^2)``
+per step, a reward for being at the slot that the env's 0.5 m formation scale hardly gives (it tells
+5 cm from 10 cm by 0.03 per step). It changes the task on purpose: the issue's time to formation
+counts from the moment the follower is within 5 cm, and this pays for getting there sooner.
+
+A training device: evaluation and the benchmark score the env's own reward, and the shaping terms
+are reported apart in ``info["shaping"]``.
 """
 
 from __future__ import annotations
@@ -38,23 +45,33 @@ class FormationShaping(gymnasium.Wrapper):
         attitude: weight of the attitude difference to the leader (reward per rad).
         gamma: the learner's discount factor (the shaping is policy-invariant only with it).
         max_distance: the distance (m) beyond which the potential is flat.
+        precision: weight of the per-step reward for being at the slot (0: none).
+        precision_scale: its distance scale (m).
     """
 
     def __init__(self, env: gymnasium.Env, position: float = 1.0, attitude: float = 0.5, gamma: float = 0.99,
-                 max_distance: float = 6.0) -> None:
+                 max_distance: float = 6.0, precision: float = 0.0, precision_scale: float = 0.05) -> None:
         super().__init__(env)
-        for name, value in (("position", position), ("attitude", attitude), ("max_distance", max_distance)):
+        for name, value in (("position", position), ("attitude", attitude), ("max_distance", max_distance),
+                            ("precision", precision)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"FormationShaping: {name} must be a finite number >= 0, got {value!r}")
+        if not (math.isfinite(precision_scale) and precision_scale > 0):
+            raise ValueError(f"FormationShaping: precision_scale must be a finite number > 0, got {precision_scale!r}")
         if not 0 < gamma <= 1:
             raise ValueError(f"FormationShaping: gamma must be in (0, 1], got {gamma!r}")
         self.position, self.attitude, self.gamma, self.max_distance = position, attitude, gamma, max_distance
+        self.precision, self.precision_scale = precision, precision_scale
         self._potential = 0.0
 
+    @staticmethod
+    def distance(info: dict[str, Any]) -> float:
+        """The follower's distance (m) to its slot."""
+        return float(np.linalg.norm(np.asarray(info["position"]) - info["reference"]["position"]))
+
     def potential(self, info: dict[str, Any]) -> float:
-        distance = float(np.linalg.norm(np.asarray(info["position"]) - info["reference"]["position"]))
         angle = attitude_angle(np.asarray(info["quaternion"]), np.asarray(info["partner"]["quaternion"]))
-        return -(self.position * min(distance, self.max_distance) + self.attitude * angle)
+        return -(self.position * min(self.distance(info), self.max_distance) + self.attitude * angle)
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
@@ -65,5 +82,7 @@ class FormationShaping(gymnasium.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         potential = self.potential(info)
         shaping = self.gamma * potential - self._potential
+        if self.precision:
+            shaping += self.precision * math.exp(-((self.distance(info) / self.precision_scale) ** 2))
         self._potential = potential
         return obs, float(reward) + shaping, terminated, truncated, {**info, "shaping": shaping}

@@ -6,7 +6,7 @@ The main table is the paper's whole experiment (``paper_sinusoid``: the follower
 floor 4 m behind the leader, yaw pi/2, joins its slot and holds it over the 40 s sinusoid) beside
 the NMPC leader: the NMPC, the paper's cascade, the reference controller, the take-off PPO follower
 (``ppo_follower_takeoff.zip``), the robust one (``ppo_follower_robust.zip``, trained with domain
-randomization) when shipped, and random actions, each on held-out seeds 1000+: crashes, time to
+randomization) when shipped, and random actions, each on held-out seeds 5000+: crashes, time to
 formation (within 5 cm and 0.05 rad for 1 s), its ratio to the NMPC's, the formation figures after
 it, compute per step; the SfM map's accuracy (median distance to the true surfaces after one rigid
 alignment, and as built) on the first ``--map-episodes`` seeds, the rendered images through the
@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +48,7 @@ from flexrig_env.runs import atomic_write_text, save_figure, write_json
 
 HERE = Path(__file__).resolve().parent
 SEEDS_FROM = 1000
+PAPER_SEEDS_FROM = 5000  # the take-off rows': seeds no training run, checkpoint choice or tuning has seen
 METRICS = ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "follower_position_rmse", "overlap_min")
 PAPER_METRICS = ("time_to_formation", "map_aligned_median", "map_world_median")
 DISTURBED = {  # the robustness benchmark's levels (benchmarks/robustness.py), one disturbance at a time
@@ -83,11 +86,19 @@ def paper_followers(env, disturbed: bool = False) -> dict:
     return out
 
 
-def paper_experiment(seeds: list[int], map_seeds: list[int], disturbances: dict | None = None,
-                     duration: float | None = None) -> tuple[dict, dict]:
-    """Every follower of :func:`paper_followers` beside the NMPC leader on ``paper_sinusoid`` (with
-    ``disturbances``): per policy, the episodes and their summary row; with ``map_seeds``, the SfM
-    map's figures of those seeds' flights are added to their episodes."""
+def paper_flights(name: str, seeds: list[int], disturbances: dict | None, duration: float | None,
+                  perception: str, workers: int) -> list[dict]:
+    """Follower ``name`` of :func:`paper_followers` beside the NMPC leader on ``paper_sinusoid``
+    (with ``disturbances``): one episode per seed; with ``perception="sfm"`` each episode carries
+    the map's medians two ways (after one rigid alignment, and as built). A pool worker's job."""
+    if workers > 1:
+        os.environ["LP_NUM_THREADS"] = "1"  # a worker per core: llvmpipe renders on one thread
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # one observation at a time: a second thread only contends
+    except ImportError:
+        pass
     from flexrig_env.controllers import MPCConfig, MPCPolicy
     from flexrig_env.scenario import Scenario
 
@@ -95,26 +106,50 @@ def paper_experiment(seeds: list[int], map_seeds: list[int], disturbances: dict 
     base = base.replace(duration=duration) if duration else base
     scenario = Scenario.from_dict({**base.to_dict(), "disturbances": disturbances}) if disturbances else base
     config = MPCConfig.for_disturbances() if disturbances else None
-    env = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="geometric")
-    per_policy, rows = {}, {}
-    for name, make in paper_followers(env, disturbed=bool(disturbances)).items():
-        per_policy[name] = rollout(env, {"leader": MPCPolicy(env, "leader", config=config), "follower": make()},
-                                   seeds)
-        if map_seeds:
-            mapped = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="sfm")
-            follower = paper_followers(mapped, disturbed=bool(disturbances))[name]()
-            pair = {"leader": MPCPolicy(mapped, "leader", config=config), "follower": follower}
-            for seed in map_seeds:
-                rollout(mapped, pair, [seed])
-                report = mapped.map_report()  # the map two ways: after one rigid alignment, and as built
-                target = next(e for e in per_policy[name] if e["seed"] == seed)
-                target["map_aligned_median"] = report["aligned"]["median"]
-                target["map_world_median"] = report["world_frame"]["median"]
-            mapped.close()
-        rows[name] = summarise(per_policy[name], metrics=(*METRICS, *PAPER_METRICS))
-        print(f"{name:12s} {rows[name]}", flush=True)
+    env = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception=perception)
+    pair = {"leader": MPCPolicy(env, "leader", config=config),
+            "follower": paper_followers(env, disturbed=bool(disturbances))[name]()}
+    episodes = []
+    for seed in seeds:
+        episode, = rollout(env, pair, [seed])
+        if perception == "sfm":
+            report = env.map_report()
+            episode = {"seed": seed, "map_aligned_median": report["aligned"]["median"],
+                       "map_world_median": report["world_frame"]["median"]}
+        episodes.append(episode)
     env.close()
-    return per_policy, rows
+    return episodes
+
+
+def paper_experiment(seeds: list[int], map_seeds: list[int], duration: float | None, workers: int) -> dict:
+    """Every follower of :func:`paper_followers` in still air and under each of :data:`DISTURBED`,
+    the flights spread over ``workers`` processes: per condition, the episodes and summary rows of
+    each follower; the still-air episodes of ``map_seeds`` with the SfM map's medians."""
+    conditions = {"still air": None, **DISTURBED}
+    names = list(paper_followers(None))
+    jobs = [("still air", name, "sfm") for name in names if map_seeds]  # the longest first
+    jobs += [(label, name, "geometric") for label in conditions for name in names]
+    with ProcessPoolExecutor(workers) as pool:
+        futures = [pool.submit(paper_flights, name, map_seeds if perception == "sfm" else seeds,
+                               conditions[label], duration, perception, workers)
+                   for label, name, perception in jobs]
+        done = [f.result() for f in futures]
+    out = {label: ({}, {}) for label in conditions}
+    for (label, name, perception), episodes in zip(jobs, done):
+        if perception == "geometric":
+            out[label][0][name] = episodes
+    for (label, name, perception), episodes in zip(jobs, done):
+        if perception == "sfm":
+            for mapped in episodes:
+                next(e for e in out[label][0][name] if e["seed"] == mapped["seed"]).update(mapped)
+    for label, (per_policy, rows) in out.items():
+        for name, episodes in per_policy.items():
+            rows[name] = summarise(episodes, metrics=(*METRICS, *PAPER_METRICS))
+            r = rows[name]
+            print(f"{label:30s} {name:12s} crashes {r['crashes']}/{r['episodes']}, formation reached "
+                  f"{r['time_to_formation_n']} (median {r['time_to_formation']} s), baseline RMSE {r['baseline_rmse']}",
+                  flush=True)
+    return out
 
 
 def pairs(env) -> dict:
@@ -203,7 +238,8 @@ def plots(out: Path, per_policy: dict[str, list[dict]]) -> None:
         ax.set_title(label)
     save_figure(fig, out / "benchmark.png")
     plt.close(fig)
-    curves = [(n, HERE / "checkpoints" / f"{n}_progress.csv") for n in ("ppo_follower", "sac_follower", "ppo_shared")]
+    curves = [(n, HERE / "checkpoints" / f"{n}_progress.csv")
+              for n in ("ppo_follower", "sac_follower", "ppo_shared", "ppo_follower_takeoff", "ppo_follower_robust")]
     curves = [(n, p) for n, p in curves if p.exists()]
     if curves:
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -225,20 +261,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default: the scenario's)")
     parser.add_argument("--map-episodes", type=int, default=1,
                         help="seeds of the paper's experiment flown again with the SfM map (0: none)")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                        help="processes flying the paper experiment's flights (default: 2, one per core here)")
     parser.add_argument("--out", default=str(HERE / "results"))
     args = parser.parse_args(argv)
-    if args.episodes < 1 or not 0 <= args.map_episodes <= args.episodes:
-        parser.error("--episodes must be >= 1 and --map-episodes in [0, --episodes]")
+    if args.episodes < 1 or not 0 <= args.map_episodes <= args.episodes or args.workers < 1:
+        parser.error("--episodes and --workers must be >= 1, --map-episodes in [0, --episodes]")
     scenario = flexrig_env.builtin_scenario("paper_in_formation")
     if args.duration:
         scenario = scenario.replace(duration=args.duration)
     env = flexrig_env.parallel_env(scenario=scenario, action_type="thrust_rates", perception="geometric")
     seeds = list(range(SEEDS_FROM, SEEDS_FROM + args.episodes))
     start = time.perf_counter()
-    paper = {"still air": paper_experiment(seeds, seeds[:args.map_episodes], duration=args.duration)}
-    for label, disturbances in DISTURBED.items():
-        print(f"-- {label}", flush=True)
-        paper[label] = paper_experiment(seeds, [], disturbances, args.duration)
+    paper_seeds = list(range(PAPER_SEEDS_FROM, PAPER_SEEDS_FROM + args.episodes))
+    paper = paper_experiment(paper_seeds, paper_seeds[:args.map_episodes], args.duration, args.workers)
     per_policy, rows = {}, {}
     for name, make in followers(env).items():
         pol = {"leader": ReferenceController(env, "leader"), "follower": make()}
@@ -260,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
            + "\nBoth drones flown by the same kind of policy (return and compute summed over the two):\n\n"
           + table(pair_rows, first="both drones", leader_column=True))
     atomic_write_text(out / "benchmark.md", md)
-    write_json(out / "benchmark.json", {"paper_experiment": {label: {"disturbances": DISTURBED.get(label),
+    write_json(out / "benchmark.json", {"paper_seeds": paper_seeds,
+                                        "paper_experiment": {label: {"disturbances": DISTURBED.get(label),
                                                                      "summary": r, "episodes": e}
                                                              for label, (e, r) in paper.items()},
                                         "scenario": scenario.name, "seeds": seeds, "summary": rows,

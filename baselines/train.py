@@ -14,8 +14,11 @@ Writes into ``--out``: the final model (``<config name>.zip``, e.g. ``ppo_follow
 checkpoints (each zip with the training env's description inside: :mod:`flexrig_env.checkpoint`),
 the config used, SB3's progress log (``progress.csv``; TensorBoard event files too when tensorboard
 is installed) and ``evaluation.json`` (the trained policy flown on held-out seeds by
-``flexrig_env.policies.rollout``). ``--describe ZIP`` writes the config's description into a
-checkpoint trained before they carried one.
+``flexrig_env.policies.rollout``; with an ``[evaluation]`` table, in its scenario beside its
+leader). ``stop_at`` ends a run early while its rate schedule still spans ``total_timesteps`` (a
+periodic checkpoint of a longer run, reproduced); ``init_from`` starts from a checkpoint's weights,
+``[shaping]`` shapes the follower's reward (:mod:`flexrig_env.envs.shaping`). ``--describe ZIP``
+writes the config's description into a checkpoint trained before they carried one.
 """
 
 from __future__ import annotations
@@ -112,6 +115,22 @@ def shaping_wrapper(cfg: dict):
     return FormationShaping, {"gamma": gamma, **cfg["shaping"]}
 
 
+def stop_at_callback(stop_at: int, total: int):
+    """A callback that ends training after ``stop_at`` steps, while the rate schedules still span
+    ``total_timesteps``: the run's model is then the periodic checkpoint that a ``total_timesteps``
+    run writes at ``stop_at`` (the weights after the last whole PPO iteration), bit for bit."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    if not (isinstance(stop_at, int) and 0 < stop_at <= total):
+        raise ValueError(f"stop_at must be a whole number of steps in (0, total_timesteps={total}], not {stop_at!r}")
+
+    class _StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.num_timesteps < stop_at
+
+    return _StopAt()
+
+
 def warm_start(model, algo, cfg: dict) -> None:
     """Start from ``init_from``'s network weights (same architecture; the optimiser starts afresh),
     with the policy's log standard deviation reset to ``init_log_std`` when given: a policy that
@@ -164,13 +183,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", required=True)
     parser.add_argument("--describe", metavar="ZIP", help="write the config's env description into the SB3 "
                         "checkpoint ZIP (one trained with this config before checkpoints carried it) and exit")
+    parser.add_argument("--evaluate", metavar="ZIP", help="fly the trained checkpoint ZIP where the config "
+                        "says it is judged, write evaluation.json into --out and exit")
     parser.add_argument("--timesteps", type=int, help="override total_timesteps (e.g. a smoke test)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--eval-episodes", type=int, default=None,
                         help="held-out episodes of the evaluation (default: all of its seeds)")
     args = parser.parse_args(argv)
 
-    import gymnasium
     import stable_baselines3 as sb3
     from stable_baselines3.common.callbacks import CheckpointCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -182,6 +202,13 @@ def main(argv: list[str] | None = None) -> int:
         if code == 0:
             print(f"wrote the env description of {args.config} into {args.describe}")
         return code
+    if args.evaluate:
+        model = getattr(sb3, cfg["algorithm"].upper()).load(args.evaluate, device="cpu")
+        out = Path(args.out or Path(args.evaluate).parent)
+        summary = evaluate(model, cfg, env_kwargs(cfg), args.eval_episodes, out / "evaluation.json",
+                           int(model.num_timesteps))
+        print(f"{args.evaluate}: held-out mean {summary}; wrote {out / 'evaluation.json'}")
+        return 0
     total = args.timesteps or int(cfg["total_timesteps"])
     out = Path(args.out or f"runs/train/{Path(args.config).stem}")
     out.mkdir(parents=True, exist_ok=True)
@@ -228,9 +255,14 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint.write(self._checkpoint_path(extension="zip"), description)
             return go_on
 
-    model.learn(total_timesteps=total, callback=DescribedCheckpoints(every, str(out / "checkpoints"), name_prefix=name))
+    callbacks = [DescribedCheckpoints(every, str(out / "checkpoints"), name_prefix=name)]
+    stop_at = None if args.timesteps else cfg.get("stop_at")  # --timesteps sets the run's length itself
+    if stop_at is not None:
+        callbacks.append(stop_at_callback(stop_at, total))
+    model.learn(total_timesteps=total, callback=callbacks)
     model.save(str(out / name))
     checkpoint.write(out / f"{name}.zip", description)
+    total = model.num_timesteps
 
     if cfg["env_id"] == "FlexRig/Survey-v0":
         episodes = survey_evaluation(model, kwargs, args.eval_episodes or len(SURVEY_EVAL_WORLDS))
@@ -241,11 +273,21 @@ def main(argv: list[str] | None = None) -> int:
         venv.close()
         return 0
 
-    # Held-out evaluation through the common policy interface, beside the built-in leader.
+    summary = evaluate(model, cfg, kwargs, args.eval_episodes, out / "evaluation.json", total)
+    print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
+    venv.close()
+    return 0
+
+
+def evaluate(model, cfg: dict, kwargs: dict, episodes: int | None, path: Path, timesteps: int) -> dict:
+    """The trained policy flown through the common policy interface on held-out seeds
+    (:func:`evaluation_setup`); the episodes and their means written to ``path``."""
+    import gymnasium
+
     from flexrig_env.policies import SB3Policy, rollout
 
-    evaluation = evaluation_setup(cfg, kwargs, args.eval_episodes)
-    if shared:  # the one policy flies both drones
+    evaluation = evaluation_setup(cfg, kwargs, episodes)
+    if cfg.get("shared_policy", False):  # the one policy flies both drones
         par = flexrig_env.parallel_env(**evaluation["env"])
         policies = {"leader": SB3Policy(model), "follower": SB3Policy(model)}
     else:
@@ -257,11 +299,9 @@ def main(argv: list[str] | None = None) -> int:
                for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps",
                          "time_to_formation")}
     summary["crashes"] = sum(r["outcome"] == "crashed" for r in results)
-    write_json(out / "evaluation.json", {"timesteps": total, "scenario": par.scenario.name,
-                                         "leader": evaluation["leader_name"], "episodes": results, "mean": summary})
-    print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
-    venv.close()
-    return 0
+    write_json(path, {"timesteps": timesteps, "scenario": par.scenario.name, "leader": evaluation["leader_name"],
+                      "episodes": results, "mean": summary})
+    return summary
 
 
 def evaluation_setup(cfg: dict, kwargs: dict, episodes: int | None) -> dict:

@@ -114,7 +114,7 @@ def test_rollout_needs_every_agent():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml", "sac_shared.toml",
-                                    "ppo_follower_rgb.toml", "ppo_follower_takeoff.toml"])
+                                    "ppo_follower_rgb.toml"])
 def test_training_script_smoke(tmp_path, config):
     out = tmp_path / "train"
     proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
@@ -140,6 +140,30 @@ def test_training_script_smoke(tmp_path, config):
     for agent in env.possible_agents:  # the shared policy flies either drone
         action = policy.act(obs[agent], infos[agent])
         assert action.shape == (4,) and np.isfinite(action).all()
+
+
+@pytest.mark.slow
+def test_the_takeoff_followers_stages_chain_from_one_another(tmp_path):
+    """The take-off follower's four stage configs and the robust one, each a few hundred steps:
+    every stage starts from the one before (``init_from`` under ``runs/train/``, found from the
+    working directory), and the last is judged where its ``[evaluation]`` table says."""
+    import json
+
+    def train(config: str) -> None:
+        proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
+                               str(ROOT / "baselines" / "configs" / f"{config}.toml"), "--timesteps", "300",
+                               "--out", f"runs/train/{config}", "--eval-episodes", "1"],
+                              capture_output=True, text=True, timeout=600, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+
+    for config in ("ppo_follower_takeoff_stage1", "ppo_follower_takeoff_stage2", "ppo_follower_takeoff_stage3",
+                   "ppo_follower_takeoff", "ppo_follower_robust"):
+        train(config)
+        assert checkpoint.read(tmp_path / "runs" / "train" / config / f"{config}.zip")["scenario_name"] == \
+            "paper_sinusoid"
+    evaluation = json.loads((tmp_path / "runs" / "train" / "ppo_follower_takeoff" / "evaluation.json").read_text())
+    assert evaluation["scenario"] == "paper_sinusoid" and evaluation["leader"] == "mpc"
+    assert [e["seed"] for e in evaluation["episodes"]] == [5000]
 
 
 def test_a_linearly_decaying_learning_rate_is_spelled_as_in_rl_zoo():

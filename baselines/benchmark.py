@@ -51,7 +51,7 @@ SEEDS_FROM = 1000
 PAPER_SEEDS_FROM = 5000  # the take-off rows': seeds no training run, checkpoint choice or tuning has seen
 METRICS = ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "follower_position_rmse", "overlap_min")
 PAPER_METRICS = ("time_to_formation", "map_aligned_median", "map_world_median")
-DISTURBED = {  # the robustness benchmark's levels (benchmarks/robustness.py), one disturbance at a time
+DISTURBED = {  # levels of the robustness benchmark (benchmarks/robustness.py): the issue's wind case, a weak rotor
     "wind 3 m/s + turbulence 1 m/s": {"wind": [0.0, 3.0, 0.0], "turbulence": 1.0},
     "follower rotor at 80%": {"rotor_efficiency": {"follower": [1.0, 1.0, 1.0, 0.8]}},
 }
@@ -112,10 +112,11 @@ def paper_flights(name: str, seeds: list[int], disturbances: dict | None, durati
     episodes = []
     for seed in seeds:
         episode, = rollout(env, pair, [seed])
-        if perception == "sfm":
+        if perception == "sfm":  # the same flight again, rendered: only its map is kept, and what it flew
             report = env.map_report()
             episode = {"seed": seed, "map_aligned_median": report["aligned"]["median"],
-                       "map_world_median": report["world_frame"]["median"]}
+                       "map_world_median": report["world_frame"]["median"],
+                       "map_flight": {"outcome": episode["outcome"], "steps": episode["steps"]}}
         episodes.append(episode)
     env.close()
     return episodes
@@ -134,16 +135,21 @@ def paper_experiment(seeds: list[int], map_seeds: list[int], duration: float | N
                                conditions[label], duration, perception, workers)
                    for label, name, perception in jobs]
         done = [f.result() for f in futures]
-    out = {label: ({}, {}) for label in conditions}
+    out = {label: {"episodes": {}, "summary": {}} for label in conditions}
     for (label, name, perception), episodes in zip(jobs, done):
         if perception == "geometric":
-            out[label][0][name] = episodes
+            out[label]["episodes"][name] = episodes
     for (label, name, perception), episodes in zip(jobs, done):
         if perception == "sfm":
             for mapped in episodes:
-                next(e for e in out[label][0][name] if e["seed"] == mapped["seed"]).update(mapped)
-    for label, (per_policy, rows) in out.items():
-        for name, episodes in per_policy.items():
+                flown = next(e for e in out[label]["episodes"][name] if e["seed"] == mapped["seed"])
+                if mapped["map_flight"] != {"outcome": flown["outcome"], "steps": flown["steps"]}:
+                    print(f"warning: {name} seed {mapped['seed']} flew otherwise with cameras: {mapped['map_flight']}",
+                          flush=True)  # perception does not act on the physics: this would be a bug
+                flown.update(mapped)
+    for label, result in out.items():
+        rows = result["summary"]
+        for name, episodes in result["episodes"].items():
             rows[name] = summarise(episodes, metrics=(*METRICS, *PAPER_METRICS))
             r = rows[name]
             print(f"{label:30s} {name:12s} crashes {r['crashes']}/{r['episodes']}, formation reached "
@@ -179,15 +185,17 @@ def summarise(results: list[dict], agents: tuple[str, ...] = ("follower",), metr
     return row
 
 
+def f(v, fmt="{:.4f}") -> str:
+    """A table cell: ``v`` formatted, ``n/a`` for a figure that does not exist."""
+    return "n/a" if v is None else fmt.format(v)
+
+
 def table(rows: dict[str, dict], first: str = "follower", leader_column: bool = False) -> str:
     head = (f"| {first} | episodes | crashes | mean return | baseline RMSE (m) | roll MAD | pitch MAD | yaw MAD (rad) "
             "| overlap min | compute (ms/step) | baseline RMSE / MPC's |"
             + (" leader path RMSE (m) |" if leader_column else ""))
     lines = [head, "|" + "---|" * (12 if leader_column else 11)]
     ref = rows.get("mpc", {}).get("baseline_rmse")
-
-    def f(v, fmt="{:.4f}"):
-        return "n/a" if v is None else fmt.format(v)
 
     for name, r in rows.items():
         ratio = None if (r["baseline_rmse"] is None or not ref) else r["baseline_rmse"] / ref
@@ -206,9 +214,6 @@ def paper_table(rows: dict[str, dict], maps: bool) -> str:
             + (" map median aligned / as built (m) |" if maps else ""))
     lines = [head, "|" + "---|" * (13 if maps else 12)]
     ref = rows.get("mpc", {}).get("time_to_formation")
-
-    def f(v, fmt="{:.4f}"):
-        return "n/a" if v is None else fmt.format(v)
 
     for name, r in rows.items():
         t = r["time_to_formation"]
@@ -288,18 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"both {name:10s} {pair_rows[name]}")
     out = Path(args.out)
     md = ("The paper's experiment (`paper_sinusoid`: take-off, join, hold) beside the NMPC leader:\n\n"
-          + paper_table(paper["still air"][1], maps=args.map_episodes > 0))
+          + paper_table(paper["still air"]["summary"], maps=args.map_episodes > 0))
     for label in DISTURBED:
-        md += f"\nThe same, {label} (beside the offset-free NMPC leader):\n\n" + paper_table(paper[label][1], False)
+        md += (f"\nThe same, {label} (beside the offset-free NMPC leader):\n\n"
+               + paper_table(paper[label]["summary"], False))
     md += ("\nHolding the formation from its start (`paper_in_formation`), beside the reference leader:\n\n"
            + table(rows)
            + "\nBoth drones flown by the same kind of policy (return and compute summed over the two):\n\n"
           + table(pair_rows, first="both drones", leader_column=True))
     atomic_write_text(out / "benchmark.md", md)
     write_json(out / "benchmark.json", {"paper_seeds": paper_seeds,
-                                        "paper_experiment": {label: {"disturbances": DISTURBED.get(label),
-                                                                     "summary": r, "episodes": e}
-                                                             for label, (e, r) in paper.items()},
+                                        "paper_experiment": {label: {"disturbances": DISTURBED.get(label), **result}
+                                                             for label, result in paper.items()},
                                         "scenario": scenario.name, "seeds": seeds, "summary": rows,
                                         "episodes": per_policy, "pairs_summary": pair_rows, "pairs_episodes": per_pair,
                                         "wall_s": time.perf_counter() - start})

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
+import train_options as options
+
 import flexrig_env  # registers the FlexRig/ Gymnasium ids
 from flexrig_env import checkpoint
 from flexrig_env.runs import atomic_write_text, write_json
 from flexrig_env.scenario import Scenario, dump_toml, resolve_scenario, tomllib
 
-ROOT = Path(__file__).resolve().parent.parent
-EVAL_SEEDS = range(1000, 1003)  # never used in training (training seeds start at the config's seed)
 SURVEY_EVAL_WORLDS = (7, 8, 9)  # the survey's held-out worlds (the paper's and two more; training draws 20-29)
 
 
@@ -81,74 +81,6 @@ def config_env(cfg: dict):
                                                                                          type(env).__name__)
 
 
-def algorithm_kwargs(cfg: dict) -> dict:
-    """``[algorithm_kwargs]`` for SB3, with ``learning_rate = "lin_3e-4"`` (RL Baselines3 Zoo's
-    spelling) as a rate decaying linearly from 3e-4 to 0 over the run."""
-    kwargs = dict(cfg.get("algorithm_kwargs", {}))
-    rate = kwargs.get("learning_rate")
-    if isinstance(rate, str):
-        try:
-            start = float(rate.removeprefix("lin_")) if rate.startswith("lin_") else None
-        except ValueError:
-            start = None
-        if start is None or not start > 0:
-            raise ValueError(f"algorithm_kwargs.learning_rate: a number or 'lin_<start>' (e.g. 'lin_3e-4'), "
-                             f"not {rate!r}")
-        from stable_baselines3.common.utils import LinearSchedule  # SB3's own: a saved model loads it anywhere
-
-        kwargs["learning_rate"] = LinearSchedule(start, 0.0, 1.0)
-    return kwargs
-
-
-def shaping_wrapper(cfg: dict):
-    """The ``[shaping]`` table as ``make_vec_env``'s wrapper: :class:`~flexrig_env.envs.shaping.FormationShaping`
-    with the table's weights and the learner's discount (``algorithm_kwargs.gamma``, SB3's 0.99 if
-    unset); ``(None, None)`` without the table."""
-    if not cfg.get("shaping"):
-        return None, None
-    if cfg["env_id"] != "FlexRig/Follower-v0":
-        raise ValueError(f"[shaping] shapes the follower's reward: env_id must be FlexRig/Follower-v0, "
-                         f"not {cfg['env_id']!r}")
-    from flexrig_env.envs.shaping import FormationShaping
-
-    gamma = float(cfg.get("algorithm_kwargs", {}).get("gamma", 0.99))
-    return FormationShaping, {"gamma": gamma, **cfg["shaping"]}
-
-
-def stop_at_callback(stop_at: int, total: int):
-    """A callback that ends training after ``stop_at`` steps, while the rate schedules still span
-    ``total_timesteps``: the run's model is then the periodic checkpoint that a ``total_timesteps``
-    run writes at ``stop_at`` (the weights after the last whole PPO iteration), bit for bit."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    if not (isinstance(stop_at, int) and 0 < stop_at <= total):
-        raise ValueError(f"stop_at must be a whole number of steps in (0, total_timesteps={total}], not {stop_at!r}")
-
-    class _StopAt(BaseCallback):
-        def _on_step(self) -> bool:
-            return self.num_timesteps < stop_at
-
-    return _StopAt()
-
-
-def warm_start(model, algo, cfg: dict) -> None:
-    """Start from ``init_from``'s network weights (same architecture; the optimiser starts afresh),
-    with the policy's log standard deviation reset to ``init_log_std`` when given: a policy that
-    has converged explores too little for a new task."""
-    import torch
-
-    path = Path(cfg["init_from"])
-    if not path.is_absolute() and not path.exists():
-        path = ROOT / path  # a shipped checkpoint, named from the repository root
-    if not path.is_file():
-        raise ValueError(f"init_from: no checkpoint at {cfg['init_from']!r}")
-    source = algo.load(path, device="cpu")
-    model.policy.load_state_dict(source.policy.state_dict())
-    if "init_log_std" in cfg:
-        with torch.no_grad():
-            model.policy.log_std.fill_(float(cfg["init_log_std"]))
-
-
 def describe_config(cfg: dict) -> dict:
     """The description (:func:`flexrig_env.checkpoint.describe`) of the env that ``cfg`` trains in,
     for the checkpoints it writes."""
@@ -190,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=None,
                         help="held-out episodes of the evaluation (default: all of its seeds)")
     args = parser.parse_args(argv)
+    if args.eval_episodes is not None and args.eval_episodes < 1:
+        parser.error("--eval-episodes must be >= 1")
+    if args.timesteps is not None and args.timesteps < 1:
+        parser.error("--timesteps must be >= 1")
 
     import stable_baselines3 as sb3
     from stable_baselines3.common.callbacks import CheckpointCallback
@@ -197,19 +133,23 @@ def main(argv: list[str] | None = None) -> int:
     from stable_baselines3.common.logger import configure
 
     cfg = load_config(args.config)
+    total = args.timesteps or int(cfg["total_timesteps"])
+    options.check(cfg, int(cfg["total_timesteps"]), args.config)
     if args.describe:
         code = describe_checkpoint(cfg, args.describe)
         if code == 0:
             print(f"wrote the env description of {args.config} into {args.describe}")
         return code
     if args.evaluate:
+        if cfg["env_id"] == "FlexRig/Survey-v0":
+            parser.error("--evaluate flies a follower or a shared policy; the survey's chooser is judged when it "
+                         "is trained")
         model = getattr(sb3, cfg["algorithm"].upper()).load(args.evaluate, device="cpu")
         out = Path(args.out or Path(args.evaluate).parent)
         summary = evaluate(model, cfg, env_kwargs(cfg), args.eval_episodes, out / "evaluation.json",
-                           int(model.num_timesteps))
+                           int(model.num_timesteps), checkpoint_path=args.evaluate)
         print(f"{args.evaluate}: held-out mean {summary}; wrote {out / 'evaluation.json'}")
         return 0
-    total = args.timesteps or int(cfg["total_timesteps"])
     out = Path(args.out or f"runs/train/{Path(args.config).stem}")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.toml", dump_toml({**cfg, "total_timesteps": total}))
@@ -219,10 +159,6 @@ def main(argv: list[str] | None = None) -> int:
     if shared:
         from flexrig_env.envs.shared_vec import SharedPolicyVecEnv
 
-        if cfg.get("shaping"):
-            raise ValueError(f"{args.config}: [shaping] shapes the follower's reward of FlexRig/Follower-v0, "
-                             "not a shared policy's")
-
         venv = SharedPolicyVecEnv(int(cfg.get("n_envs", 1)), **kwargs)
         venv.seed(int(cfg.get("seed", 0)))
     else:
@@ -231,15 +167,15 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"{args.config}: vec_env must be 'dummy' or 'subproc', not {vec!r}")
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-        wrapper, wrapper_kwargs = shaping_wrapper(cfg)
+        wrapper, wrapper_kwargs = options.shaping_wrapper(cfg)
         venv = make_vec_env(cfg["env_id"], n_envs=int(cfg.get("n_envs", 1)), seed=int(cfg.get("seed", 0)),
                             env_kwargs=kwargs, vec_env_cls=SubprocVecEnv if vec == "subproc" else DummyVecEnv,
                             wrapper_class=wrapper, wrapper_kwargs=wrapper_kwargs)
     algo = getattr(sb3, cfg["algorithm"].upper())
     model = algo(cfg.get("policy", "MlpPolicy"), venv, seed=int(cfg.get("seed", 0)), device="cpu", verbose=0,
-                 **algorithm_kwargs(cfg))
+                 **options.algorithm_kwargs(cfg))
     if cfg.get("init_from"):
-        warm_start(model, algo, cfg)
+        options.warm_start(model, algo, cfg, args.config)
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])
     model.set_logger(configure(str(out), formats))
     every = max(total // (5 * venv.num_envs), 1)  # callback calls count vector-env steps
@@ -258,74 +194,54 @@ def main(argv: list[str] | None = None) -> int:
     callbacks = [DescribedCheckpoints(every, str(out / "checkpoints"), name_prefix=name)]
     stop_at = None if args.timesteps else cfg.get("stop_at")  # --timesteps sets the run's length itself
     if stop_at is not None:
-        callbacks.append(stop_at_callback(stop_at, total))
+        callbacks.append(options.stop_at_callback(stop_at))
     model.learn(total_timesteps=total, callback=callbacks)
     model.save(str(out / name))
     checkpoint.write(out / f"{name}.zip", description)
-    total = model.num_timesteps
+    trained = model.num_timesteps  # stop_at may end the run before total
 
     if cfg["env_id"] == "FlexRig/Survey-v0":
         episodes = survey_evaluation(model, kwargs, args.eval_episodes or len(SURVEY_EVAL_WORLDS))
         summary = {k: float(np.mean([e[k] for e in episodes])) for k in ("return", "predicted_completeness",
                                                                           "predicted_cells_covered", "baseline_mean")}
-        write_json(out / "evaluation.json", {"timesteps": total, "episodes": episodes, "mean": summary})
-        print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
+        write_json(out / "evaluation.json", {"timesteps": trained, "episodes": episodes, "mean": summary})
+        print(f"trained {cfg['algorithm']} for {trained} steps; held-out mean: {summary}; wrote {out}/")
         venv.close()
         return 0
 
-    summary = evaluate(model, cfg, kwargs, args.eval_episodes, out / "evaluation.json", total)
-    print(f"trained {cfg['algorithm']} for {total} steps; held-out mean: {summary}; wrote {out}/")
+    summary = evaluate(model, cfg, kwargs, args.eval_episodes, out / "evaluation.json", trained)
+    print(f"trained {cfg['algorithm']} for {trained} steps; held-out mean: {summary}; wrote {out}/")
     venv.close()
     return 0
 
 
-def evaluate(model, cfg: dict, kwargs: dict, episodes: int | None, path: Path, timesteps: int) -> dict:
+def evaluate(model, cfg: dict, kwargs: dict, episodes: int | None, path: Path, timesteps: int,
+             checkpoint_path: str | None = None) -> dict:
     """The trained policy flown through the common policy interface on held-out seeds
-    (:func:`evaluation_setup`); the episodes and their means written to ``path``."""
+    (:func:`~train_options.evaluation_setup`); the episodes and their means written to ``path``. A
+    ``checkpoint_path`` is loaded through ``SB3Policy.load``, checked against the env it flies."""
     import gymnasium
 
     from flexrig_env.policies import SB3Policy, rollout
 
-    evaluation = evaluation_setup(cfg, kwargs, episodes)
-    if cfg.get("shared_policy", False):  # the one policy flies both drones
-        par = flexrig_env.parallel_env(**evaluation["env"])
-        policies = {"leader": SB3Policy(model), "follower": SB3Policy(model)}
-    else:
-        par = gymnasium.make(cfg["env_id"], **evaluation["env"]).unwrapped.parallel_env
-        policies = {"leader": evaluation["leader"](par), "follower": SB3Policy(model)}
+    evaluation = options.evaluation_setup(cfg, kwargs, episodes)
+    shared = cfg.get("shared_policy", False)  # the one policy flies both drones
+    par = (flexrig_env.parallel_env(**evaluation["env"]) if shared
+           else gymnasium.make(cfg["env_id"], **evaluation["env"]).unwrapped.parallel_env)
+    learned = (SB3Policy.load(checkpoint_path, env=par, agent="leader" if shared else "follower")
+               if checkpoint_path else SB3Policy(model))
+    policies = ({"leader": learned, "follower": learned} if shared
+                else {"leader": evaluation["leader"](par), "follower": learned})
     results = rollout(par, policies, evaluation["seeds"])
     summary = {k: float(np.mean([r[k] for r in results if r.get(k) is not None]))
                if any(r.get(k) is not None for r in results) else None
                for k in ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps",
                          "time_to_formation")}
     summary["crashes"] = sum(r["outcome"] == "crashed" for r in results)
-    write_json(path, {"timesteps": timesteps, "scenario": par.scenario.name, "leader": evaluation["leader_name"],
-                      "episodes": results, "mean": summary})
+    write_json(path, {"timesteps": timesteps, "scenario": par.scenario.name,
+                      "leader": "the policy" if shared else evaluation["leader_name"],
+                      "randomize": evaluation["env"].get("randomize"), "episodes": results, "mean": summary})
     return summary
-
-
-def evaluation_setup(cfg: dict, kwargs: dict, episodes: int | None) -> dict:
-    """Where the trained follower is judged: the training env, or the ``[evaluation]`` table's
-    ``scenario`` (a built-in name, flown whole: the training's ``max_cycles`` and ``[scenario]``
-    changes dropped) beside its ``leader`` (``"reference"``, the default, or ``"mpc"``), on
-    ``seeds`` (default :data:`EVAL_SEEDS`; never the training's), the first ``episodes`` of them (all: None)."""
-    from flexrig_env.policies import MPCPolicy, ReferenceController
-
-    table = cfg.get("evaluation", {})
-    unknown = set(table) - {"scenario", "leader", "seeds"}
-    if unknown:
-        raise ValueError(f"[evaluation]: unknown key(s) {sorted(unknown)}; expected scenario, leader, seeds")
-    env = dict(kwargs)
-    if "scenario" in table:
-        env = {k: v for k, v in env.items() if k != "max_cycles"}
-        env["scenario"] = resolve_scenario(table["scenario"])
-    leaders = {"reference": ReferenceController, "mpc": MPCPolicy}
-    name = table.get("leader", "reference")
-    if name not in leaders:
-        raise ValueError(f"[evaluation] leader must be one of {list(leaders)}, not {name!r}")
-    seeds = [int(s) for s in table.get("seeds", EVAL_SEEDS)]
-    return {"env": env, "leader": lambda par: leaders[name](par, "leader"), "leader_name": name,
-            "seeds": seeds[:episodes]}
 
 
 def survey_evaluation(model, kwargs: dict, episodes: int) -> list[dict]:

@@ -168,7 +168,7 @@ def test_the_takeoff_followers_stages_chain_from_one_another(tmp_path):
 
 def test_a_linearly_decaying_learning_rate_is_spelled_as_in_rl_zoo():
     sys.path.insert(0, str(ROOT / "baselines"))
-    from train import algorithm_kwargs
+    from train_options import algorithm_kwargs
 
     rate = algorithm_kwargs({"algorithm_kwargs": {"learning_rate": "lin_3e-4", "gamma": 0.9}})
     assert rate["gamma"] == 0.9
@@ -186,7 +186,7 @@ def test_warm_start_copies_the_weights_and_widens_the_exploration():
     import torch
 
     sys.path.insert(0, str(ROOT / "baselines"))
-    from train import warm_start
+    from train_options import warm_start
 
     env = gymnasium.make("FlexRig/Follower-v0", scenario="paper_sinusoid", action_type="thrust_rates", perception=None)
     model = sb3.PPO("MlpPolicy", env, policy_kwargs={"net_arch": [128, 128]}, device="cpu", seed=3)
@@ -220,6 +220,9 @@ def test_benchmark_script_writes_table_json_and_plots(tmp_path):
     still = paper["still air"]["episodes"]
     assert still["mpc"][0]["outcome"] == "completed" and still["random"][0]["outcome"] == "crashed"
     assert 0 < still["mpc"][0]["map_aligned_median"] < 0.2  # the SfM map of the take-off, scored on the truth
+    # the map's flight (rendered, again) flew as the one scored: cameras do not act on the physics
+    assert still["mpc"][0]["map_flight"] == {"outcome": "completed", "steps": still["mpc"][0]["steps"]}
+    assert result["paper_seeds"] == [5000]
     assert (tmp_path / "benchmark.png").stat().st_size > 0
 
 

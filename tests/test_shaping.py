@@ -94,6 +94,25 @@ def test_the_precision_term_pays_for_being_at_the_slot_on_top_of_the_potential()
     assert 0.5 < extra[0] < 2.0  # about 2 exp(-(4.5 / 4)^2)
 
 
+def test_a_crash_keeps_its_potential_a_penalty_growing_with_the_distance():
+    """The step that ends in a crash earns gamma * Phi(crash state) - Phi(before): the potential is
+    not zeroed, so crashing far from the slot costs more than the env's own crash penalty alone."""
+    shaped = FormationShaping(gymnasium.make("FlexRig/Follower-v0", **KWARGS), gamma=0.99)
+    _, info = shaped.reset(seed=2)
+    before = shaped.potential(info)
+    terminated, steps = False, 0
+    while not terminated and steps < 300:  # full thrust with a roll rate: it flips and hits the floor
+        _, reward, terminated, truncated, info = shaped.step(np.array([1.0, 1.0, 0.0, 0.0], np.float32))
+        if not terminated:
+            before = shaped.potential(info)
+        steps += 1
+    assert terminated and info["termination_reason"] is not None
+    crash = shaped.potential(info)
+    assert crash < -1.0  # far from the slot: a large negative potential
+    assert info["shaping"] == pytest.approx(0.99 * crash - before, abs=1e-12)
+    assert reward - info["shaping"] <= 0  # what is left is the env's own reward, its safety term included
+
+
 @pytest.mark.parametrize("kwargs, word", [
     ({"position": -1.0}, "position"), ({"attitude": math.nan}, "attitude"), ({"gamma": 0.0}, "gamma"),
     ({"max_distance": math.inf}, "max_distance"), ({"precision": -0.1}, "precision"),

@@ -1,24 +1,27 @@
 """Potential-based reward shaping for learning the follower's take-off and join.
 
 The env's formation term, ``exp(-(e / 0.5 m)^2)``, is flat beyond about 1.5 m: a follower on the
-floor 4.5 m from its slot (the paper's start) sees no gradient towards it. :class:`FormationShaping`
+floor 4.6 m from its slot (the paper's start) sees no gradient towards it. :class:`FormationShaping`
 adds ``F = gamma * Phi(s') - Phi(s)`` to the follower's reward, with the potential
 
     Phi(s) = -(position * min(|p - p_slot|, max_distance) + attitude * angle(q_follower, q_leader))
 
 (m and rad). Ng, Harada and Russell (ICML 1999) show that such a term leaves the optimal policies of
-the discounted task unchanged while it guides exploration. Terminal states keep their potential
-rather than zero, so an episode's shaping sums to ``gamma^T Phi(s_T) - Phi(s_0)``: a crash far from
-the slot costs more than one beside it, where a zero terminal potential would pay ``-Phi`` for
-crashing early.
+the discounted task unchanged while it guides exploration; its discounted sum over an episode is
+``gamma^T Phi(s_T) - Phi(s_0)``. Their result takes the potential of a terminal state as zero. Here
+a crash (``terminated``) keeps its state's potential, which adds a crash penalty of
+``gamma^T |Phi(s_T)|`` growing with the distance from the slot (up to ``position * max_distance +
+attitude * pi``, 13.6 with the take-off configs' weights, beside the env's safety weight of 10): a
+changed task on purpose, so that crashing on the way costs more the farther it is from the slot.
+A truncated episode is bootstrapped by the learner, as it should be.
 
 ``precision`` adds a second, non-potential term: ``precision * exp(-(|p - p_slot| / precision_scale)^2)``
 per step, a reward for being at the slot that the env's 0.5 m formation scale hardly gives (it tells
 5 cm from 10 cm by 0.03 per step). It changes the task on purpose: the issue's time to formation
 counts from the moment the follower is within 5 cm, and this pays for getting there sooner.
 
-A training device: evaluation and the benchmark score the env's own reward, and the shaping terms
-are reported apart in ``info["shaping"]``.
+A training device: evaluation and the benchmark score the env's own reward, and the sum of the
+shaping terms is reported apart from it in ``info["shaping"]``.
 """
 
 from __future__ import annotations

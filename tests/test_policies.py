@@ -166,6 +166,33 @@ def test_the_takeoff_followers_stages_chain_from_one_another(tmp_path):
     assert [e["seed"] for e in evaluation["episodes"]] == [5000]
 
 
+@pytest.mark.slow
+def test_stop_at_gives_the_longer_runs_checkpoint_bit_for_bit(tmp_path):
+    """A run stopped at ``stop_at`` (its decaying rate still spanning ``total_timesteps``) ends with
+    the weights of the periodic checkpoint that the whole run writes at that step."""
+    import torch
+
+    base = (ROOT / "baselines" / "configs" / "ppo_follower.toml").read_text()
+    base = base.replace("total_timesteps = 2_000_000", "total_timesteps = 60").replace("n_envs = 4", "n_envs = 1")
+    base = base.replace("learning_rate = 3e-4", 'learning_rate = "lin_1e-3"').replace("n_steps = 1024", "n_steps = 8")
+    base = base.replace("batch_size = 256", "batch_size = 8")
+    (tmp_path / "whole.toml").write_text(base)
+    (tmp_path / "stopped.toml").write_text(base.replace("n_envs = 1", "n_envs = 1\nstop_at = 24"))
+    for name in ("whole", "stopped"):
+        proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
+                               str(tmp_path / f"{name}.toml"), "--out", str(tmp_path / name), "--eval-episodes", "1"],
+                              capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    stopped = sb3.PPO.load(tmp_path / "stopped" / "stopped.zip", device="cpu")
+    at_24 = sb3.PPO.load(tmp_path / "whole" / "checkpoints" / "whole_24_steps.zip", device="cpu")
+    whole = sb3.PPO.load(tmp_path / "whole" / "whole.zip", device="cpu")
+    same = [torch.equal(a, b) for a, b in zip(stopped.policy.state_dict().values(), at_24.policy.state_dict().values())]
+    assert all(same)
+    assert not all(torch.equal(a, b) for a, b in zip(stopped.policy.state_dict().values(),
+                                                     whole.policy.state_dict().values()))
+    assert stopped.num_timesteps == 24
+
+
 def test_a_linearly_decaying_learning_rate_is_spelled_as_in_rl_zoo():
     sys.path.insert(0, str(ROOT / "baselines"))
     from train_options import algorithm_kwargs

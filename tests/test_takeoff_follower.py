@@ -19,16 +19,19 @@ CKPT = ROOT / "baselines" / "checkpoints" / "ppo_follower_takeoff.zip"
 @pytest.mark.slow
 def test_takeoff_follower_takes_off_joins_and_holds_on_a_held_out_seed():
     """On a seed neither trained, chosen nor evaluated on: no crash, the formation reached (within
-    5 cm and 0.05 rad for 1 s), then the paper's figures (baseline RMSE <= 5 cm, attitude MADs <=
-    0.02 rad), over a 20 s flight. The time to formation against the NMPC's is the benchmark's."""
+    5 cm and 0.05 rad for 1 s) within twice the NMPC follower's time on the same seed, then the
+    paper's figures (baseline RMSE <= 5 cm, attitude MADs <= 0.02 rad), over a 20 s flight. (On the
+    benchmark's seeds 5000-5009 one of ten takes 2.4x; the median 1.9x.)"""
     sc = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=20.0)
     env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
     description = checkpoint.read(CKPT)
     assert description["scenario_name"] == "paper_sinusoid" and description["action_type"] == "thrust_rates"
     learned, = rollout(env, {"leader": MPCPolicy(env, "leader"),
                              "follower": SB3Policy.load(CKPT, env=env, agent="follower")}, seeds=[2000])
+    mpc, = rollout(env, {a: MPCPolicy(env, a) for a in env.possible_agents}, seeds=[2000])
     assert learned["outcome"] == "completed" and learned["steps"] == 2000
-    assert learned["time_to_formation"] is not None and learned["time_to_formation"] < 10.0
+    assert learned["time_to_formation"] is not None
+    assert learned["time_to_formation"] <= 2 * mpc["time_to_formation"]
     assert learned["baseline_rmse"] <= 0.05
     assert max(learned["roll_mad"], learned["pitch_mad"], learned["yaw_mad"]) <= 0.02
 

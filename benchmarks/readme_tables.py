@@ -8,7 +8,8 @@ Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``benchmarks/results/predicted_map.json`` (and ``env_throughput_predicted.json``) and
 ``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json`` and ``<!-- colmap-table -->``
 from ``benchmarks/results/colmap_compare.json``, ``<!-- disturbance-table -->`` from
-``benchmarks/results/disturbance_targets.json``.
+``benchmarks/results/disturbance_targets.json``, ``<!-- rl-benchmark -->`` from
+``baselines/results/benchmark.md`` (``python baselines/benchmark.py``).
 """
 
 from __future__ import annotations
@@ -401,6 +402,9 @@ def main() -> None:
     disturbances = ROOT / "benchmarks/results/disturbance_targets.json"
     if disturbances.exists():
         text = fill(text, "disturbance-table", disturbance_table(json.loads(disturbances.read_text())))
+    rl = ROOT / "baselines/results/benchmark.md"
+    if rl.exists():
+        text = fill(text, "rl-benchmark", rl.read_text().rstrip("\n"))
     atomic_write_text(readme, text)
     print("updated", readme)
 

@@ -45,6 +45,7 @@ import numpy as np
 import flexrig_env
 from flexrig_env.policies import MPCPolicy, RandomPolicy, ReferenceController, SB3Policy, rollout
 from flexrig_env.runs import atomic_write_text, save_figure, write_json
+from flexrig_env.workers import pool_worker_setup
 
 HERE = Path(__file__).resolve().parent
 SEEDS_FROM = 1000
@@ -91,14 +92,7 @@ def paper_flights(name: str, seeds: list[int], disturbances: dict | None, durati
     """Follower ``name`` of :func:`paper_followers` beside the NMPC leader on ``paper_sinusoid``
     (with ``disturbances``): one episode per seed; with ``perception="sfm"`` each episode carries
     the map's medians two ways (after one rigid alignment, and as built). A pool worker's job."""
-    if workers > 1:
-        os.environ["LP_NUM_THREADS"] = "1"  # a worker per core: llvmpipe renders on one thread
-    try:
-        import torch
-
-        torch.set_num_threads(1)  # one observation at a time: a second thread only contends
-    except ImportError:
-        pass
+    pool_worker_setup(workers)
     from flexrig_env.controllers import MPCConfig, MPCPolicy
     from flexrig_env.scenario import Scenario
 

@@ -12,27 +12,13 @@ Shared by ``disturbance_targets.py`` and ``robustness.py``. Controllers:
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any
 
+
 ROOT = Path(__file__).resolve().parent.parent
 PPO_FOLLOWER = ROOT / "baselines" / "checkpoints" / "ppo_follower.zip"
-
-
-def worker_setup(workers: int) -> None:
-    """A pool worker's threads: torch's inference on one thread (one observation at a time: a second
-    thread only contends, and 2 threads in each of 2 workers made the PPO follower's flight 5x
-    slower, 18 s against 3.3 s, with the same actions); with a worker per core, llvmpipe renders on
-    one thread too (the same pixels; the cores are the workers')."""
-    if workers > 1:
-        os.environ["LP_NUM_THREADS"] = "1"
-    try:
-        import torch
-    except ImportError:  # the [rl] extra absent: no learned policy to fly
-        return
-    torch.set_num_threads(1)
 
 
 def policies_for(controller: str, env) -> dict[str, Any]:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import _flights
 import numpy as np
+from flexrig_env.workers import pool_worker_setup
 from _common import machine, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -107,7 +108,7 @@ def main() -> None:
     cases = args.cases or list(CASES)
     jobs = [(c, case, s, steps) for c in CONTROLLERS for case in cases for s in range(seeds)]
     start = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers, initializer=_flights.worker_setup,
+    with ProcessPoolExecutor(max_workers=args.workers, initializer=pool_worker_setup,
                              initargs=(args.workers,)) as pool:
         flights = []
         for k, flight in enumerate(pool.map(fly, jobs), 1):

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import _flights
 import numpy as np
+from flexrig_env.workers import pool_worker_setup
 from _common import machine, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -208,7 +209,7 @@ def main() -> None:
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together
     start = time.perf_counter()
     flights = []
-    with ProcessPoolExecutor(max_workers=args.workers, initializer=_flights.worker_setup,
+    with ProcessPoolExecutor(max_workers=args.workers, initializer=pool_worker_setup,
                              initargs=(args.workers,)) as pool:
         for k, f in enumerate(pool.map(fly, todo), 1):
             flights.append(f)

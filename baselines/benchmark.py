@@ -25,15 +25,17 @@ trained). Scenario ``paper_in_formation`` (the paper's path, starting in formati
 and ``benchmark.png`` (box plots of the metrics per policy), plus ``learning_curves.png`` for the
 checkpoints whose ``progress.csv`` lies beside them.
 
-A second table flies both drones with one kind of policy (MPC + MPC, reference + reference, and
-the shared PPO policy of ``ppo_shared.zip`` on both), on the same seeds, and adds the leader's
-path-tracking RMSE.
+A second table flies both drones with one kind of policy (MPC + MPC, reference + reference, the
+shared PPO policy of ``ppo_shared.zip`` on both, and, where RLlib is installed (the ``[rllib]``
+extra), the RLlib pair of ``checkpoints/rllib_ppo_pair/``: a module for each drone), on the same
+seeds, and adds the leader's path-tracking RMSE.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import os
 import sys
 import time
@@ -43,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 import flexrig_env
-from flexrig_env.policies import MPCPolicy, RandomPolicy, ReferenceController, SB3Policy, rollout
+from flexrig_env.policies import MPCPolicy, RandomPolicy, ReferenceController, RLlibPolicy, SB3Policy, rollout
 from flexrig_env.runs import atomic_write_text, save_figure, write_json
 from flexrig_env.workers import pool_worker_setup
 
@@ -162,6 +164,12 @@ def pairs(env) -> dict:
             policy = SB3Policy.load(ckpt, env=env, agent="leader")  # one network for both drones
             return {a: policy for a in env.possible_agents}
         out["ppo_shared"] = shared
+    rllib_ckpt = HERE / "checkpoints" / "rllib_ppo_pair"
+    if rllib_ckpt.exists() and importlib.util.find_spec("tree") is not None:  # RLlib's own dependency
+        out["rllib_pair"] = lambda: {a: RLlibPolicy.load(rllib_ckpt, a, env=env) for a in env.possible_agents}
+    elif rllib_ckpt.exists():
+        print("the RLlib pair is not flown: RLlib is not installed here (pip install 'flexrig-env[rllib]', in its "
+              "own environment)", file=sys.stderr)
     return out
 
 

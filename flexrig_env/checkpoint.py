@@ -148,8 +148,12 @@ def _channels_first(space: Any) -> Any:
     """``space`` as SB3 trains on it: images (H, W, C) transposed to (C, H, W), in a Dict too
     (SB3's ``VecTransposeImage``; its ``predict`` transposes the env's images back)."""
     from gymnasium import spaces
-    from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
-    from stable_baselines3.common.vec_env import VecTransposeImage
+
+    try:
+        from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+        from stable_baselines3.common.vec_env import VecTransposeImage
+    except ImportError:  # no SB3 here (an RLlib checkpoint): nothing transposes images
+        return space
 
     if isinstance(space, spaces.Dict):
         return spaces.Dict({k: _channels_first(s) for k, s in space.spaces.items()})

@@ -36,6 +36,7 @@ from typing import Any
 
 
 from flexrig_env.run_folder import PERCEPTION_CHOICES, POLICY_CHOICES, policy_problem, run_problems
+from flexrig_env import rllib
 
 log = logging.getLogger("flexrig")
 
@@ -83,13 +84,15 @@ def _policy(env, agent: str, spec: str, baseline=None):
         from flexrig_env.policies import SB3Policy
 
         return SB3Policy.load(spec, env=env, agent=agent)  # a trusted file only: SB3 checkpoints are pickles
+    if rllib.is_checkpoint(spec):
+        return rllib.RLlibPolicy.load(spec, agent, env=env)  # pickles too: a trusted run only
     raise ValueError(f"--{agent} {spec!r}: expected {policy_problem(spec)}")
 
 
 def _action_type(given: str | None, *specs: str) -> str:
-    """The env's action type: ``given`` (the option or the run config's), else the one the SB3
-    checkpoints among ``specs`` were trained for, else ``thrust_torque``; a checkpoint trained for
-    another than ``given``, or two that disagree, are refused here, before anything is written."""
+    """The env's action type: ``given`` (the option or the run config's), else the one the SB3 or
+    RLlib checkpoints among ``specs`` were trained for, else ``thrust_torque``; a checkpoint trained
+    for another than ``given``, or two that disagree, are refused here, before anything is written."""
     from flexrig_env import checkpoint
 
     wanted = {}
@@ -98,6 +101,8 @@ def _action_type(given: str | None, *specs: str) -> str:
             description = checkpoint.read(spec)  # ValueError naming the file when it is none
             if description is not None and description.get("action_type"):
                 wanted[spec] = description["action_type"]
+        elif rllib.is_checkpoint(spec) and rllib.action_type(spec):
+            wanted[spec] = rllib.action_type(spec)
     for spec, kind in wanted.items():
         if given is not None and kind != given:
             raise ValueError(f"action type {given!r} asked for (--action-type or the run's action_type), but the "
@@ -352,8 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "scene depth (the adaptive rule; needs --perception sfm or predicted)")
     f.add_argument("--duration", type=_finite, help="seconds")
     f.add_argument("--seed", type=_seed, help="integer >= 0 (default 0)")
-    f.add_argument("--leader", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip (default mpc)")
-    f.add_argument("--follower", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip (default mpc)")
+    for agent in ("leader", "follower"):
+        f.add_argument(f"--{agent}", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip | an RLlib "
+                       "checkpoint directory (default mpc)")
     f.add_argument("--action-type", choices=ACTION_TYPES, help="default: the one an SB3 checkpoint given as "
                    "--leader or --follower was trained for, else thrust_torque")
     f.add_argument("--perception", choices=PERCEPTION_CHOICES, help="default sfm")

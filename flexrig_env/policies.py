@@ -2,8 +2,9 @@
 
 A policy has ``reset(seed=None)`` and ``act(observation, info) -> action``. Implementations:
 :class:`~flexrig_env.controllers.MPCPolicy` (the reference policy),
-:class:`~flexrig_env.controllers.ReferenceController` (geometric tracking), :class:`RandomPolicy`
-and :class:`SB3Policy` (a trained Stable-Baselines3 model). Any agent can be flown by any of them
+:class:`~flexrig_env.controllers.ReferenceController` (geometric tracking), :class:`RandomPolicy`,
+:class:`SB3Policy` (a trained Stable-Baselines3 model) and :class:`~flexrig_env.rllib.RLlibPolicy`
+(a module of an RLlib checkpoint). Any agent can be flown by any of them
 in the same loop. A policy is built from the env's public description (``env.description``: agents,
 action type, control rate, the drone's parameters, the path, the formation, the plan board) or its
 action space, and acts on ``(observation, info)`` alone.
@@ -27,9 +28,10 @@ import numpy as np
 from flexrig_env import checkpoint
 from flexrig_env.controllers import MPCPolicy, ReferenceController
 from flexrig_env.metrics import FlightRecorder, formation_metrics
+from flexrig_env.rllib import RLlibPolicy
 
-__all__ = ["EpisodeStep", "MPCPolicy", "Policy", "RandomPolicy", "ReferenceController", "SB3Policy", "episode",
-           "rollout"]
+__all__ = ["EpisodeStep", "MPCPolicy", "Policy", "RLlibPolicy", "RandomPolicy", "ReferenceController", "SB3Policy",
+           "episode", "rollout"]
 
 
 class Policy(Protocol):

@@ -28,9 +28,11 @@ RETIRED = ".flexrig-old-"
 
 
 def policy_problem(spec: Any) -> str | None:
-    if isinstance(spec, str) and (spec in POLICY_CHOICES or spec.endswith(".zip")):
+    from flexrig_env import rllib
+
+    if isinstance(spec, str) and (spec in POLICY_CHOICES or spec.endswith(".zip") or rllib.is_checkpoint(spec)):
         return None
-    return f"one of {list(POLICY_CHOICES)} or an SB3 checkpoint .zip"
+    return f"one of {list(POLICY_CHOICES)}, an SB3 checkpoint .zip or an RLlib checkpoint directory"
 
 
 def _run_checks() -> dict[str, Any]:

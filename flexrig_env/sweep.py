@@ -147,9 +147,14 @@ class SweepRun:
                 done, _ = ray.wait(list(refs), num_returns=1)
                 cell = refs.pop(done[0])
                 try:
-                    self.record(cell, ray.get(done[0]), None, 1)
+                    code = ray.get(done[0])
                 except Exception as exc:  # the task failed on every attempt
                     self.record(cell, None, f"{type(exc).__name__}: {str(exc).splitlines()[-1]}", self.retries + 1)
+                else:
+                    lost = code in (0, 3) and _metrics(self.folder(cell)) is None  # flown where --out is not ours
+                    self.record(cell, code, f"the cell flew, but its run folder {self.folder(cell)} is not on this "
+                                "machine: on a cluster, --out must be a directory that every node shares (NFS)"
+                                if lost else None, 1)
                 progress(self)
         except KeyboardInterrupt:
             for ref in refs:

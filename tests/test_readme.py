@@ -13,6 +13,8 @@ snippets name files of a clone (the shipped checkpoints, the example sweep file)
 ``my_site.toml``, which stands for the user's own scenario in the README (the built-in paper
 scenario written as TOML). Commands that are not run: ``pip install`` (it would reinstall into the
 environment the suite runs in, and needs the network), ``python -m pytest`` (the suite itself),
+making or entering a virtual environment, ``ray start``, ``flexrig`` flying an RLlib checkpoint
+where RLlib is not installed,
 ``flexrig bench`` and the training and benchmark scripts (minutes to hours: their ``--help`` is run
 and the files they name must exist; tests/test_policies.py smoke-trains every config). An unknown
 command fails the test, so that each new one is classified here.
@@ -20,6 +22,7 @@ command fails the test, so that each new one is classified here.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shlex
@@ -29,10 +32,13 @@ from pathlib import Path
 
 import pytest
 
+from flexrig_env import rllib
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 SHORT_STEPS = 150  # 1.5 s at 100 Hz
 SHORT_DURATION = "1"  # s, for flexrig fly
+HAVE_RLLIB = importlib.util.find_spec("tree") is not None  # RLlib's own dependency: the [rllib] extra
 
 RUNNER = """
 import functools, sys
@@ -83,6 +89,12 @@ def classify(cmd: list[str]) -> tuple[str, str]:
         return "skip", "the test suite itself"
     if cmd[0] == "flexrig" and len(cmd) > 1 and cmd[1] == "bench":
         return "help", "the benchmarks take minutes"
+    if cmd[:3] == ["python", "-m", "venv"] or cmd[0] in (".", "source"):
+        return "skip", "makes or enters a virtual environment (the suite runs in its own)"
+    if cmd[:2] == ["ray", "start"]:
+        return "skip", "starts a Ray cluster node (tests/test_sweep.py starts a two-node one and sweeps on it)"
+    if cmd[0] == "flexrig" and any(rllib.is_checkpoint(str(ROOT / w)) for w in cmd) and not HAVE_RLLIB:
+        return "skip", "flies an RLlib checkpoint, and RLlib is not installed here (tests/test_rllib.py flies one)"
     if cmd[0] == "flexrig":
         return "run", ""
     if cmd[0] == "python" and len(cmd) > 1 and cmd[1].startswith(("baselines/", "benchmarks/", "examples/")):

@@ -174,3 +174,54 @@ def test_two_ray_workers_fly_the_same_cells_byte_for_byte(sweep_file, tmp_path):
     assert run_sweep(sweep_file, two, workers=2, quiet=True)[0] == 0
     for cell in read_sweep(sweep_file).cells:
         assert (one / cell.name / "trajectory.csv").read_bytes() == (two / cell.name / "trajectory.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_a_two_node_cluster_started_by_ray_start_flies_the_sweep_with_address_auto(sweep_file, tmp_path):
+    """``ray start --head`` and a second node joining it, on this machine; ``flexrig sweep --address
+    auto`` flies the cells on that cluster, byte for byte as one worker here does. The nodes run
+    with ``--block`` and are stopped by ending those two processes (``ray stop`` would stop every
+    Ray on the machine)."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    pytest.importorskip("ray", reason="Ray is the optional [ray] extra (CI installs it)")
+    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
+    assert ray_cli, "the ray command comes with the [ray] extra"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env.update(MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), RAY_USAGE_STATS_ENABLED="0")
+    address = "127.0.0.1:6391"
+    nodes = []
+
+    def alive() -> int:
+        out = subprocess.run([ray_cli, "status", f"--address={address}"], env=env, capture_output=True, text=True,
+                             timeout=60).stdout
+        return out.count(" node_")
+
+    try:
+        for args in (["--head", f"--port={address.split(':')[1]}"], [f"--address={address}"]):
+            nodes.append(subprocess.Popen([ray_cli, "start", *args, "--num-cpus=1", "--block"], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            deadline = time.monotonic() + 120
+            while alive() < len(nodes):
+                assert time.monotonic() < deadline, f"node {len(nodes)} of the cluster did not come up"
+                assert nodes[-1].poll() is None, f"ray start {args} exited {nodes[-1].returncode}"
+                time.sleep(2)
+        cluster = tmp_path / "cluster"
+        proc = subprocess.run([sys.executable, "-m", "flexrig_env", "sweep", str(sweep_file), "--out", str(cluster),
+                               "--address", "auto"], env={**env, "RAY_ADDRESS": address}, capture_output=True,
+                              text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    finally:
+        for node in reversed(nodes):
+            node.terminate()
+            node.wait(timeout=120)
+    local = tmp_path / "local"
+    assert run_sweep(sweep_file, local, workers=1, quiet=True)[0] == 0
+    assert set(_statuses(cluster).values()) == {"completed"}
+    for cell in read_sweep(sweep_file).cells:
+        flown = (cluster / cell.name / "trajectory.csv").read_bytes()
+        assert flown == (local / cell.name / "trajectory.csv").read_bytes()

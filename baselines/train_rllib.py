@@ -1,0 +1,307 @@
+"""Train RLlib's PPO on the PettingZoo parallel env: the leader and the follower as two policies, or one shared.
+
+    python baselines/train_rllib.py --config baselines/configs/rllib_ppo_pair.toml [--iterations N] [--out DIR]
+
+Needs the ``[rllib]`` extra (RLlib pins its own gymnasium; the README says how to keep it beside the
+rest). RLlib trains on the env through its own PettingZoo wrapper (:func:`flexrig_env.rllib.make_env`),
+on RLlib's new API stack; ``policies = "per_agent"`` gives each drone its own RLModule,
+``"shared"`` one module that flies both. ``num_env_runners`` env runners sample (each a Ray
+actor of one CPU; 0 samples in this process) while the learner updates here.
+
+Writes into ``--out`` (default ``runs/train/<config name>``): the config used, ``progress.csv``
+(one row per iteration: steps sampled, wall time, mean episode return and length, each agent's
+mean return), algorithm checkpoints (``checkpoints/iter_NNNN``, every ``checkpoint_every``
+iterations and the last one, each with ``flexrig_env.json``: agent -> module and the env each was
+trained for) and ``evaluation.json``: the trained modules flown through
+:class:`flexrig_env.rllib.RLlibPolicy` on held-out seeds (1000-1009 unless ``[evaluation] seeds``),
+which no training episode used (RLlib seeds its training envs from ``seed``). ``--evaluate CKPT``
+only writes the evaluation of a checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexrig_env.runs import atomic_write_text, write_json
+from flexrig_env.scenario import dump_toml, tomllib
+
+KEYS = {"algorithm", "env_id", "policies", "iterations", "seed", "num_env_runners", "num_envs_per_env_runner",
+        "checkpoint_every", "env", "training", "model", "evaluation"}
+POLICIES = ("per_agent", "shared")
+EVAL_SEEDS = list(range(1000, 1010))  # the benchmark's in-formation seeds; training seeds start at `seed`
+SHARED_MODULE = "shared"
+SUMMARY = ("baseline_rmse", "roll_mad", "pitch_mad", "yaw_mad", "leader_path_rmse", "steps")
+
+
+def _whole(value: Any, low: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def load_config(path: str | Path) -> dict:
+    """The config at ``path``, every key checked before anything is built (a typo fails naming its key)."""
+    path = Path(path)
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the config ({exc.strerror})") from None
+    unknown = set(cfg) - KEYS
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {sorted(unknown)}; expected some of {sorted(KEYS)}")
+    if cfg.get("algorithm", "PPO").upper() != "PPO":
+        raise ValueError(f"{path}: algorithm = {cfg['algorithm']!r}; train_rllib.py trains 'PPO'")
+    if cfg.get("env_id", "flexrig_formation_v0") != "flexrig_formation_v0":
+        raise ValueError(f"{path}: env_id = {cfg['env_id']!r}; RLlib trains the parallel env 'flexrig_formation_v0'")
+    if cfg.get("policies", "per_agent") not in POLICIES:
+        raise ValueError(f"{path}: policies = {cfg['policies']!r}; expected one of {list(POLICIES)}")
+    for key, low in (("iterations", 1), ("seed", 0), ("num_env_runners", 0), ("num_envs_per_env_runner", 1),
+                     ("checkpoint_every", 1)):
+        if key in cfg and not _whole(cfg[key], low):
+            raise ValueError(f"{path}: {key} = {cfg[key]!r}; expected a whole number >= {low}")
+    for key in ("env", "training", "model", "evaluation"):
+        if not isinstance(cfg.get(key, {}), dict):
+            raise ValueError(f"{path}: [{key}] must be a table")
+    seeds = cfg.get("evaluation", {}).get("seeds", EVAL_SEEDS)
+    if not (isinstance(seeds, list) and seeds and all(_whole(s, 0) for s in seeds)):
+        raise ValueError(f"{path}: [evaluation] seeds must be a non-empty list of whole numbers >= 0")
+    unknown = set(cfg.get("evaluation", {})) - {"seeds"}
+    if unknown:
+        raise ValueError(f"{path}: [evaluation] unknown key(s) {sorted(unknown)}; expected seeds")
+    for table, known in (("training", _training_keys()), ("model", _model_keys())):
+        unknown = set(cfg.get(table, {})) - known
+        if unknown:
+            raise ValueError(f"{path}: [{table}] unknown key(s) {sorted(unknown)} (not RLlib's "
+                             f"{'PPOConfig.training' if table == 'training' else 'DefaultModelConfig'} options)")
+    return cfg
+
+
+def _training_keys() -> set[str]:
+    """PPOConfig.training's keyword arguments (and its base classes'); learner_connector is ours."""
+    import inspect
+
+    from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    keys = set()
+    for method in (PPOConfig.training, AlgorithmConfig.training):
+        keys |= {p.name for p in inspect.signature(method).parameters.values() if p.kind == p.KEYWORD_ONLY}
+    return keys - {"learner_connector"}
+
+
+def _model_keys() -> set[str]:
+    import dataclasses
+
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+    return {f.name for f in dataclasses.fields(DefaultModelConfig)}
+
+
+def env_kwargs(cfg: dict) -> dict:
+    kwargs = dict(cfg.get("env", {}))
+    if kwargs.get("perception") == "none":
+        kwargs["perception"] = None
+    return kwargs
+
+
+def mapping(cfg: dict, agents: list[str]) -> dict[str, str]:
+    """Agent -> RLModule id."""
+    shared = cfg.get("policies", "per_agent") == "shared"
+    return {a: SHARED_MODULE if shared else a for a in agents}
+
+
+def build(cfg: dict):
+    """The PPO algorithm of ``cfg`` (Ray started beforehand) and the agent -> module mapping."""
+    import flexrig_env
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    from flexrig_env import rllib
+    from flexrig_env.rllib_connectors import OrderEpisodes
+
+    kwargs = env_kwargs(cfg)
+    probe = flexrig_env.parallel_env(**kwargs)  # the agents, and a bad [env] key fails here, naming it
+    agents = list(probe.possible_agents)
+    probe.close()
+    agent_module = mapping(cfg, agents)
+    modules = sorted(set(agent_module.values()))  # a fixed order: each module's initial weights follow it
+    name = rllib.register()
+    config = (
+        PPOConfig()
+        .environment(name, env_config=kwargs)
+        .framework("torch")
+        .env_runners(num_env_runners=int(cfg.get("num_env_runners", 1)),
+                     num_envs_per_env_runner=int(cfg.get("num_envs_per_env_runner", 1)),
+                     num_cpus_per_env_runner=1)
+        .multi_agent(policies=modules, policy_mapping_fn=lambda agent_id, *args, **kw: agent_module[agent_id])
+        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={m: RLModuleSpec() for m in modules}),
+                   model_config=DefaultModelConfig(**cfg.get("model", {})))
+        .learners(learner_connector=lambda *spaces: OrderEpisodes())
+        .training(**cfg.get("training", {}))
+        .debugging(seed=int(cfg.get("seed", 0)))
+    )
+    return config.build_algo(), agent_module, config
+
+
+def _pick(result: dict, *keys: str) -> Any:
+    for key in keys:
+        node: Any = result
+        for part in key.split("/"):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            return node
+    return None
+
+
+def progress_row(iteration: int, result: dict, wall: float, agents: list[str]) -> dict[str, Any]:
+    """One row of ``progress.csv`` from an RLlib training result."""
+    runners = result.get("env_runners", {})
+    agent_steps = _pick(result, "num_agent_steps_sampled_lifetime", "env_runners/num_agent_steps_sampled_lifetime")
+    returns = runners.get("agent_episode_returns_mean", {}) or {}
+    row = {"iteration": iteration, "wall_s": round(wall, 2),
+           "env_steps": _pick(result, "num_env_steps_sampled_lifetime", "env_runners/num_env_steps_sampled_lifetime"),
+           "agent_steps": sum(agent_steps.values()) if isinstance(agent_steps, dict) else agent_steps,
+           "episodes": _pick(result, "env_runners/num_episodes_lifetime"),
+           "episode_return_mean": runners.get("episode_return_mean"),
+           "episode_len_mean": runners.get("episode_len_mean"),
+           "sample_s": _pick(result, "timers/env_runner_sampling_timer"),
+           "learn_s": _pick(result, "timers/learner_update_timer")}
+    for agent in agents:
+        value = returns.get(agent)
+        row[f"{agent}_return_mean"] = sum(value.values()) / len(value) if isinstance(value, dict) else value
+    return row
+
+
+def write_progress(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if v is None or (isinstance(v, float) and math.isnan(v)) else v)
+                         for k, v in row.items()})
+    atomic_write_text(path, buf.getvalue())
+
+
+def save(algo, config, cfg: dict, agent_module: dict[str, str], folder: Path) -> Path:
+    """An algorithm checkpoint with the env description of every agent beside RLlib's files."""
+    import flexrig_env
+    from flexrig_env import checkpoint, rllib
+
+    algo.save_to_path(str(folder.resolve()))  # pyarrow, under RLlib, takes an absolute path only
+    env = flexrig_env.parallel_env(**env_kwargs(cfg))
+    try:
+        descriptions = {a: checkpoint.describe(env, a, env_id="flexrig_formation_v0", algorithm="PPO")
+                        for a in agent_module}
+    finally:
+        env.close()
+    rllib.write_description(folder, agent_module, descriptions, normalize_actions=bool(config.normalize_actions),
+                            clip_actions=bool(config.clip_actions))
+    return folder
+
+
+def evaluate(cfg: dict, path: Path, out: Path, episodes: int | None = None) -> dict:
+    """The checkpoint's modules flying both drones on the held-out seeds; ``evaluation.json`` in ``out``."""
+    import flexrig_env
+    from flexrig_env.policies import RLlibPolicy, rollout
+
+    env = flexrig_env.parallel_env(**env_kwargs(cfg))
+    seeds = [int(s) for s in cfg.get("evaluation", {}).get("seeds", EVAL_SEEDS)][:episodes]
+    try:
+        policies = {a: RLlibPolicy.load(path, a, env=env) for a in env.possible_agents}
+        results = rollout(env, policies, seeds)
+    finally:
+        env.close()
+    summary: dict[str, Any] = {}
+    for key in SUMMARY:
+        values = [r[key] for r in results if r.get(key) is not None]
+        summary[key] = float(np.mean(values)) if values else None
+    summary["crashes"] = sum(r["outcome"] == "crashed" for r in results)
+    write_json(out / "evaluation.json", {"checkpoint": str(path), "scenario": env.scenario.name, "seeds": seeds,
+                                         "policies": cfg.get("policies", "per_agent"), "episodes": results,
+                                         "mean": summary})
+    return summary
+
+
+def start_ray(cfg: dict) -> None:
+    """A local Ray for this run: one CPU per env runner beside the learner's, the env set up in each."""
+    import ray
+
+    env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
+    for key in ("FLEXRIG_CACHE", "CC"):  # the step kernel's cache and compiler (flexrig_env.native)
+        if key in os.environ:
+            env_vars[key] = os.environ[key]
+    ray.init(num_cpus=int(cfg.get("num_env_runners", 1)) + 1, include_dashboard=False, log_to_driver=False,
+             configure_logging=False, runtime_env={"env_vars": env_vars})
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", required=True)
+    parser.add_argument("--iterations", type=int, help="override the config's iterations (e.g. a smoke test)")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--evaluate", metavar="CKPT", help="fly checkpoint CKPT on the held-out seeds, write "
+                        "evaluation.json into --out (default: beside the checkpoints) and exit")
+    parser.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes (default: every seed)")
+    args = parser.parse_args(argv)
+    for name in ("iterations", "eval_episodes"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    try:
+        from ray.rllib.algorithms.ppo import PPOConfig  # noqa: F401
+    except ImportError:
+        print("error: train_rllib.py needs RLlib: pip install 'flexrig-env[rllib]'", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/train/{Path(args.config).stem}")
+    if args.evaluate:
+        summary = evaluate(cfg, Path(args.evaluate), Path(args.out) if args.out else Path(args.evaluate).parent.parent,
+                           args.eval_episodes)
+        print(f"{args.evaluate}: held-out mean {summary}")
+        return 0
+    iterations = args.iterations or int(cfg.get("iterations", 100))
+    every = int(cfg.get("checkpoint_every", max(iterations // 5, 1)))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", dump_toml({**cfg, "iterations": iterations}))
+
+    import ray
+    from tqdm import tqdm
+
+    start_ray(cfg)
+    try:
+        algo, agent_module, config = build(cfg)
+        rows, start, last = [], time.perf_counter(), None
+        with tqdm(total=iterations, unit="iter") as bar:
+            for i in range(1, iterations + 1):
+                result = algo.train()
+                rows.append(progress_row(i, result, time.perf_counter() - start, list(agent_module)))
+                write_progress(out / "progress.csv", rows)
+                bar.update(1)
+                bar.set_postfix_str(f"return {rows[-1]['episode_return_mean'] or float('nan'):.1f}, "
+                                    f"steps {rows[-1]['env_steps']}")
+                if i % every == 0 or i == iterations:
+                    last = save(algo, config, cfg, agent_module, out / "checkpoints" / f"iter_{i:04d}")
+        algo.stop()
+    finally:
+        ray.shutdown()
+    summary = evaluate(cfg, last, out, args.eval_episodes)
+    print(f"trained RLlib PPO for {iterations} iterations ({rows[-1]['env_steps']} env steps, "
+          f"{rows[-1]['wall_s']:.0f} s); held-out mean {summary}; wrote {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

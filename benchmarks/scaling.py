@@ -1,0 +1,181 @@
+"""Scale-out, measured: a 16-cell sweep on 1 and 2 Ray workers, the cost of Ray per cell, RLlib sampling rates.
+
+Targets (the Ray issue, on this 2-core machine): 2 workers fly at least 1.7x the cells/min of 1,
+and Ray's overhead is under 5% of a cell's time.
+
+- The sweep (``flexrig sweep``'s machinery, :func:`flexrig_env.sweep.run_sweep`): 16 cells of the
+  paper's experiment without cameras (``perception = "none"``, seeds 0-15), flown in this process
+  one after another (``--workers 1``, no Ray), then as Ray tasks on 1 worker and on 2.
+- Ray's overhead per cell: the sweep's wall time on 1 Ray worker, less Ray's start (measured on its
+  own, ``ray.init`` to the first task's answer), over 16 cells, against the in-process cell's time
+  (``flexrig fly``'s own work, measured the same way with no Ray).
+- RLlib (only with the ``[rllib]`` extra): the sampled env steps/s of ``rllib_ppo_pair.toml``'s PPO
+  with 1 and 2 env runners (the sampling time RLlib reports, median over the iterations after the first).
+
+    python benchmarks/scaling.py [--duration 8] [--cells 16] [--rllib-iterations 4]
+
+Writes ``benchmarks/results/scaling.json`` and ``scaling.md`` (the README's table; ``python
+benchmarks/readme_tables.py`` copies it in). Run it on an otherwise idle machine: both cores are
+what it measures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from _common import machine, write_json
+
+from flexrig_env.runs import atomic_write_text
+from flexrig_env.sweep import SweepRun, run_sweep
+from flexrig_env.sweep_file import read_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+TARGET_RATIO, TARGET_OVERHEAD = 1.7, 0.05
+
+
+def sweep_text(cells: int, duration: float) -> str:
+    return (f'scenario = "paper_sinusoid"\n[run]\nduration = {duration}\nperception = "none"\n'
+            f"[axes]\nseed = {list(range(cells))}\n")
+
+
+def ray_start_s() -> float:
+    """Ray's start on this machine: ``ray.init`` (2 CPUs) to the answer of one empty task, then shut down."""
+    import ray
+
+    start = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.get(ray.remote(lambda: None).remote())
+    elapsed = time.perf_counter() - start
+    ray.shutdown()
+    return elapsed
+
+
+def timed_sweep(path: Path, out: Path, workers: int, ray: bool) -> dict:
+    """The sweep at ``path`` flown into ``out``: in this process (``flexrig sweep --workers 1``), or
+    as Ray tasks on ``workers`` workers (Ray even for one, which ``flexrig sweep`` does not start)."""
+    start = time.perf_counter()
+    if ray:
+        runner = SweepRun(read_sweep(path), out)
+        runner.out.mkdir(parents=True, exist_ok=True)
+        code = runner.run_ray(runner.pending(), workers, None, lambda run: None)
+        payload = runner.write()
+    else:
+        code, payload = run_sweep(path, out, workers=1, quiet=True)
+    wall = time.perf_counter() - start
+    statuses = [c["status"] for c in payload["cells"]]
+    if code != 0 or any(s not in ("completed", "crashed") for s in statuses):
+        raise SystemExit(f"the sweep on {workers} worker(s) did not fly every cell: {statuses}")
+    return {"workers": workers, "ray": ray, "cells": len(statuses), "wall_s": wall,
+            "cells_per_min": 60 * len(statuses) / wall, "trajectories": {c["cell"]: (out / c["cell"] /
+                                                                                  "trajectory.csv").read_bytes()
+                                                                     for c in payload["cells"]}}
+
+
+def rllib_sampling(runners: int, iterations: int) -> dict:
+    """Env steps/s sampled by RLlib's PPO on the pair config with ``runners`` env runners."""
+    sys.path.insert(0, str(ROOT / "baselines"))
+    import ray
+    import train_rllib
+
+    cfg = train_rllib.load_config(ROOT / "baselines/configs/rllib_ppo_pair.toml")
+    cfg["num_env_runners"] = runners
+    train_rllib.start_ray(cfg)
+    try:
+        algo, _, _ = train_rllib.build(cfg)
+        rates, walls = [], []
+        for _ in range(iterations):
+            result = algo.train()
+            steps = result["env_runners"]["num_env_steps_sampled"]
+            rates.append(steps / result["timers"]["env_runner_sampling_timer"])
+            walls.append(steps / result["time_this_iter_s"])
+        algo.stop()
+    finally:
+        ray.shutdown()
+    return {"env_runners": runners, "envs_per_runner": cfg["num_envs_per_env_runner"],
+            "sampled_env_steps_per_s": statistics.median(rates[1:]),
+            "trained_env_steps_per_s": statistics.median(walls[1:]), "iterations": iterations}
+
+
+def table(d: dict) -> str:
+    s = d["sweep"]
+    lines = [f"A sweep of {s['cells']} cells (`paper_sinusoid`, {s['duration_s']:g} s flights without cameras, "
+             "seeds 0-15), `python benchmarks/scaling.py`:", "",
+             "| run | cells/min | wall (s) | vs 1 Ray worker |", "|---|---|---|---|"]
+    one = s["runs"]["ray_1"]["cells_per_min"]
+    for key, label in (("in_process", "in process (`--workers 1`, no Ray)"), ("ray_1", "Ray, 1 worker"),
+                       ("ray_2", "Ray, 2 workers")):
+        r = s["runs"][key]
+        lines.append(f"| {label} | {r['cells_per_min']:.1f} | {r['wall_s']:.1f} | {r['cells_per_min'] / one:.2f}x |")
+    o = s["overhead"]
+    lines += ["", f"2 workers: {s['ratio']:.2f}x the cells/min of 1 (target >= {TARGET_RATIO}x: "
+              f"{'met' if s['ratio'] >= TARGET_RATIO else 'not met'}). Ray's overhead per cell: "
+              f"{o['per_cell_s']:.3f} s, {100 * o['fraction']:.1f}% of a cell's {o['cell_s']:.2f} s in process "
+              f"(target < {100 * TARGET_OVERHEAD:.0f}%: {'met' if o['fraction'] < TARGET_OVERHEAD else 'not met'}), "
+              f"after Ray's start of {o['ray_start_s']:.1f} s once per sweep. Trajectories byte-identical across "
+              f"the three runs: {'yes' if s['identical'] else 'NO'}."]
+    r = d.get("rllib")
+    if isinstance(r, dict) and "runs" in r:
+        one = r["runs"][0]["sampled_env_steps_per_s"]
+        lines += ["", "| RLlib PPO (`rllib_ppo_pair.toml`) | sampled env steps/s | trained env steps/s | vs 1 runner |",
+                  "|---|---|---|---|"]
+        for run in r["runs"]:
+            lines.append(f"| {run['env_runners']} env runner(s) x {run['envs_per_runner']} envs | "
+                         f"{run['sampled_env_steps_per_s']:.0f} | {run['trained_env_steps_per_s']:.0f} | "
+                         f"{run['sampled_env_steps_per_s'] / one:.2f}x |")
+    elif r is not None:
+        lines += ["", f"RLlib: {r}"]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--cells", type=int, default=16)
+    parser.add_argument("--duration", type=float, default=8.0, help="seconds of flight per cell")
+    parser.add_argument("--rllib-iterations", type=int, default=4)
+    parser.add_argument("--out", default=str(RESULTS / "scaling.json"))
+    args = parser.parse_args()
+    if importlib.util.find_spec("ray") is None:
+        print("error: the scaling benchmark needs Ray: pip install 'flexrig-env[ray]'", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scaling.toml"
+        path.write_text(sweep_text(args.cells, args.duration))
+        runs = {"in_process": timed_sweep(path, Path(tmp) / "local", 1, ray=False),
+                "ray_1": timed_sweep(path, Path(tmp) / "ray1", 1, ray=True),
+                "ray_2": timed_sweep(path, Path(tmp) / "ray2", 2, ray=True)}
+        start = ray_start_s()
+    trajectories = [r.pop("trajectories") for r in runs.values()]
+    cell_s = runs["in_process"]["wall_s"] / args.cells
+    per_cell = (runs["ray_1"]["wall_s"] - start) / args.cells - cell_s
+    result = {
+        "machine": machine(),
+        "sweep": {"cells": args.cells, "duration_s": args.duration, "runs": runs,
+                  "ratio": runs["ray_2"]["cells_per_min"] / runs["ray_1"]["cells_per_min"],
+                  "identical": all(t == trajectories[0] for t in trajectories),
+                  "overhead": {"ray_start_s": start, "cell_s": cell_s, "per_cell_s": per_cell,
+                               "fraction": per_cell / cell_s}},
+        "targets": {"ratio": TARGET_RATIO, "overhead_fraction": TARGET_OVERHEAD},
+    }
+    if importlib.util.find_spec("tree") is not None:  # RLlib's own dependency: the [rllib] extra is here
+        result["rllib"] = {"runs": [rllib_sampling(n, args.rllib_iterations) for n in (1, 2)]}
+    else:
+        result["rllib"] = "not measured: RLlib is not installed here (the [rllib] extra, in its own environment)"
+    write_json(args.out, result)
+    atomic_write_text(Path(args.out).with_suffix(".md"), table(result) + "\n")
+    print(table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+"""A learner connector that makes RLlib's training with remote env runners reproducible from its seed.
+
+RLlib gathers the env runners' episodes in the order they finish (``ray.wait``), which changes from
+run to run; the learner then cuts its minibatches from that order, so two runs of one seed diverge
+after the first update. :class:`OrderEpisodes`, first in the learner's connector pipeline, sorts
+the episodes by their content, an order that depends on the sampled data alone. Imports RLlib:
+only the training script loads it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+from ray.rllib.connectors.connector_v2 import ConnectorV2
+
+
+def episode_key(episode: Any) -> tuple[int, str]:
+    """A multi-agent episode's length and a digest of every agent's observations and rewards."""
+    digest = hashlib.sha1()
+    for agent in sorted(episode.agent_episodes):
+        single = episode.agent_episodes[agent]
+        digest.update(str(agent).encode())
+        digest.update(np.ascontiguousarray(single.get_observations(), dtype=np.float64).tobytes())
+        digest.update(np.ascontiguousarray(single.get_rewards(), dtype=np.float64).tobytes())
+    return episode.env_steps(), digest.hexdigest()
+
+
+class OrderEpisodes(ConnectorV2):
+    """Sorts the learner's episodes in place by :func:`episode_key`; the batch passes unchanged."""
+
+    def __call__(self, *, rl_module: Any, batch: Any, episodes: list, explore: bool | None = None,
+                 shared_data: dict | None = None, **kwargs: Any) -> Any:
+        episodes.sort(key=episode_key)
+        return batch

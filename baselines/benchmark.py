@@ -39,7 +39,6 @@ import importlib.util
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +46,7 @@ import numpy as np
 import flexrig_env
 from flexrig_env.policies import MPCPolicy, RandomPolicy, ReferenceController, RLlibPolicy, SB3Policy, rollout
 from flexrig_env.runs import atomic_write_text, save_figure, write_json
-from flexrig_env.workers import pool_worker_setup
+from flexrig_env.workers import map_tasks
 
 HERE = Path(__file__).resolve().parent
 SEEDS_FROM = 1000
@@ -90,11 +89,10 @@ def paper_followers(env, disturbed: bool = False) -> dict:
 
 
 def paper_flights(name: str, seeds: list[int], disturbances: dict | None, duration: float | None,
-                  perception: str, workers: int) -> list[dict]:
+                  perception: str) -> list[dict]:
     """Follower ``name`` of :func:`paper_followers` beside the NMPC leader on ``paper_sinusoid``
     (with ``disturbances``): one episode per seed; with ``perception="sfm"`` each episode carries
-    the map's medians two ways (after one rigid alignment, and as built). A pool worker's job."""
-    pool_worker_setup(workers)
+    the map's medians two ways (after one rigid alignment, and as built). A Ray task's job."""
     from flexrig_env.controllers import MPCConfig, MPCPolicy
     from flexrig_env.scenario import Scenario
 
@@ -118,19 +116,23 @@ def paper_flights(name: str, seeds: list[int], disturbances: dict | None, durati
     return episodes
 
 
-def paper_experiment(seeds: list[int], map_seeds: list[int], duration: float | None, workers: int) -> dict:
+def _paper_job(job: tuple) -> list[dict]:
+    return paper_flights(*job)
+
+
+def paper_experiment(seeds: list[int], map_seeds: list[int], duration: float | None, workers: int,
+                     address: str | None = None) -> dict:
     """Every follower of :func:`paper_followers` in still air and under each of :data:`DISTURBED`,
-    the flights spread over ``workers`` processes: per condition, the episodes and summary rows of
-    each follower; the still-air episodes of ``map_seeds`` with the SfM map's medians."""
+    the flights spread over ``workers`` Ray workers (or the cluster at ``address``): per condition,
+    the episodes and summary rows of each follower; the still-air episodes of ``map_seeds`` with the
+    SfM map's medians."""
     conditions = {"still air": None, **DISTURBED}
     names = list(paper_followers(None))
     jobs = [("still air", name, "sfm") for name in names if map_seeds]  # the longest first
     jobs += [(label, name, "geometric") for label in conditions for name in names]
-    with ProcessPoolExecutor(workers) as pool:
-        futures = [pool.submit(paper_flights, name, map_seeds if perception == "sfm" else seeds,
-                               conditions[label], duration, perception, workers)
-                   for label, name, perception in jobs]
-        done = [f.result() for f in futures]
+    done = list(map_tasks(_paper_job, [(name, map_seeds if perception == "sfm" else seeds, conditions[label],
+                                        duration, perception) for label, name, perception in jobs],
+                          workers, address, paths=[HERE]))
     out = {label: {"episodes": {}, "summary": {}} for label in conditions}
     for (label, name, perception), episodes in zip(jobs, done):
         if perception == "geometric":
@@ -269,7 +271,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map-episodes", type=int, default=1,
                         help="seeds of the paper's experiment flown again with the SfM map (0: none)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                        help="processes flying the paper experiment's flights (default: 2, one per core here)")
+                        help="Ray workers flying the paper experiment's flights (default: 2, one per core here; 1: "
+                        "no Ray, in turn here)")
+    parser.add_argument("--address", default=None, help="a running Ray cluster (ray start --head; or auto) to fly "
+                        "the paper experiment's flights on")
     parser.add_argument("--out", default=str(HERE / "results"))
     args = parser.parse_args(argv)
     if args.episodes < 1 or not 0 <= args.map_episodes <= args.episodes or args.workers < 1:
@@ -281,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(SEEDS_FROM, SEEDS_FROM + args.episodes))
     start = time.perf_counter()
     paper_seeds = list(range(PAPER_SEEDS_FROM, PAPER_SEEDS_FROM + args.episodes))
-    paper = paper_experiment(paper_seeds, paper_seeds[:args.map_episodes], args.duration, args.workers)
+    paper = paper_experiment(paper_seeds, paper_seeds[:args.map_episodes], args.duration, args.workers, args.address)
     per_policy, rows = {}, {}
     for name, make in followers(env).items():
         pol = {"leader": ReferenceController(env, "leader"), "follower": make()}

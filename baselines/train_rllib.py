@@ -36,7 +36,7 @@ from flexrig_env.runs import atomic_write_text, write_json
 from flexrig_env.scenario import dump_toml, tomllib
 
 KEYS = {"algorithm", "env_id", "policies", "iterations", "seed", "num_env_runners", "num_envs_per_env_runner",
-        "checkpoint_every", "env", "training", "model", "evaluation"}
+        "checkpoint_every", "policy_output_scale", "env", "training", "model", "evaluation"}
 POLICIES = ("per_agent", "shared")
 EVAL_SEEDS = list(range(1000, 1010))  # the benchmark's in-formation seeds; training seeds start at `seed`
 SHARED_MODULE = "shared"
@@ -67,6 +67,9 @@ def load_config(path: str | Path) -> dict:
                      ("checkpoint_every", 1)):
         if key in cfg and not _whole(cfg[key], low):
             raise ValueError(f"{path}: {key} = {cfg[key]!r}; expected a whole number >= {low}")
+    scale = cfg.get("policy_output_scale", 1.0)
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale <= 1):
+        raise ValueError(f"{path}: policy_output_scale = {scale!r}; expected a number in (0, 1]")
     for key in ("env", "training", "model", "evaluation"):
         if not isinstance(cfg.get(key, {}), dict):
             raise ValueError(f"{path}: [{key}] must be a table")
@@ -150,7 +153,28 @@ def build(cfg: dict):
         .training(**cfg.get("training", {}))
         .debugging(seed=int(cfg.get("seed", 0)))
     )
-    return config.build_algo(), agent_module, config
+    algo = config.build_algo()
+    scale_policy_output(algo, float(cfg.get("policy_output_scale", 1.0)))
+    return algo, agent_module, config
+
+
+def scale_policy_output(algo, scale: float) -> None:
+    """Scale the weights of each module's last policy layer by ``scale`` and zero its bias, then send
+    the weights to the env runners: the first actions start near zero (SB3 initializes that layer
+    with an orthogonal gain of 0.01, RLlib with torch's default, whose first actions fly off)."""
+    if scale == 1.0:
+        return
+    import torch
+
+    def shrink(learner) -> None:
+        for module_id in learner.module.keys():
+            last = [m for m in learner.module[module_id].pi.modules() if isinstance(m, torch.nn.Linear)][-1]
+            with torch.no_grad():
+                last.weight.mul_(scale)
+                last.bias.zero_()
+
+    algo.learner_group.foreach_learner(shrink)
+    algo.env_runner_group.sync_weights(from_worker_or_learner_group=algo.learner_group, inference_only=True)
 
 
 def _pick(result: dict, *keys: str) -> Any:
@@ -240,7 +264,8 @@ def start_ray(cfg: dict) -> None:
     for key in ("FLEXRIG_CACHE", "CC"):  # the step kernel's cache and compiler (flexrig_env.native)
         if key in os.environ:
             env_vars[key] = os.environ[key]
-    ray.init(num_cpus=int(cfg.get("num_env_runners", 1)) + 1, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=int(cfg.get("num_env_runners", 1)) + 1, include_dashboard=False,
+             log_to_driver=False,
              configure_logging=False, runtime_env={"env_vars": env_vars})
 
 

@@ -27,15 +27,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import _flights
 import numpy as np
-from flexrig_env.workers import pool_worker_setup
+from flexrig_env.workers import map_tasks
 from _common import machine, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
+HERE = Path(__file__).resolve().parent  # on the Ray workers' path: _flights, _common
 OUT = ROOT / "benchmarks" / "results" / "disturbance_targets.json"
 
 CASES = {
@@ -96,7 +96,9 @@ def summarise(flights: list[dict]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--workers", type=int, default=2, help="processes (each flight is single-threaded)")
+    ap.add_argument("--workers", type=int, default=2, help="Ray workers, one CPU each (1: no Ray, in turn here)")
+    ap.add_argument("--address", default=None, help="a running Ray cluster (ray start --head; or auto): the flights "
+                    "as Ray tasks there (default: a local Ray of --workers CPUs; --workers 1: none, in turn here)")
     ap.add_argument("--quick", action="store_true", help="2 seeds of 10 s (a smoke test; not written to results)")
     ap.add_argument("--cases", nargs="+", choices=list(CASES), default=None,
                     help="fly only these cases and replace their flights in the existing results (the others kept)")
@@ -108,14 +110,12 @@ def main() -> None:
     cases = args.cases or list(CASES)
     jobs = [(c, case, s, steps) for c in CONTROLLERS for case in cases for s in range(seeds)]
     start = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers, initializer=pool_worker_setup,
-                             initargs=(args.workers,)) as pool:
-        flights = []
-        for k, flight in enumerate(pool.map(fly, jobs), 1):
-            flights.append(flight)
-            print(f"[{k}/{len(jobs)}] {flight['controller']} {flight['case']} seed {flight['seed']}: "
-                  f"{'crash ' + str(flight['failure']) if flight['crashed'] else 'ok'}, "
-                  f"baseline RMSE {flight['baseline_rmse']}", flush=True)
+    flights = []
+    for k, flight in enumerate(map_tasks(fly, jobs, args.workers, args.address, paths=[HERE]), 1):
+        flights.append(flight)
+        print(f"[{k}/{len(jobs)}] {flight['controller']} {flight['case']} seed {flight['seed']}: "
+              f"{'crash ' + str(flight['failure']) if flight['crashed'] else 'ok'}, "
+              f"baseline RMSE {flight['baseline_rmse']}", flush=True)
     out = args.out or (ROOT / "runs" / "disturbance_targets_quick.json" if args.quick else OUT)
     wall = time.perf_counter() - start
     runs = [{"cases": cases, "wall_s": wall}]

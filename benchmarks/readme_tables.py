@@ -9,7 +9,8 @@ Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json`` and ``<!-- colmap-table -->``
 from ``benchmarks/results/colmap_compare.json``, ``<!-- disturbance-table -->`` from
 ``benchmarks/results/disturbance_targets.json``, ``<!-- rl-benchmark -->`` from
-``baselines/results/benchmark.md`` (``python baselines/benchmark.py``).
+``baselines/results/benchmark.md`` (``python baselines/benchmark.py``), ``<!-- scaling-table -->``
+from ``benchmarks/results/scaling.md`` (``python benchmarks/scaling.py``).
 """
 
 from __future__ import annotations
@@ -402,9 +403,10 @@ def main() -> None:
     disturbances = ROOT / "benchmarks/results/disturbance_targets.json"
     if disturbances.exists():
         text = fill(text, "disturbance-table", disturbance_table(json.loads(disturbances.read_text())))
-    rl = ROOT / "baselines/results/benchmark.md"
-    if rl.exists():
-        text = fill(text, "rl-benchmark", rl.read_text().rstrip("\n"))
+    for tag, md in (("rl-benchmark", "baselines/results/benchmark.md"),
+                    ("scaling-table", "benchmarks/results/scaling.md")):
+        if (ROOT / md).exists():  # tables the benchmark wrote itself
+            text = fill(text, tag, (ROOT / md).read_text().rstrip("\n"))
     atomic_write_text(readme, text)
     print("updated", readme)
 

@@ -29,15 +29,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import _flights
 import numpy as np
-from flexrig_env.workers import pool_worker_setup
+from flexrig_env.workers import map_tasks
 from _common import machine, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
+HERE = Path(__file__).resolve().parent  # on the Ray workers' path: _flights, _common
 OUT = ROOT / "benchmarks" / "results" / "robustness.json"
 CONTROLLERS = ("mpc", "reference", "ppo_follower")
 BASE = "paper_in_formation"
@@ -188,6 +188,8 @@ def main() -> None:
     ap.add_argument("--map-seeds", type=int, default=None,
                     help="seeds per level on the sensor (SfM) axes (4; --quick: 1)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--address", default=None, help="a running Ray cluster (ray start --head; or auto): the flights "
+                    "as Ray tasks there (default: a local Ray of --workers CPUs; --workers 1: none, in turn here)")
     ap.add_argument("--axes", nargs="+", choices=list(AXES), default=list(AXES), help="the axes to fly (default: all)")
     ap.add_argument("--quick", action="store_true",
                     help="flights of 10 s, 2 seeds, one map seed (a smoke test, into runs/)")
@@ -209,13 +211,11 @@ def main() -> None:
     todo.sort(key=lambda j: not AXES[j[0]][3])  # the long SfM flights first, so that the pool ends together
     start = time.perf_counter()
     flights = []
-    with ProcessPoolExecutor(max_workers=args.workers, initializer=pool_worker_setup,
-                             initargs=(args.workers,)) as pool:
-        for k, f in enumerate(pool.map(fly, todo), 1):
-            flights.append(f)
-            extra = "" if "map" not in f else f", map aligned median {f['map']['aligned']['median']}"
-            print(f"[{k}/{len(todo)}] {f['axis']}={f['level']} {f['controller']} seed {f['seed']}: "
-                  f"{'crash' if f['crashed'] else 'ok'}, baseline RMSE {f['baseline_rmse']}{extra}", flush=True)
+    for k, f in enumerate(map_tasks(fly, todo, args.workers, args.address, paths=[HERE]), 1):
+        flights.append(f)
+        extra = "" if "map" not in f else f", map aligned median {f['map']['aligned']['median']}"
+        print(f"[{k}/{len(todo)}] {f['axis']}={f['level']} {f['controller']} seed {f['seed']}: "
+              f"{'crash' if f['crashed'] else 'ok'}, baseline RMSE {f['baseline_rmse']}{extra}", flush=True)
     summary = summarise(_with_shared(flights, axes))
     out = args.out
     result = {"machine": machine(), "scenario": BASE, "axes": list(axes), "seeds": seeds, "map_seeds": map_seeds,

@@ -54,7 +54,7 @@ def ray_start_s() -> float:
     import ray
 
     start = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     ray.get(ray.remote(lambda: None).remote())
     elapsed = time.perf_counter() - start
     ray.shutdown()

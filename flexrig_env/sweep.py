@@ -134,12 +134,9 @@ class SweepRun:
         """Each cell a Ray task of one CPU (retried by Ray on an exception or a lost worker)."""
         import ray
 
-        env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-        for key in ("FLEXRIG_CACHE", "CC"):  # the step kernel's cache and compiler (flexrig_env.native)
-            if key in os.environ:
-                env_vars[key] = os.environ[key]
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+        from flexrig_env.workers import start_ray
+
+        start_ray(workers, address)
         try:
             task = ray.remote(num_cpus=1, max_retries=self.retries, retry_exceptions=True)(fly_cell)
             refs = {task.remote(*self._job(cell)): cell for cell in cells}

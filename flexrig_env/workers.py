@@ -1,9 +1,16 @@
-"""Thread settings of a process that flies flights beside others, one per core (a benchmark's
-process pool, or a training run beside another)."""
+"""Flights beside others, one per core: the thread settings of such a process, and Ray tasks for a benchmark's grid.
+
+``flexrig sweep`` and the project's multi-episode benchmarks run their flights as Ray tasks of one
+CPU (locally on all cores, or on a running cluster by address), or one after another in the calling
+process; nothing here schedules on its own. :func:`map_tasks` is the benchmarks' form (a function
+over a list of jobs, results in job order), :func:`ray_env_vars` what every Ray worker is given.
+"""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 
 def pool_worker_setup(workers: int) -> None:
@@ -18,3 +25,62 @@ def pool_worker_setup(workers: int) -> None:
     except ImportError:  # the [rl] extra absent: no learned policy to fly
         return
     torch.set_num_threads(1)
+
+
+def ray_env_vars(paths: Sequence[str] = ()) -> dict[str, str]:
+    """The variables a Ray worker needs from this process (workers do not inherit what was set after
+    Ray's start): the renderer, the step kernel's cache and compiler (:mod:`flexrig_env.native`),
+    and ``paths`` in front of ``PYTHONPATH`` (a script's sibling modules, e.g. ``benchmarks/``)."""
+    out = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    for key in ("FLEXRIG_CACHE", "CC"):
+        if key in os.environ:
+            out[key] = os.environ[key]
+    if paths:
+        out["PYTHONPATH"] = os.pathsep.join([*map(str, paths), *filter(None, [os.environ.get("PYTHONPATH")])])
+    return out
+
+
+def start_ray(workers: int | None, address: str | None, paths: Sequence[str] = ()) -> None:
+    """Ray for a sweep or a benchmark: a local one of ``workers`` CPUs, or the cluster at ``address``."""
+    import ray
+
+    # "local": a Ray of its own even where `ray start` left a cluster running (Ray would join that one)
+    ray.init(address=address or "local", num_cpus=None if address else workers, include_dashboard=False,
+             log_to_driver=False, configure_logging=False, runtime_env={"env_vars": ray_env_vars(paths)})
+
+
+def _set_up_and_call(fn: Callable[[Any], Any], workers: int, job: Any) -> Any:
+    pool_worker_setup(workers)
+    return fn(job)
+
+
+def map_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1, address: str | None = None,
+              retries: int = 1, paths: Sequence[str] = ()) -> Iterator[Any]:
+    """``fn(job)`` for every job, yielded in the jobs' order: in this process when ``workers == 1``
+    and no ``address`` is given (no Ray needed), else each job a Ray task of one CPU (retried
+    ``retries`` times on an exception or a lost worker), on a local Ray of ``workers`` CPUs or on
+    the cluster at ``address``. ``fn`` must be importable or picklable by value in the workers;
+    ``paths`` are put on their ``PYTHONPATH`` (a script's own directory, for its sibling modules).
+    A job that fails on every attempt raises here, as it would in the loop."""
+    jobs = list(jobs)
+    if workers < 1:
+        raise ValueError(f"workers = {workers!r}: expected an integer >= 1")
+    if workers == 1 and address is None:
+        pool_worker_setup(1)
+        yield from map(fn, jobs)
+        return
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("more than one worker, or a cluster address, needs Ray: pip install 'flexrig-env[ray]' "
+                         "(or one worker, to fly the jobs one at a time here)") from None
+    start_ray(workers, address, paths)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(_set_up_and_call)
+        per_core = workers if address is None else 2  # on a cluster too, a task per CPU: one thread each
+        refs = [task.remote(fn, per_core, job) for job in jobs]
+        for ref in refs:
+            yield ray.get(ref)
+    finally:
+        ray.shutdown()
+

@@ -13,8 +13,8 @@ snippets name files of a clone (the shipped checkpoints, the example sweep file)
 ``my_site.toml``, which stands for the user's own scenario in the README (the built-in paper
 scenario written as TOML). Commands that are not run: ``pip install`` (it would reinstall into the
 environment the suite runs in, and needs the network), ``python -m pytest`` (the suite itself),
-making or entering a virtual environment, ``ray start``, ``flexrig`` flying an RLlib checkpoint
-where RLlib is not installed,
+making or entering a virtual environment, ``ray start`` and ``flexrig sweep --address`` (a
+cluster), ``flexrig`` flying an RLlib checkpoint where RLlib is not installed,
 ``flexrig bench`` and the training and benchmark scripts (minutes to hours: their ``--help`` is run
 and the files they name must exist; tests/test_policies.py smoke-trains every config). An unknown
 command fails the test, so that each new one is classified here.
@@ -91,6 +91,8 @@ def classify(cmd: list[str]) -> tuple[str, str]:
         return "help", "the benchmarks take minutes"
     if cmd[:3] == ["python", "-m", "venv"] or cmd[0] in (".", "source"):
         return "skip", "makes or enters a virtual environment (the suite runs in its own)"
+    if cmd[:2] == ["flexrig", "sweep"] and "--address" in cmd:
+        return "skip", "sweeps on a running Ray cluster (tests/test_sweep.py starts a two-node one and sweeps on it)"
     if cmd[:2] == ["ray", "start"]:
         return "skip", "starts a Ray cluster node (tests/test_sweep.py starts a two-node one and sweeps on it)"
     if cmd[0] == "flexrig" and any(rllib.is_checkpoint(str(ROOT / w)) for w in cmd) and not HAVE_RLLIB:

@@ -201,8 +201,11 @@ def test_a_two_node_cluster_started_by_ray_start_flies_the_sweep_with_address_au
                              timeout=60).stdout
         return out.count(" node_")
 
-    try:
-        for args in (["--head", f"--port={address.split(':')[1]}"], [f"--address={address}"]):
+    import tempfile
+
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths live in it
+    try:  # --temp-dir: the cluster's files, its address included, stay out of the user's /tmp/ray
+        for args in (["--head", f"--port={address.split(':')[1]}", f"--temp-dir={temp}"], [f"--address={address}"]):
             nodes.append(subprocess.Popen([ray_cli, "start", *args, "--num-cpus=1", "--block"], env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             deadline = time.monotonic() + 120
@@ -219,6 +222,7 @@ def test_a_two_node_cluster_started_by_ray_start_flies_the_sweep_with_address_au
         for node in reversed(nodes):
             node.terminate()
             node.wait(timeout=120)
+        shutil.rmtree(temp, ignore_errors=True)
     local = tmp_path / "local"
     assert run_sweep(sweep_file, local, workers=1, quiet=True)[0] == 0
     assert set(_statuses(cluster).values()) == {"completed"}

@@ -1,0 +1,42 @@
+"""flexrig_env.workers.map_tasks: a benchmark's grid as Ray tasks, or in turn without Ray."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from flexrig_env.workers import map_tasks, ray_env_vars
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def test_one_worker_runs_the_jobs_here_in_order():
+    seen = []
+    assert list(map_tasks(lambda x: seen.append(x) or -x, [3, 1, 2], workers=1)) == [-3, -1, -2]
+    assert seen == [3, 1, 2]
+    with pytest.raises(ValueError, match="workers = 0"):
+        list(map_tasks(_square, [1], workers=0))
+
+
+def test_paths_go_in_front_of_the_workers_pythonpath(monkeypatch):
+    monkeypatch.setenv("PYTHONPATH", "/existing")
+    assert ray_env_vars(["/a", "/b"])["PYTHONPATH"].split(":") == ["/a", "/b", "/existing"]
+    monkeypatch.delenv("PYTHONPATH")
+    assert "PYTHONPATH" not in ray_env_vars()
+
+
+@pytest.mark.slow
+def test_ray_tasks_give_the_results_in_job_order_and_import_the_scripts_modules(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="Ray is the optional [ray] extra (CI installs it)")
+    (tmp_path / "sibling_module.py").write_text("def cube(x):\n    return x ** 3\n\n"
+                                                "def fail(x):\n    raise RuntimeError(f'job {x} fails')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import sibling_module  # importable here; the workers find it only through paths=
+
+    assert list(map_tasks(sibling_module.cube, range(6), workers=2, paths=[tmp_path])) == [0, 1, 8, 27, 64, 125]
+    with pytest.raises(RuntimeError, match="job 1 fails"):
+        list(map_tasks(sibling_module.fail, [1], workers=2, retries=0, paths=[tmp_path]))
+    sys.modules.pop("sibling_module", None)

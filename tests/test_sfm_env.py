@@ -131,3 +131,36 @@ def test_rollout_reports_the_map_with_perception_on():
     res = rollout(env, {a: ReferenceController(env, a) for a in env.possible_agents}, seeds=[0])
     assert res[0]["map"]["points"] == len(env.sfm.map) > 100 and res[0]["map"]["keyframes"] >= 1
     assert set(res[0]["map"]) >= {"median", "precision_5cm", "precision_10cm"}
+
+
+def test_an_information_fused_voxel_is_the_inverse_variance_mean_of_its_points():
+    """Two looks at one surface point from directions 30 degrees apart, each exact across its ray and
+    off along it: the fused point is (sum L_i)^-1 sum L_i x_i, nearer the truth than either look or
+    their plain mean; a remove() takes one look back exactly."""
+    from flexrig_env.perception.map import stereo_information
+
+    true = np.array([5.24, 0.26, 1.23])  # both looks stay in its 0.5 m voxel
+    origins = [np.array([0.0, 0.0, 1.0]), np.array([0.5, 2.9, 1.0])]
+    looks, infos = [], []
+    for origin, error in zip(origins, (0.08, -0.06)):
+        ray = (true - origin) / np.linalg.norm(true - origin)
+        looks.append(true + error * ray)  # a depth error only
+        infos.append(stereo_information(true[None], origin, ray, 500.0, 1.0)[0])
+    fused, plain = VoxelMap(0.5, fusion="information"), VoxelMap(0.5)
+    fused.add(np.array(looks), np.zeros((2, 3)), information=np.array(infos))
+    plain.add(np.array(looks), np.zeros((2, 3)))
+    expected = np.linalg.solve(infos[0] + infos[1], infos[0] @ looks[0] + infos[1] @ looks[1])
+    np.testing.assert_allclose(fused.points[0], expected, atol=1e-12)
+    error = np.linalg.norm(fused.points[0] - true)  # 4.7 mm, where the looks are 6 and 8 cm off
+    assert error < 0.25 * np.linalg.norm(plain.points[0] - true) and error < 0.1 * 0.06
+    # along the ray the information is (z/b)^2 times smaller than across it
+    axis = (true - origins[0]) / np.linalg.norm(true - origins[0])
+    z = float((true - origins[0]) @ axis)
+    eig = np.linalg.eigvalsh(infos[0])
+    np.testing.assert_allclose(eig[-1] / eig[0], z ** 2, rtol=1e-9)
+    fused.remove(np.array(looks[1:]), np.zeros((1, 3)), information=np.array(infos[1:]))
+    np.testing.assert_allclose(fused.points[0], looks[0], atol=1e-9)
+    with pytest.raises(ValueError, match="information matrix"):
+        fused.add(np.array(looks), np.zeros((2, 3)))  # a fusing map needs them
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        VoxelMap(0.05, fusion="median")

@@ -11,6 +11,12 @@ an ``origin`` and a ``reach``, a point whose own voxel is still empty joins the 
 voxel along its ray from the camera within ``reach`` instead of opening a voxel of its own: a
 second look at a surface refines that surface's voxel rather than adding one beside it, as depth
 fusion does along rays.
+
+With ``fusion="information"`` a voxel's point is the information-weighted mean of its points
+instead of their plain mean: each point comes with its 3x3 information matrix (the inverse of its
+covariance: :func:`stereo_information`, uncertain along the viewing ray by the depth's error, ``z /
+b`` times more than across it), and the voxel holds ``(sum L_i)^-1 sum L_i x_i``, so that a close
+look outweighs a far one and looks from two directions meet where their rays cross.
 """
 
 from __future__ import annotations
@@ -25,6 +31,23 @@ from flexrig_env.runs import atomic_write_bytes
 ICP_STAGES = ((0.5, 1.0), (0.2, 0.4), (0.08, 0.16))  # (voxel size, max correspondence distance), m
 ICP_GATE = 0.2  # m: points this close to the map count as its overlap when judging an ICP correction
 KEY_OFFSET = 1 << 20  # voxel indices within +-2^20 of the origin pack into 21 bits each
+FUSIONS = ("mean", "information")
+
+
+def stereo_information(points: np.ndarray, origin: np.ndarray, axis: np.ndarray, focal: float,
+                       baseline: float) -> np.ndarray:
+    """The information matrices (N, 3, 3) of stereo points seen from the camera centre ``origin``
+    along the optical ``axis``, by a camera of ``focal`` px on a ``baseline`` of metres, up to
+    one common factor (the matching noise in px, the same for every point, cancels in the weighted
+    mean): ``sigma_z = z^2 / (f b)`` along the viewing ray, ``sigma_perp = z / f`` across it, with z
+    the depth along the axis (the standard stereo model, e.g. Hartley and Zisserman, 2003)."""
+    rays = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(origin, dtype=float).reshape(1, 3)
+    depth = np.maximum(rays @ np.asarray(axis, dtype=float).reshape(3), 1e-6)
+    unit = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    along = (focal * baseline / depth ** 2) ** 2  # 1 / sigma_z^2
+    across = (focal / depth) ** 2  # 1 / sigma_perp^2
+    outer = unit[:, :, None] * unit[:, None, :]
+    return across[:, None, None] * np.eye(3) + (along - across)[:, None, None] * outer
 
 
 @dataclass
@@ -35,15 +58,22 @@ class MapStats:
     icp_accepted: bool = False
     merged: np.ndarray | None = None  # the points as merged (after any ICP correction), for remove()
     codes: np.ndarray | None = None  # the voxel each merged point joined, for remove()
+    information: np.ndarray | None = None  # their information matrices as merged, for remove()
 
 
 class VoxelMap:
-    """Points merged per voxel of ``voxel_size`` metres."""
+    """Points merged per voxel of ``voxel_size`` metres: their mean, or with ``fusion="information"``
+    their information-weighted mean (each :meth:`add` then takes the points' information matrices)."""
 
-    def __init__(self, voxel_size: float = 0.05) -> None:
+    def __init__(self, voxel_size: float = 0.05, fusion: str = "mean") -> None:
         if not voxel_size > 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size!r}")
+        if fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {list(FUSIONS)}, got {fusion!r}")
         self.voxel_size = float(voxel_size)
+        self.fusion = fusion
+        self._info = np.zeros((0, 3, 3))  # sum of the points' information matrices (fusion="information")
+        self._info_x = np.zeros((0, 3))  # sum of information @ point
         self._keys = np.zeros(0, dtype=np.int64)  # packed voxel indices, sorted
         self._slots = np.zeros(0, dtype=np.int64)  # the row of each key in the arrays below
         self._sum = np.zeros((0, 3))
@@ -56,7 +86,11 @@ class VoxelMap:
 
     @property
     def points(self) -> np.ndarray:
-        return self._sum / self._count[:, None] if len(self) else np.zeros((0, 3))
+        if not len(self):
+            return np.zeros((0, 3))
+        if self.fusion == "information":
+            return np.linalg.solve(self._info, self._info_x[:, :, None])[:, :, 0]
+        return self._sum / self._count[:, None]
 
     @property
     def colors(self) -> np.ndarray:
@@ -80,12 +114,29 @@ class VoxelMap:
                              f"(voxel {self.voxel_size} m)")
         return (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
 
-    def _accumulate(self, slots: np.ndarray, points: np.ndarray, colors: np.ndarray, sign: int) -> None:
+    def _accumulate(self, slots: np.ndarray, points: np.ndarray, colors: np.ndarray, sign: int,
+                    information: np.ndarray | None = None) -> None:
         n = len(self)
         for k in range(3):
             self._sum[:, k] += sign * np.bincount(slots, weights=points[:, k], minlength=n)
             self._color_sum[:, k] += sign * np.bincount(slots, weights=colors[:, k], minlength=n)
         self._count += sign * np.bincount(slots, minlength=n)
+        if self.fusion == "information":
+            weighted = np.einsum("nij,nj->ni", information, points)
+            for i in range(3):
+                self._info_x[:, i] += sign * np.bincount(slots, weights=weighted[:, i], minlength=n)
+                for j in range(3):
+                    self._info[:, i, j] += sign * np.bincount(slots, weights=information[:, i, j], minlength=n)
+
+    def _information(self, information: np.ndarray | None, n: int) -> np.ndarray | None:
+        if self.fusion != "information":
+            return None
+        if information is None:
+            raise ValueError("a map with fusion='information' needs each point's information matrix (N, 3, 3)")
+        information = np.asarray(information, dtype=float)
+        if information.shape != (n, 3, 3):
+            raise ValueError(f"information must have shape ({n}, 3, 3), got {information.shape}")
+        return information
 
     def _find(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of sorted ``codes`` among the map's keys and whether each is there."""
@@ -135,11 +186,14 @@ class VoxelMap:
                 break
         return codes
 
-    def add(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None) -> int:
+    def add(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None,
+            information: np.ndarray | None = None) -> int:
         """Merge points (N, 3) with colours (N, 3), each into its own voxel or into ``codes``
-        (from :meth:`assign`); returns how many voxels were new."""
+        (from :meth:`assign`), with their ``information`` matrices (N, 3, 3) when the map fuses by
+        them; returns how many voxels were new."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
+        information = self._information(information, len(points))
         codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
         pos, found = self._find(codes)
         slot = np.empty(len(codes), dtype=np.int64)
@@ -153,22 +207,26 @@ class VoxelMap:
             self._color_sum = np.vstack([self._color_sum, np.zeros((new, 3))])
             self._count = np.concatenate([self._count, np.zeros(new, dtype=np.int64)])
             self._seen = np.concatenate([self._seen, np.zeros(new, dtype=np.int64)])
-        self._accumulate(slot[inverse.ravel()], points, colors, 1)
+            self._info = np.concatenate([self._info, np.zeros((new, 3, 3))])
+            self._info_x = np.vstack([self._info_x, np.zeros((new, 3))])
+        self._accumulate(slot[inverse.ravel()], points, colors, 1, information)
         self._seen[slot] += 1
         return new
 
-    def remove(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None) -> int:
+    def remove(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None,
+               information: np.ndarray | None = None) -> int:
         """Take back one earlier :meth:`add` of exactly these points and colours (with the ``codes``
-        it was given, if any): a keyframe being re-estimated. Voxels left empty are dropped.
-        Returns how many voxels were dropped."""
+        and ``information`` it was given, if any): a keyframe being re-estimated. Voxels left empty
+        are dropped. Returns how many voxels were dropped."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
+        information = self._information(information, len(points))
         codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
         pos = np.minimum(np.searchsorted(self._keys, codes), max(len(self._keys) - 1, 0))
         if len(codes) and (not len(self._keys) or (self._keys[pos] != codes).any()):
             raise ValueError("remove(): a voxel holds none of these points; only a cloud that was added can be removed")
         slot = self._slots[pos]
-        self._accumulate(slot[inverse.ravel()], points, colors, -1)
+        self._accumulate(slot[inverse.ravel()], points, colors, -1, information)
         self._seen[slot] -= 1
         keep = self._count > 0
         dropped = int((~keep).sum())
@@ -178,6 +236,7 @@ class VoxelMap:
             self._keys, self._slots = self._keys[kept_keys], renumber[self._slots[kept_keys]]
             self._sum, self._color_sum = self._sum[keep], self._color_sum[keep]
             self._count, self._seen = self._count[keep], self._seen[keep]
+            self._info, self._info_x = self._info[keep], self._info_x[keep]
         return dropped
 
     def align(self, points: np.ndarray) -> np.ndarray:
@@ -200,9 +259,11 @@ class VoxelMap:
         return pose
 
     def integrate(self, points: np.ndarray, colors: np.ndarray, icp: bool = True,
-                  icp_min_gain: float = 0.3, origin: np.ndarray | None = None, reach: float = 0.0) -> MapStats:
+                  icp_min_gain: float = 0.3, origin: np.ndarray | None = None, reach: float = 0.0,
+                  information: np.ndarray | None = None) -> MapStats:
         """Align (optionally) and merge one keyframe's cloud seen from ``origin`` (``reach``: see
-        :meth:`assign`).
+        :meth:`assign`; ``information``: the points' information matrices, for a map that fuses by
+        them, turned with the cloud when ICP moves it).
 
         ICP's correction is kept only when it brings the cloud's overlap with the map at least
         ``icp_min_gain`` closer (median distance of the points within ``ICP_GATE`` m of the map).
@@ -217,11 +278,15 @@ class VoxelMap:
         if accepted:
             before, after = self.overlap_distance(points), self.overlap_distance(moved)
             accepted = before is not None and after is not None and after <= (1.0 - icp_min_gain) * before
+        information = self._information(information, len(points))
         if not accepted:
             moved = points
+        elif information is not None:
+            information = pose[:3, :3] @ information @ pose[:3, :3].T
         correction = float(np.linalg.norm(moved - points, axis=1).mean()) if len(points) else 0.0
         codes = self.assign(moved, origin, reach)
-        return MapStats(len(self), self.add(moved, colors, codes), correction, accepted, moved, codes)
+        return MapStats(len(self), self.add(moved, colors, codes, information), correction, accepted, moved, codes,
+                        information)
 
     def overlap_distance(self, points: np.ndarray) -> float | None:
         """Median distance from ``points`` to the nearest map point, over those within ``ICP_GATE``

@@ -57,6 +57,7 @@ class PairReconstruction:
     merged_points: np.ndarray | None = None  # what went into the map (after ICP), to take it out again
     merged_colors: np.ndarray | None = None
     merged_codes: np.ndarray | None = None  # the map voxel each merged point joined
+    merged_information: np.ndarray | None = None  # their information matrices (a map fusing by them)
     dense_points: int = 0  # how many block-matched points the pipeline added beside the features'
     dense_reason: str | None = None  # why the pipeline's dense stage added none
 

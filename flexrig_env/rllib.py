@@ -139,7 +139,7 @@ class RLlibPolicy:
                                  f"pass module_id= (one of {found})")
         if module_id not in found:
             raise ValueError(f"{path.name} has no module {module_id!r}; it has {found}")
-        module = RLModule.from_checkpoint(modules / module_id)
+        module = RLModule.from_checkpoint((modules / module_id).resolve())  # pyarrow: absolute paths only
         module.eval()
         description = (info or {}).get("agents", {}).get(agent)
         if env is not None:

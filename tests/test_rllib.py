@@ -8,6 +8,7 @@ environment they are skipped, saying so; the checks that need no RLlib are at th
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -185,7 +186,7 @@ def test_checkpoint_refuses_an_env_it_was_not_trained_for(trained):
 def test_flexrig_fly_flies_an_rllib_checkpoint(trained, tmp_path):
     from flexrig_env.cli import main
 
-    ckpt = str(trained / "checkpoints" / "iter_0001")
+    ckpt = os.path.relpath(trained / "checkpoints" / "iter_0001")  # relative, as users type it
     out = tmp_path / "run"
     code = main(["fly", "--scenario", "paper_in_formation", "--leader", ckpt, "--follower", ckpt, "--duration",
                  "0.5", "--perception", "none", "--out", str(out), "--quiet"])

@@ -36,7 +36,8 @@ from flexrig_env.runs import atomic_write_text, write_json
 from flexrig_env.scenario import dump_toml, tomllib
 
 KEYS = {"algorithm", "env_id", "policies", "iterations", "seed", "num_env_runners", "num_envs_per_env_runner",
-        "checkpoint_every", "policy_output_scale", "env", "training", "model", "evaluation"}
+        "checkpoint_every", "policy_output_scale", "init_from", "env", "training", "model", "evaluation"}
+ROOT = Path(__file__).resolve().parent.parent
 POLICIES = ("per_agent", "shared")
 EVAL_SEEDS = list(range(1000, 1010))  # the benchmark's in-formation seeds; training seeds start at `seed`
 SHARED_MODULE = "shared"
@@ -67,6 +68,8 @@ def load_config(path: str | Path) -> dict:
                      ("checkpoint_every", 1)):
         if key in cfg and not _whole(cfg[key], low):
             raise ValueError(f"{path}: {key} = {cfg[key]!r}; expected a whole number >= {low}")
+    if "init_from" in cfg:
+        init_checkpoint(cfg["init_from"], path)  # exists, and is an RLlib algorithm checkpoint
     scale = cfg.get("policy_output_scale", 1.0)
     if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale <= 1):
         raise ValueError(f"{path}: policy_output_scale = {scale!r}; expected a number in (0, 1]")
@@ -85,6 +88,47 @@ def load_config(path: str | Path) -> dict:
             raise ValueError(f"{path}: [{table}] unknown key(s) {sorted(unknown)} (not RLlib's "
                              f"{'PPOConfig.training' if table == 'training' else 'DefaultModelConfig'} options)")
     return cfg
+
+
+def init_checkpoint(name: Any, where: Any) -> Path:
+    """``init_from``'s algorithm checkpoint: the path from the working directory, else from the
+    clone's root (a shipped checkpoint, or an earlier run under ``runs/train/``)."""
+    from flexrig_env import rllib
+
+    if not isinstance(name, str):
+        raise ValueError(f"{where}: init_from = {name!r}; expected the path of an RLlib checkpoint directory")
+    path = Path(name)
+    if not path.is_absolute() and not path.exists():
+        path = ROOT / path
+    if not rllib.is_checkpoint(str(path)):
+        raise ValueError(f"{where}: init_from: no RLlib checkpoint at {name!r} (nor under {ROOT}); the run it "
+                         "starts from must be trained first")
+    return path
+
+
+def warm_start(algo, cfg: dict, agent_module: dict[str, str]) -> None:
+    """Each module starts from ``init_from``'s module for the same agents (a shared checkpoint's one
+    module for every drone's module), optimiser afresh; the env runners get the weights."""
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    from flexrig_env import rllib
+
+    source = init_checkpoint(cfg["init_from"], "init_from")
+    mapping = (rllib.read_description(source) or {}).get("policy_mapping", {})
+    states = {}
+    for agent, module_id in agent_module.items():
+        from_id = mapping.get(agent, module_id)
+        folder = source.joinpath(*rllib.MODULES, from_id).resolve()
+        if not folder.is_dir():
+            raise ValueError(f"init_from {cfg['init_from']!r} has no module {from_id!r} for agent {agent!r}")
+        states[module_id] = RLModule.from_checkpoint(folder).get_state()
+
+    def load(learner) -> None:
+        for module_id, state in states.items():
+            learner.module[module_id].set_state(state)
+
+    algo.learner_group.foreach_learner(load)
+    algo.env_runner_group.sync_weights(from_worker_or_learner_group=algo.learner_group, inference_only=True)
 
 
 def _training_keys() -> set[str]:
@@ -154,7 +198,10 @@ def build(cfg: dict):
         .debugging(seed=int(cfg.get("seed", 0)))
     )
     algo = config.build_algo()
-    scale_policy_output(algo, float(cfg.get("policy_output_scale", 1.0)))
+    if cfg.get("init_from"):
+        warm_start(algo, cfg, agent_module)
+    else:
+        scale_policy_output(algo, float(cfg.get("policy_output_scale", 1.0)))
     return algo, agent_module, config
 
 

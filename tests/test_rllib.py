@@ -171,6 +171,38 @@ def test_shared_policy_config_maps_both_drones_to_one_module(tmp_path):
 
 @pytest.mark.slow
 @needs_rllib
+def test_init_from_starts_each_drones_module_from_a_shared_checkpoint(tmp_path):
+    """``init_from`` a shared run: both per-drone modules start with the shared module's weights."""
+    import ray
+    import torch
+    import train_rllib
+
+    out = tmp_path / "shared"
+    assert train_rllib.main(["--config", str(_config(tmp_path, policies="shared")), "--out", str(out)]) == 0
+    ckpt = out / "checkpoints" / "iter_0001"
+    shared = rllib.RLlibPolicy.load(ckpt, "leader").module.state_dict()
+    path = _config(tmp_path, runners=0)
+    path.write_text(path.read_text().replace("seed = 3", f"seed = 3\ninit_from = {str(ckpt)!r}"))
+    cfg = train_rllib.load_config(path)
+    train_rllib.start_ray(cfg)
+    try:
+        algo, agent_module, _ = train_rllib.build(cfg)
+        for module_id in ("leader", "follower"):
+            results = algo.learner_group.foreach_learner(lambda learner, m=module_id: learner.module[m].state_dict())
+            learned = next(iter(results)).get()  # the one (local) learner's answer
+            assert all(torch.equal(learned[k], shared[k]) for k in shared)  # the modules that train
+            acting = algo.get_module(module_id).state_dict()  # the env runner's, inference only: no value head
+            assert all(torch.equal(acting[k], shared[k]) for k in acting if not k.startswith("vf."))
+        algo.stop()
+    finally:
+        ray.shutdown()
+    path.write_text(path.read_text().replace(str(ckpt), str(tmp_path / "nothing")))
+    with pytest.raises(ValueError, match="init_from: no RLlib checkpoint"):
+        train_rllib.load_config(path)
+
+
+@pytest.mark.slow
+@needs_rllib
 def test_checkpoint_refuses_an_env_it_was_not_trained_for(trained):
     ckpt = trained / "checkpoints" / "iter_0001"
     env = flexrig_env.parallel_env(scenario="paper_in_formation", action_type="thrust_torque", perception=None)

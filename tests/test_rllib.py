@@ -78,6 +78,16 @@ def trained(tmp_path_factory):
     return work / "run"
 
 
+@pytest.fixture(scope="module")
+def shared_checkpoint(tmp_path_factory):
+    """One iteration of the shared-module config: its checkpoint."""
+    import train_rllib
+
+    work = tmp_path_factory.mktemp("rllib_shared")
+    assert train_rllib.main(["--config", str(_config(work, policies="shared")), "--out", str(work / "run")]) == 0
+    return work / "run" / "checkpoints" / "iter_0001"
+
+
 @pytest.mark.slow
 @needs_rllib
 def test_one_iteration_with_one_env_runner_writes_a_run_that_flies(trained):
@@ -155,12 +165,8 @@ def test_two_env_runners_train_bit_for_bit_from_a_seed(tmp_path):
 
 @pytest.mark.slow
 @needs_rllib
-def test_shared_policy_config_maps_both_drones_to_one_module(tmp_path):
-    import train_rllib
-
-    out = tmp_path / "shared"
-    assert train_rllib.main(["--config", str(_config(tmp_path, policies="shared")), "--out", str(out)]) == 0
-    ckpt = out / "checkpoints" / "iter_0001"
+def test_shared_policy_config_maps_both_drones_to_one_module(shared_checkpoint):
+    ckpt = shared_checkpoint
     assert rllib.read_description(ckpt)["policy_mapping"] == {"leader": "shared", "follower": "shared"}
     env = flexrig_env.parallel_env(scenario="paper_in_formation", action_type="thrust_rates", perception=None)
     obs, _ = env.reset(seed=1000)
@@ -171,15 +177,13 @@ def test_shared_policy_config_maps_both_drones_to_one_module(tmp_path):
 
 @pytest.mark.slow
 @needs_rllib
-def test_init_from_starts_each_drones_module_from_a_shared_checkpoint(tmp_path):
+def test_init_from_starts_each_drones_module_from_a_shared_checkpoint(shared_checkpoint, tmp_path):
     """``init_from`` a shared run: both per-drone modules start with the shared module's weights."""
     import ray
     import torch
     import train_rllib
 
-    out = tmp_path / "shared"
-    assert train_rllib.main(["--config", str(_config(tmp_path, policies="shared")), "--out", str(out)]) == 0
-    ckpt = out / "checkpoints" / "iter_0001"
+    ckpt = shared_checkpoint
     shared = rllib.RLlibPolicy.load(ckpt, "leader").module.state_dict()
     path = _config(tmp_path, runners=0)
     path.write_text(path.read_text().replace("seed = 3", f"seed = 3\ninit_from = {str(ckpt)!r}"))

@@ -268,15 +268,22 @@ def save(algo, config, cfg: dict, agent_module: dict[str, str], folder: Path) ->
     import flexrig_env
     from flexrig_env import checkpoint, rllib
 
-    algo.save_to_path(str(folder.resolve()))  # pyarrow, under RLlib, takes an absolute path only
+    import shutil
+
+    # written beside its place and moved there whole: an interrupted save leaves no half checkpoint
+    partial = folder.with_name(f".{folder.name}.saving").resolve()  # pyarrow, under RLlib: absolute paths only
+    shutil.rmtree(partial, ignore_errors=True)
+    algo.save_to_path(str(partial))
     env = flexrig_env.parallel_env(**env_kwargs(cfg))
     try:
         descriptions = {a: checkpoint.describe(env, a, env_id="flexrig_formation_v0", algorithm="PPO")
                         for a in agent_module}
     finally:
         env.close()
-    rllib.write_description(folder, agent_module, descriptions, normalize_actions=bool(config.normalize_actions),
+    rllib.write_description(partial, agent_module, descriptions, normalize_actions=bool(config.normalize_actions),
                             clip_actions=bool(config.clip_actions))
+    shutil.rmtree(folder, ignore_errors=True)
+    os.replace(partial, folder)
     return folder
 
 
@@ -307,13 +314,11 @@ def start_ray(cfg: dict) -> None:
     """A local Ray for this run: one CPU per env runner beside the learner's, the env set up in each."""
     import ray
 
-    env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
-    for key in ("FLEXRIG_CACHE", "CC"):  # the step kernel's cache and compiler (flexrig_env.native)
-        if key in os.environ:
-            env_vars[key] = os.environ[key]
+    from flexrig_env.workers import ray_env_vars
+
+    env_vars = {**ray_env_vars(), "OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
     ray.init(address="local", num_cpus=int(cfg.get("num_env_runners", 1)) + 1, include_dashboard=False,
-             log_to_driver=False,
-             configure_logging=False, runtime_env={"env_vars": env_vars})
+             log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -132,7 +132,8 @@ def warm_start(algo, cfg: dict, agent_module: dict[str, str]) -> None:
 
 
 def _training_keys() -> set[str]:
-    """PPOConfig.training's keyword arguments (and its base classes'); learner_connector is ours."""
+    """PPOConfig.training's keyword arguments (and its base classes'); learner_class and
+    learner_connector are ours."""
     import inspect
 
     from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
@@ -141,7 +142,7 @@ def _training_keys() -> set[str]:
     keys = set()
     for method in (PPOConfig.training, AlgorithmConfig.training):
         keys |= {p.name for p in inspect.signature(method).parameters.values() if p.kind == p.KEYWORD_ONLY}
-    return keys - {"learner_connector"}
+    return keys - {"learner_class", "learner_connector"}
 
 
 def _model_keys() -> set[str]:
@@ -174,7 +175,7 @@ def build(cfg: dict):
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
     from flexrig_env import rllib
-    from flexrig_env.rllib_connectors import OrderEpisodes
+    from flexrig_env.rllib_connectors import OrderedPPOTorchLearner
 
     kwargs = env_kwargs(cfg)
     probe = flexrig_env.parallel_env(**kwargs)  # the agents, and a bad [env] key fails here, naming it
@@ -193,8 +194,7 @@ def build(cfg: dict):
         .multi_agent(policies=modules, policy_mapping_fn=lambda agent_id, *args, **kw: agent_module[agent_id])
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={m: RLModuleSpec() for m in modules}),
                    model_config=DefaultModelConfig(**cfg.get("model", {})))
-        .learners(learner_connector=lambda *spaces: OrderEpisodes())
-        .training(**cfg.get("training", {}))
+        .training(learner_class=OrderedPPOTorchLearner, **cfg.get("training", {}))
         .debugging(seed=int(cfg.get("seed", 0)))
     )
     algo = config.build_algo()

@@ -148,6 +148,48 @@ def test_policy_acts_as_rllibs_own_env_runner(tmp_path):
 
 @pytest.mark.slow
 @needs_rllib
+def test_learner_batch_flags_the_ends_of_the_episodes_it_holds(tmp_path):
+    """In the learner's batch, each row's loss mask and episode-end flags belong to that row's data:
+    real steps are masked in, PPO's appended bootstrap step (the episode's last observation) is
+    masked out, and a step is flagged terminated exactly where its agent's episode crashed. Episodes
+    of several lengths (two envs) are needed: the order OrderEpisodes sorts them into must be
+    settled before PPO's own first connector writes the mask and the flags."""
+    import ray
+    import train_rllib
+
+    path = _config(tmp_path, policies="shared", runners=0)
+    path.write_text(path.read_text().replace("num_envs_per_env_runner = 1", "num_envs_per_env_runner = 2"))
+    cfg = train_rllib.load_config(path)
+    train_rllib.start_ray(cfg)
+    try:
+        algo, _, _ = train_rllib.build(cfg)
+        episodes = algo.env_runner_group.local_env_runner.sample(num_timesteps=600, explore=True, force_reset=True)
+        where = {}  # observation bytes -> (step index, episode length, terminated)
+        for episode in episodes:
+            for single in episode.agent_episodes.values():
+                observations = np.asarray(single.get_observations(), dtype=np.float32)
+                for k, obs in enumerate(observations):
+                    where[obs.tobytes()] = (k, len(single), bool(single.is_terminated))
+        assert len({n for _, n, _ in where.values()}) > 2  # episodes of different lengths
+        learner = algo.learner_group._learner
+        batch = learner._learner_connector(rl_module=learner.module, batch={}, episodes=episodes, shared_data={},
+                                           metrics=learner.metrics)[train_rllib.SHARED_MODULE]
+        algo.stop()
+    finally:
+        ray.shutdown()
+    obs = batch["obs"].numpy().astype(np.float32)
+    mask, terminated = batch["loss_mask"].numpy(), batch["terminateds"].numpy()
+    ends = 0
+    for i in range(len(obs)):
+        k, n, crashed = where[obs[i].tobytes()]
+        assert bool(mask[i]) == (k < n), f"row {i}: step {k} of {n} masked {'in' if mask[i] else 'out'}"
+        assert bool(terminated[i]) == (crashed and k == n - 1), f"row {i}: step {k} of {n}, terminated flag wrong"
+        ends += bool(terminated[i])
+    assert ends >= 4
+
+
+@pytest.mark.slow
+@needs_rllib
 def test_two_env_runners_train_bit_for_bit_from_a_seed(tmp_path):
     """Two runs of one seed with two remote env runners give the same weights, whichever runner's
     episodes reach the learner first (flexrig_env.rllib_connectors.OrderEpisodes)."""

@@ -190,6 +190,27 @@ def test_learner_batch_flags_the_ends_of_the_episodes_it_holds(tmp_path):
 
 @pytest.mark.slow
 @needs_rllib
+def test_shipped_pair_holds_the_formation_on_a_held_out_seed():
+    """baselines/checkpoints/rllib_ppo_pair/ (both drones learned by RLlib's PPO) flown
+    deterministically on seed 1000, which training never reset to: 15 s without a failure, the
+    baseline within 5 cm of its reference after the first second (its evaluation.json: 1.8 cm RMSE
+    over the whole 40 s, nine of ten seeds without a crash)."""
+    ckpt = ROOT / "baselines" / "checkpoints" / "rllib_ppo_pair"
+    env = flexrig_env.parallel_env(scenario="paper_in_formation", action_type="thrust_rates", perception=None)
+    policies = {a: rllib.RLlibPolicy.load(ckpt, a, env=env) for a in env.possible_agents}
+    obs, infos = env.reset(seed=1000)
+    errors = []
+    for step in range(1500):
+        obs, _, terminations, truncations, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
+        assert not any(terminations.values()), f"step {step}: {infos['leader']['failures']}"
+        if step >= 100:
+            errors.append(infos["follower"]["baseline"] - infos["follower"]["baseline_reference"])
+    env.close()
+    assert np.sqrt(np.mean(np.square(errors))) < 0.05
+
+
+@pytest.mark.slow
+@needs_rllib
 def test_two_env_runners_train_bit_for_bit_from_a_seed(tmp_path):
     """Two runs of one seed with two remote env runners give the same weights, whichever runner's
     episodes reach the learner first (flexrig_env.rllib_connectors.OrderEpisodes)."""

@@ -2,9 +2,11 @@
 
 Targets (issue "environment core"): state only >= 20,000 parallel steps/s at a 100 Hz control
 rate on one core; with both 640x480 cameras at 20 Hz, >= 90% of the frame rate of a bare
-``mujoco.Renderer`` on the same scene, measured in the same run.
+``mujoco.Renderer`` on the same scene, measured in the same run. Rigs (issue 20, ``--only-rigs``):
+state-only steps/s per drone with 4 drones at least 0.8x that with 2.
 
     python benchmarks/env_throughput.py [--repeats 5] [--out benchmarks/results/env_throughput.json]
+    python benchmarks/env_throughput.py --only-rigs
 """
 
 from __future__ import annotations
@@ -162,6 +164,32 @@ def predicted_speed(repeats: int) -> dict:
             "target": {"target": 0.4, "measured": ratio, "met": ratio >= 0.4}}
 
 
+RIG_CASES = (("paper_sinusoid", 2), ("paper_three_drones", 3), ("paper_four_drones", 4))
+
+
+def rig_speed(repeats: int, steps: int) -> dict:
+    """State-only steps/s (``perception=None``, random actions around hover, the default step kernel)
+    of the paper's experiment flown by 2, 3 and 4 drones, interleaved repeat by repeat; steps/s per
+    drone and, for each rig, the median of the back-to-back repeats' per-drone ratios against two
+    drones (the issue's target: at least 0.8x with 4 drones)."""
+    runs: dict[int, list[float]] = {n: [] for _, n in RIG_CASES}
+    for r in range(repeats):  # interleaved: a slower moment of the machine slows all
+        for scenario, n in RIG_CASES:
+            runs[n].append(env_steps_per_second(steps, seed=r, scenario=scenario, perception=None))
+    out = {"cases": {}, "kernel": {}}
+    for scenario, n in RIG_CASES:
+        ratios = [(a * n) / (b * 2) for a, b in zip(runs[n], runs[2])]
+        out["cases"][str(n)] = {"scenario": scenario, "steps_per_s_median": statistics.median(runs[n]),
+                                "drone_steps_per_s_median": n * statistics.median(runs[n]), "runs": runs[n],
+                                "per_drone_ratio_to_two": statistics.median(ratios), "steps": steps}
+        out["kernel"][str(n)] = flexrig_env.parallel_env(scenario=scenario, perception=None).step_kernel_status
+        print(f"{n} drones: {statistics.median(runs[n]):8.0f} steps/s, {n * statistics.median(runs[n]):8.0f} "
+              f"drone-steps/s, per drone {statistics.median(ratios):.2f}x two drones'")
+    four = out["cases"]["4"]["per_drone_ratio_to_two"]
+    out["target"] = {"target": 0.8, "measured": four, "met": four >= 0.8}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -170,8 +198,16 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/env_throughput.json")
     parser.add_argument("--only-predicted", action="store_true", help="only perception='predicted' against None "
                         "(writes benchmarks/results/env_throughput_predicted.json unless --out is given)")
+    parser.add_argument("--only-rigs", action="store_true", help="only 2, 3 and 4 drones, state only (writes "
+                        "benchmarks/results/env_throughput_rigs.json unless --out is given)")
     args = parser.parse_args()
     core = pin_to_one_core()
+    if args.only_rigs:
+        out = args.out if args.out != parser.get_default("out") else "benchmarks/results/env_throughput_rigs.json"
+        rigs = rig_speed(args.repeats, args.steps)
+        print("wrote", write_json(out, {"benchmark": "env_throughput", "machine": machine(), "pinned_core": core,
+                                        **rigs}))
+        return
     if args.only_predicted:
         out = args.out if args.out != parser.get_default("out") else "benchmarks/results/env_throughput_predicted.json"
         predicted = predicted_speed(args.repeats)

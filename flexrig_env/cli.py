@@ -133,7 +133,8 @@ def fly(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else int(run.get("seed", 0))
     leader = args.leader or run.get("leader", "mpc")
     follower = args.follower or run.get("follower", "mpc")
-    perception = args.perception or run.get("perception", "sfm")
+    # the map pairs two cameras: a rig of more flies with the geometric overlap unless told otherwise
+    perception = args.perception or run.get("perception", "sfm" if scenario.followers == 1 else "geometric")
     for agent, spec in (("leader", leader), ("follower", follower)):
         if policy_problem(spec) is not None:
             raise ValueError(f"--{agent} {spec!r}: expected {policy_problem(spec)}")
@@ -169,7 +170,8 @@ def fly(args: argparse.Namespace) -> int:
         rule = AdaptiveBaseline(env) if auto else None
         leader_policy = _policy(env, "leader", leader) if rule is None else _policy(env, "leader", leader,
                                                                                         baseline=rule)
-        policies = {"leader": leader_policy, "follower": _policy(env, "follower", follower)}
+        # every follower of a rig flies the --follower policy, each its own slot
+        policies = {"leader": leader_policy, **{a: _policy(env, a, follower) for a in env.possible_agents[1:]}}
         setup = start_folder(folder.path, env, scenario, args, seed, leader, follower, perception, action_type,
                              baseline="auto" if auto else None)
     except BaseException:
@@ -358,15 +360,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--duration", type=_finite, help="seconds")
     f.add_argument("--seed", type=_seed, help="integer >= 0 (default 0)")
     for agent in ("leader", "follower"):
+        rig = "; every follower of a rig flies it" if agent == "follower" else ""
         f.add_argument(f"--{agent}", help=f"policy: {' | '.join(POLICY_CHOICES)} | an SB3 checkpoint .zip | an RLlib "
-                       "checkpoint directory (default mpc)")
+                       f"checkpoint directory (default mpc){rig}")
     f.add_argument("--action-type", choices=ACTION_TYPES, help="default: the one an SB3 checkpoint given as "
                    "--leader or --follower was trained for, else thrust_torque")
-    f.add_argument("--perception", choices=PERCEPTION_CHOICES, help="default sfm")
+    f.add_argument("--perception", choices=PERCEPTION_CHOICES, help="default sfm (a rig of more than two drones: "
+                   "geometric)")
     f.add_argument("--out", default="runs/latest", help="run folder, replaced whole (default runs/latest)")
     f.add_argument("--overwrite", action="store_true",
                    help="replace --out even when it is a folder that is not a flexrig run folder")
-    f.add_argument("--video", action="store_true", help="write cameras.mp4 (both onboard streams, matches drawn)")
+    f.add_argument("--video", action="store_true", help="write cameras.mp4 (every onboard stream side by side, "
+                   "matches drawn between neighbours)")
     f.add_argument("--rerun", action="store_true", help="write run.rrd (Rerun; needs the [viz] extra)")
     f.add_argument("--export", choices=["colmap"], help="write colmap/: the keyframes' images and COLMAP text "
                    "models (true, odometry and SfM poses, the map's points with tracks)")

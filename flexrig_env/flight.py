@@ -46,7 +46,7 @@ def start_folder(path: Path, env, scenario, args, seed, leader, follower, percep
 
         setup["export"] = ColmapExport(env, path / "colmap", getattr(args, "export_rate", None))
     if args.video:
-        setup["video"] = VideoWriter(path / "cameras.mp4", env.scenario.camera)
+        setup["video"] = VideoWriter(path / "cameras.mp4", env.scenario.camera, len(env.possible_agents))
     if args.rerun:
         from flexrig_env.rerun_log import RerunRecorder
 
@@ -93,7 +93,7 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
             if export is not None:
                 export.observe()
             if video is not None and ticks % env.camera_period == 0:
-                video.add(env.camera_image("leader"), env.camera_image("follower"))
+                video.add(*(env.camera_image(a) for a in env.possible_agents))
             if recording is not None:
                 recording.log(ticks, infos)
             if bar is not None and ticks % 20 == 0:
@@ -191,12 +191,18 @@ def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos,
 
 
 def _trajectory_columns(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    from flexrig_env.metrics import rig_followers
+
     cols = {"time": data["time"]}
-    for agent in ("leader", "follower"):
+    followers = rig_followers(data)
+    for agent in ("leader", *followers):
         for key in ("position", "quaternion", "velocity", "inputs"):
             cols[f"{agent}_{key}"] = data[f"{agent}_{key}"]
     cols.update({"baseline": data["baseline"], "baseline_reference": data["baseline_reference"],
                  "overlap": data["overlap"]})
+    if followers != ["follower"]:  # a rig: each follower's own distance, slot and overlap
+        for f in followers:
+            cols.update({f"{f}_{key}": data[f"{f}_{key}"] for key in ("baseline", "baseline_reference", "overlap")})
     return cols
 
 

@@ -32,6 +32,7 @@ FORMATION_REACHED_DISTANCE = 0.05  # m: follower to its reference position
 FORMATION_REACHED_YAW = 0.05  # rad: |yaw_leader - yaw_follower|
 FORMATION_REACHED_HOLD = 1.0  # s: both must hold this long
 _COS_HALF_ANGLE = math.cos(IN_FORMATION_ANGLE / 2)
+SAFE_DISTANCE = 0.4  # m: the env's default safe_distance, and the closest two slots of a rig may be
 
 
 def formation_gate(sim, offset: np.ndarray) -> bool:
@@ -86,12 +87,17 @@ class Formation:
         lateral: unit vector from the leader to the slot (world frame).
         min_baseline: the smallest baseline that can be flown (m): below it the rotors touch.
         clock: the simulation time now (for :meth:`set_baseline` without ``start``).
+        slots: a rig of several followers: each one's offset per metre of baseline (k, 3; world
+            frame; :func:`flexrig_env.rig.slot_directions`); default ``lateral``, one follower.
+            The baseline is then the rig's longest, and every slot moves with it in proportion.
     """
 
     def __init__(self, baseline: float, schedule: tuple[tuple[float, float], ...], lateral: np.ndarray,
-                 min_baseline: float, clock: Callable[[], float]) -> None:
+                 min_baseline: float, clock: Callable[[], float], slots: np.ndarray | None = None) -> None:
         self.lateral = np.asarray(lateral, dtype=float)
         self._lateral_list = self.lateral.tolist()
+        self.slots = self.lateral[None, :].copy() if slots is None else np.array(slots, dtype=float).reshape(-1, 3)
+        self.followers = len(self.slots)
         self.min_baseline = float(min_baseline)
         self._initial = (float(baseline), tuple((float(t), float(dy), math.inf) for t, dy in schedule))
         self._clock = clock
@@ -101,8 +107,16 @@ class Formation:
     @classmethod
     def of(cls, scenario, clock: Callable[[], float] = lambda: 0.0) -> Formation:
         """The formation a scenario starts with."""
-        return cls(scenario.baseline, scenario.baseline_schedule, scenario.lateral_direction,
-                   2.0 * scenario.quadrotor.footprint_radius, clock)
+        from flexrig_env.rig import slot_directions
+
+        touch = 2.0 * scenario.quadrotor.footprint_radius
+        slots = None
+        if scenario.followers > 1:  # the baseline at which the closest two drones' rotors touch
+            slots = slot_directions(scenario)
+            points = np.vstack([np.zeros(3), slots])
+            gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)[np.triu_indices(len(points), 1)]
+            touch /= float(gaps.min())
+        return cls(scenario.baseline, scenario.baseline_schedule, scenario.lateral_direction, touch, clock, slots)
 
     def reset(self) -> None:
         """Back to the scenario's baseline and schedule (every episode starts there)."""
@@ -218,9 +232,16 @@ class Formation:
             moved = np.where(target >= s0, np.minimum(target, s0 + step), np.maximum(target, s0 - step))
         return np.where(k < 0, self.base, np.where(rate == np.inf, target, moved))
 
-    def offset(self, t: float) -> np.ndarray:
-        """The slot minus the leader's position (world frame, m) at time ``t``."""
-        return self.baseline_at(t) * self.lateral
+    def offset(self, t: float, follower: int = 0) -> np.ndarray:
+        """Follower ``follower``'s slot (0: the first, the only one of two drones) minus the leader's
+        position (world frame, m) at time ``t``."""
+        if follower == 0 and self.followers == 1:
+            return self.baseline_at(t) * self.lateral
+        return self.baseline_at(t) * self.slots[follower]
+
+    def offsets(self, t: float) -> np.ndarray:
+        """Every follower's slot minus the leader's position (k, 3) at time ``t``."""
+        return self.baseline_at(t) * self.slots
 
 
 def _is_number(v: Any) -> bool:

@@ -1,6 +1,6 @@
 """A Rerun recording of a flight (``flexrig fly --rerun`` writes ``run.rrd``; open it with ``rerun run.rrd``).
 
-Logged: the world's cubes and floor (static), both drones' poses and trajectories, their camera
+Logged: the world's cubes and floor (static), every drone's pose and trajectory, their camera
 frustums with the onboard images (JPEG, half resolution, at ``image_rate`` Hz to keep the file
 small), and the sparse map as it grows. Needs the ``[viz]`` extra (rerun-sdk).
 """
@@ -13,6 +13,13 @@ from typing import Any
 import numpy as np
 
 AGENT_COLOURS = {"leader": (220, 60, 40), "follower": (40, 90, 220)}
+
+
+def agent_colour(agent: str) -> tuple[int, int, int]:
+    """The agent's colour (8-bit RGB): the pair's own, a rig's followers' as their drones are drawn."""
+    from flexrig_env.assets.world import drone_rgba
+
+    return AGENT_COLOURS.get(agent) or tuple(int(round(255 * c)) for c in drone_rgba(agent)[:3])
 
 
 class RerunRecorder:
@@ -50,7 +57,7 @@ class RerunRecorder:
         span = hull.arm_length + hull.rotor_radius
         for agent in self.env.possible_agents:
             self.rec.log(f"world/{agent}/body",
-                         rr.Boxes3D(half_sizes=[[span, span, 0.03]], colors=AGENT_COLOURS[agent]), static=True)
+                         rr.Boxes3D(half_sizes=[[span, span, 0.03]], colors=agent_colour(agent)), static=True)
             self.rec.log(f"world/cameras/{agent}/image", rr.Pinhole(image_from_camera=k_half, width=cam.width // 2,
                                                                     height=cam.height // 2,
                                                                     camera_xyz=rr.ViewCoordinates.RDF), static=True)
@@ -71,7 +78,7 @@ class RerunRecorder:
             trail.append(pos.copy())
             if step % 10 == 0:
                 self.rec.log(f"world/trajectories/{agent}",
-                             rr.LineStrips3D([np.array(trail)], colors=AGENT_COLOURS[agent]))
+                             rr.LineStrips3D([np.array(trail)], colors=agent_colour(agent)))
         if step % self.image_every == 0:
             for agent in self.env.possible_agents:
                 small = cv2.resize(self.env.camera_image(agent), None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)

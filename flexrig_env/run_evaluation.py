@@ -16,11 +16,21 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.rig import slot_directions
 from flexrig_env.run_folder import run_options
 
-TRAJECTORY_COLUMNS = ["time", *(f"{agent}_{key}_{j}" for agent in ("leader", "follower")
-                                for key, n in (("position", 3), ("quaternion", 4), ("velocity", 3))
-                                for j in range(n)), "baseline", "baseline_reference", "overlap"]
+def trajectory_columns(agents: tuple[str, ...] = ("leader", "follower")) -> list[str]:
+    """The columns ``trajectory.csv`` must hold for a rig of ``agents`` (a rig of more than two also
+    each follower's own distance, slot and overlap)."""
+    cols = ["time", *(f"{agent}_{key}_{j}" for agent in agents
+                      for key, n in (("position", 3), ("quaternion", 4), ("velocity", 3)) for j in range(n)),
+            "baseline", "baseline_reference", "overlap"]
+    if len(agents) > 2:
+        cols += [f"{f}_{key}" for f in agents[1:] for key in ("baseline", "baseline_reference", "overlap")]
+    return cols
+
+
+TRAJECTORY_COLUMNS = trajectory_columns()
 
 
 def evaluate_folder(folder: Path) -> dict[str, Any]:
@@ -38,7 +48,8 @@ def evaluate_folder(folder: Path) -> dict[str, Any]:
         raise ValueError(f"{folder} is not a run folder: {traj} does not exist")
     scenario, run, config_sha = _run_config(folder / "config.toml")
     old = _recorded_metrics(folder / "metrics.json")
-    columns = read_trajectory(traj, TRAJECTORY_COLUMNS)
+    agents = scenario.agents
+    columns = read_trajectory(traj, trajectory_columns(agents))
     n, t = len(columns["time"]), columns["time"]
     rate = float(run["control_rate"])
     late = np.flatnonzero(np.abs(t - np.arange(n) / rate) > 0.25 / rate)  # a line missing moves by 1 / rate
@@ -55,16 +66,21 @@ def evaluate_folder(folder: Path) -> dict[str, Any]:
     if old.get("samples") is not None and old["samples"] != n:
         raise ValueError(f"{traj} holds {n} samples but the flight recorded {old['samples']} (metrics.json): "
                          f"the file was {'cut short' if n < old['samples'] else 'replaced'}; metrics.json kept")
-    data: dict[str, np.ndarray] = {k: columns[k] for k in ("time", "baseline", "baseline_reference", "overlap")}
-    for agent in ("leader", "follower"):
+    # the scalar columns as they are (the vectors' end in their component's index)
+    data: dict[str, np.ndarray] = {k: columns[k] for k in trajectory_columns(agents) if not k[-1].isdigit()}
+    for agent in agents:
         for key, k in (("position", 3), ("quaternion", 4), ("velocity", 3)):
             data[f"{agent}_{key}"] = np.column_stack([columns[f"{agent}_{key}_{j}"] for j in range(k)])
         data[f"{agent}_euler"] = np.array([euler_from_quat(q) for q in data[f"{agent}_quaternion"]])
     # References: the leader's from the path; the follower's from the leader's position and the
     # baseline the flight's formation held (recorded: a commanded one is not the scenario's).
     data["leader_reference"] = scenario.reference(data["time"])[0]
-    data["follower_reference"] = data["leader_position"] + data["baseline_reference"][:, None] * \
-        scenario.lateral_direction
+    if len(agents) == 2:
+        data["follower_reference"] = data["leader_position"] + data["baseline_reference"][:, None] * \
+            scenario.lateral_direction
+    for f, direction in zip(agents[1:], slot_directions(scenario)) if len(agents) > 2 else ():
+        scale = data[f"{f}_baseline_reference"] / np.linalg.norm(direction)  # the baseline, from the slot's length
+        data[f"{f}_reference"] = data["leader_position"] + scale[:, None] * direction
     metrics = {**old, **formation_metrics(data), "evaluated_from": "trajectory.csv"}
     if "samples" not in old:  # metrics.json was lost: the outcome is unknown, the length is known
         metrics.update({"complete": n == full, "outcome": None,

@@ -167,32 +167,37 @@ def _umask() -> int:
 
 
 class VideoWriter:
-    """Both onboard streams side by side, ORB matches between them drawn, written as MP4 at the camera rate."""
+    """The onboard streams side by side (two, or every drone's of a rig), ORB matches drawn between
+    each stream and the next, written as MP4 at the camera rate."""
 
-    def __init__(self, path: Path, camera) -> None:
+    def __init__(self, path: Path, camera, streams: int = 2) -> None:
         import cv2
 
         self.path = path
         self.tmp = path.with_name(f".{path.name}.tmp.mp4")
         self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), camera.rate,
-                                      (2 * camera.width, camera.height))
+                                      (streams * camera.width, camera.height))
         if not self.writer.isOpened():
             raise ValueError(f"--video: OpenCV cannot write MP4 files here ({self.tmp})")
         self.orb = cv2.ORB_create(500)
         self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
-    def add(self, left: np.ndarray, right: np.ndarray) -> None:
+    def add(self, *images: np.ndarray) -> None:
+        """One frame of every stream (RGB, in the order the writer was made for)."""
         import cv2
 
-        frame = np.concatenate([left, right], axis=1)[..., ::-1].copy()
-        gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right)]
-        (k1, d1), (k2, d2) = (self.orb.detectAndCompute(g, None) for g in gray)
-        if d1 is not None and d2 is not None and len(k1) >= 2 and len(k2) >= 2:
+        frame = np.concatenate(images, axis=1)[..., ::-1].copy()
+        gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in images]
+        features = [self.orb.detectAndCompute(g, None) for g in gray]
+        width = images[0].shape[1]
+        for k, ((k1, d1), (k2, d2)) in enumerate(zip(features, features[1:])):
+            if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+                continue
             for pair in self.matcher.knnMatch(d1, d2, k=2):
                 if len(pair) == 2 and pair[0].distance < 0.75 * pair[1].distance:
-                    a = tuple(int(c) for c in k1[pair[0].queryIdx].pt)
-                    b = k2[pair[0].trainIdx].pt
-                    cv2.line(frame, a, (int(b[0]) + left.shape[1], int(b[1])), (0, 255, 0), 1, cv2.LINE_AA)
+                    a, b = k1[pair[0].queryIdx].pt, k2[pair[0].trainIdx].pt
+                    cv2.line(frame, (int(a[0]) + k * width, int(a[1])), (int(b[0]) + (k + 1) * width, int(b[1])),
+                             (0, 255, 0), 1, cv2.LINE_AA)
         self.writer.write(frame)
 
     def close(self) -> None:

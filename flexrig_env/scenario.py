@@ -31,10 +31,11 @@ from flexrig_env.sensors.table import Sensors
 from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
+from flexrig_env.rig import FormationSpec, agent_names, slot_offsets, span
 from flexrig_env.toml_io import dump_toml, read_toml, tomllib
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
-__all__ = ["DronePose", "FlightVolume", "InitialConditions", "PathEvaluator", "PathSpec",
+__all__ = ["DronePose", "FlightVolume", "FormationSpec", "InitialConditions", "PathEvaluator", "PathSpec",
            "Scenario", "WorldSpec", "builtin_scenario", "dump_toml", "read_toml", "resolve_scenario", "tomllib"]
 
 MAX_DURATION = 86400.0  # s: a day of flight; more is a unit mistake
@@ -199,10 +200,14 @@ class InitialConditions:
 
     ``position_noise`` (m, standard deviation per axis) and ``yaw_noise`` (rad) perturb both drones
     at every reset, drawn from the reset seed; a drone on the floor is only moved horizontally.
+    A rig of more than two drones takes each follower's start from ``followers`` (one pose per
+    follower, in order), or, when that is empty, from ``follower`` moved by each slot's offset from
+    the first slot's (:func:`flexrig_env.rig.follower_starts`).
     """
 
     leader: DronePose = DronePose((0.0, 0.0, 2.0), 0.0)
     follower: DronePose = DronePose((-4.0, 0.0, 0.0), math.pi / 2)
+    followers: tuple[DronePose, ...] = ()
     position_noise: float = 0.02
     yaw_noise: float = 0.02
 
@@ -257,7 +262,10 @@ class Scenario:
     lossy plan link; all off by default. ``sensors`` (:class:`~flexrig_env.sensors.Sensors`, the
     ``[sensors]`` table): the odometry the structure-from-motion pipeline takes its poses and scale
     from (the paper's external source: exact, or a drifting VIO), lost frames, image noise and
-    blur; off by default. The old top-level ``odometry_noise`` key is read as
+    blur; off by default. ``followers`` (default 1) and ``formation``
+    (:class:`~flexrig_env.rig.FormationSpec`, the ``[formation]`` table of slot offsets in the path's
+    frame) make a rig of more than two drones, ``baseline`` then being its longest baseline
+    (:mod:`flexrig_env.rig`). The old top-level ``odometry_noise`` key is read as
     ``sensors.baseline_noise`` (with a ``FutureWarning`` that says so).
 
     Construction refuses what cannot be flown (:mod:`flexrig_env.scenario_checks`): a baseline at
@@ -272,8 +280,10 @@ class Scenario:
     baseline_schedule: tuple[tuple[float, float], ...] = ()
     baseline_range: tuple[float, float] = (0.6, 4.0)
     baseline_rate: float = 0.5
+    followers: int = 1
     world: WorldSpec = field(default_factory=WorldSpec)
     path: PathSpec = field(default_factory=PathSpec)
+    formation: FormationSpec = field(default_factory=FormationSpec)
     initial: InitialConditions = field(default_factory=InitialConditions)
     flight_volume: FlightVolume = field(default_factory=FlightVolume)
     quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
@@ -289,6 +299,7 @@ class Scenario:
                               "(time >= 0 s, baseline > 0 m) pairs of finite numbers"),
         "baseline_range": (lambda r: 0 < r[0] < r[1], "(lowest, highest): 2 finite numbers, 0 < lowest < highest (m)"),
         "baseline_rate": (lambda v: 0 < v <= MAX_SPEED, f"a finite rate in (0, {MAX_SPEED:g}] m/s"),
+        "followers": (None, "an integer >= 1"),
     }
 
     def __post_init__(self) -> None:
@@ -322,10 +333,23 @@ class Scenario:
         h = self.path.heading
         return np.array([math.sin(h), -math.cos(h), 0.0])
 
-    def formation_offset(self, t: float) -> np.ndarray:
-        """Desired follower position minus leader position (world frame, m) at time ``t``, as the
-        scenario schedules it (a flight's :class:`~flexrig_env.formation.Formation` starts there)."""
-        return self.baseline_at(t) * self.lateral_direction
+    @property
+    def agents(self) -> tuple[str, ...]:
+        """The drones' names, leader first: ``("leader", "follower")``, or ``"follower_1"`` .. for more."""
+        return agent_names(self.followers)
+
+    @property
+    def slot_offsets(self) -> np.ndarray:
+        """Each follower's slot minus the leader's position (k, 3), world frame, at ``baseline``."""
+        return slot_offsets(self)
+
+    def formation_offset(self, t: float, follower: int = 0) -> np.ndarray:
+        """Desired position of follower ``follower`` (0: the first) minus the leader's (world frame, m)
+        at time ``t``, as the scenario schedules it (a flight's :class:`~flexrig_env.formation.Formation`
+        starts there)."""
+        if self.followers == 1:
+            return self.baseline_at(t) * self.lateral_direction
+        return self.baseline_at(t) / self.baseline * self.slot_offsets[follower]
 
     def reference(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The leader's reference at time(s) ``t``: position, velocity, acceleration (world, SI), yaw.
@@ -348,7 +372,7 @@ class Scenario:
                 the value and what was expected: an unknown key, a value of the wrong type, a value
                 out of range, a scenario that cannot be flown.
         """
-        return from_plain(cls, _renamed_keys(data), "")
+        return from_plain(cls, _baseline_from_slots(_renamed_keys(data)), "")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
@@ -387,6 +411,19 @@ def _renamed_keys(data: Any) -> Any:
     warnings.warn("the scenario key 'odometry_noise' is now 'sensors.baseline_noise' (read as that)", FutureWarning,
                   stacklevel=3)
     data["sensors"] = {**sensors, "baseline_noise": noise}
+    return data
+
+
+def _baseline_from_slots(data: Any) -> Any:
+    """A table of more than one follower without ``baseline`` gets it from its slots (the longest)."""
+    if not isinstance(data, dict) or "baseline" in data or not isinstance(data.get("formation"), dict):
+        return data
+    offsets, followers = data["formation"].get("offsets"), data.get("followers", 1)
+    try:
+        if isinstance(followers, int) and followers > 1 and offsets:
+            return {**data, "baseline": span([[float(v) for v in o] for o in offsets])}
+    except (TypeError, ValueError):  # not numbers: the table's own checks name them
+        pass
     return data
 
 

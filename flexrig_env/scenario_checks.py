@@ -15,7 +15,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from flexrig_env.formation import SAFE_DISTANCE
 from flexrig_env.params import GRAVITY, MAX_SPEED
+from flexrig_env.rig import follower_starts, rig_problems, slot_directions, slot_gap_problems
 from flexrig_env.validation import Problem, show
 
 if TYPE_CHECKING:
@@ -27,7 +29,12 @@ MAX_SAMPLES = 100_000
 
 def scenario_problems(sc: Scenario) -> list[Problem]:
     """Everything about ``sc`` that cannot be flown, each with its key and reason."""
+    problems = rig_problems(sc)
+    if problems:  # the rest reads the slots and the starts
+        return problems
     problems = _baseline_problems(sc)
+    problems += slot_gap_problems(sc, max(SAFE_DISTANCE, 2.0 * sc.quadrotor.footprint_radius),
+                                  "the env's default safe distance and the span at which two drones' rotor discs touch")
     problems += _start_problems(sc)
     if not problems:
         problems += _path_problems(sc)
@@ -56,9 +63,11 @@ def _start_problems(sc: Scenario) -> list[Problem]:
     problems = []
     vol, init = sc.flight_volume, sc.initial
     radius = sc.quadrotor.footprint_radius
-    starts = {"leader": np.asarray(init.leader.position), "follower": np.asarray(init.follower.position)}
+    poses = (init.leader, *follower_starts(sc))
+    starts = {agent: np.asarray(pose.position, dtype=float) for agent, pose in zip(sc.agents, poses)}
+    keys = _start_keys(sc)
     for agent, p in starts.items():
-        key = f"initial.{agent}.position"
+        key = keys[agent]
         if not vol.contains(p):
             problems.append(Problem(key, tuple(p.tolist()), f"a start inside the flight volume {vol.lower} .. "
                                                             f"{vol.upper}"))
@@ -69,12 +78,25 @@ def _start_problems(sc: Scenario) -> list[Problem]:
             if hit is not None:
                 problems.append(Problem(key, tuple(p.tolist()), f"a start clear of the cubes: the drone "
                                                                 f"(radius {radius:g} m) overlaps {hit}"))
-    gap = float(np.linalg.norm(starts["leader"] - starts["follower"]))
-    if gap <= 2 * radius:
-        problems.append(Problem("initial.follower.position", tuple(starts["follower"].tolist()),
-                                f"a start more than {2 * radius:g} m from the leader's (it is {gap:.3g} m away: "
-                                "the drones would start inside each other)"))
+    names = list(starts)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            gap = float(np.linalg.norm(starts[a] - starts[b]))
+            if gap <= 2 * radius:
+                other = "the leader's" if a == "leader" else f"{a}'s"
+                problems.append(Problem(keys[b], tuple(starts[b].tolist()), (
+                    f"a start more than {2 * radius:g} m from {other} (it is {gap:.3g} m away: the drones would "
+                    "start inside each other)")))
     return problems
+
+
+def _start_keys(sc: Scenario) -> dict[str, str]:
+    """The key that sets each agent's start (a rig without ``initial.followers`` derives them from
+    ``initial.follower``)."""
+    keys = {"leader": "initial.leader.position"}
+    for j, agent in enumerate(sc.agents[1:]):
+        keys[agent] = f"initial.followers[{j}].position" if sc.initial.followers else "initial.follower.position"
+    return keys
 
 
 def _path_problems(sc: Scenario) -> list[Problem]:
@@ -99,11 +121,11 @@ def _path_problems(sc: Scenario) -> list[Problem]:
             "what the drone's maximum thrust leaves beyond gravity")))
     if problems:
         return problems
-    t, leader, slot = _sampled(sc)
+    t, leader, slots = _sampled(sc)
     vol = sc.flight_volume
     lo, hi = np.asarray(vol.lower), np.asarray(vol.upper)
     for what, key, pts in (("the leader's reference path", "path", leader),
-                           ("the follower's formation slot", "baseline", slot)):
+                           *((f"the {a}'s formation slot", "baseline", s) for a, s in zip(sc.agents[1:], slots))):
         out = np.flatnonzero(np.any((pts < lo) | (pts > hi), axis=1))
         if len(out):  # the slot follows the path: when the path leaves, it is the one to blame
             k = int(out[0])
@@ -111,7 +133,7 @@ def _path_problems(sc: Scenario) -> list[Problem]:
             problems.append(Problem(key, value, "", text=(
                 f"{key} = {show(value)}: {what} leaves the flight volume {vol.lower} .. {vol.upper} at "
                 f"t = {t[k]:.2f} s, at {show(tuple(np.round(pts[k], 3).tolist()))}")))
-            break
+            return problems
     return problems
 
 
@@ -122,9 +144,11 @@ def warn_of_hazards(sc: Scenario) -> None:
     """Warn (once per message and process: a scenario is rebuilt by every ``replace``) when the
     reference path or the formation slot passes through a cube: legal, but the drone that follows
     it crashes."""
-    t, leader, slot = _sampled(sc)
+    if rig_problems(sc):  # a table being refused (its problems are reported together): no slots to sample
+        return
+    t, leader, slots = _sampled(sc)
     radius = sc.quadrotor.footprint_radius
-    for agent, pts in (("leader", leader), ("follower", slot)):
+    for agent, pts in zip(sc.agents, (leader, *slots)):
         for k, box in _cube_hits(sc, pts, radius)[:1]:
             message = (f"scenario {sc.name!r}: the {agent}'s reference passes through {box} at t = {t[k]:.2f} s; "
                        "a drone that follows it crashes")
@@ -133,16 +157,16 @@ def warn_of_hazards(sc: Scenario) -> None:
                 warnings.warn(message, UserWarning, stacklevel=4)
 
 
-def _sampled(sc: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Times over the duration and, at each, the leader's reference and the follower's slot."""
+def _sampled(sc: Scenario) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Times over the duration and, at each, the leader's reference and every follower's slot."""
     from flexrig_env.paths import PathEvaluator
 
     dt = min(SAMPLE_DT, sc.path.period / 20.0) if sc.path.kind == "sinusoid" else SAMPLE_DT
     n = min(MAX_SAMPLES, int(math.ceil(sc.duration / dt)) + 1)
     t = np.linspace(0.0, sc.duration, n)
     leader = PathEvaluator(sc)(t)[0]
-    slot = leader + sc.baselines_at(t)[:, None] * sc.lateral_direction
-    return t, leader, slot
+    dys = sc.baselines_at(t)[:, None]
+    return t, leader, [leader + dys * d for d in slot_directions(sc)]
 
 
 def _cube_hits(sc: Scenario, points: np.ndarray, radius: float) -> list[tuple[int, str]]:

@@ -10,11 +10,23 @@ matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt
 import numpy as np
 
-from flexrig_env.assets.world import WorldGeometry
+from flexrig_env.assets.world import WorldGeometry, drone_rgba
+from flexrig_env.metrics import rig_followers
 from flexrig_env.rotations import wrap_angle
 from flexrig_env.runs import save_figure
 
 COLOURS = {"leader": "tab:red", "follower": "tab:blue"}
+
+
+def _colour(agent: str):
+    """The pair's colours; a rig's followers in their drones' colours."""
+    return COLOURS.get(agent) or drone_rgba(agent)
+
+
+def _rig(data: dict[str, np.ndarray]) -> list[tuple[str, str]]:
+    """Each follower and the prefix of its own baseline and overlap columns ("" for two drones)."""
+    followers = rig_followers(data)
+    return [("follower", "")] if followers == ["follower"] else [(f, f"{f}_") for f in followers]
 
 
 def _mark_formation(ax, t_form: float | None) -> None:
@@ -25,10 +37,10 @@ def _mark_formation(ax, t_form: float | None) -> None:
 def trajectory_figure(data: dict[str, np.ndarray], world: WorldGeometry | None = None):
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection="3d")
-    for agent in ("leader", "follower"):
+    for agent in ("leader", *rig_followers(data)):
         p = data[f"{agent}_position"]
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=COLOURS[agent], label=agent)
-        ax.scatter(*p[0], color=COLOURS[agent], marker="o", s=20)
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=_colour(agent), label=agent)
+        ax.scatter(*p[0], color=_colour(agent), marker="o", s=20)
     ref = data["leader_reference"]
     ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], color="k", ls=":", lw=1, label="leader reference")
     if world is not None:
@@ -39,7 +51,7 @@ def trajectory_figure(data: dict[str, np.ndarray], world: WorldGeometry | None =
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title("3D displacement of both quadrotors")
+    ax.set_title("3D displacement of every quadrotor")
     ax.legend(loc="upper left")
     ax.set_box_aspect((np.ptp(ax.get_xlim()), np.ptp(ax.get_ylim()), np.ptp(ax.get_zlim())))
     return fig
@@ -47,16 +59,20 @@ def trajectory_figure(data: dict[str, np.ndarray], world: WorldGeometry | None =
 
 def attitude_figure(data: dict[str, np.ndarray], t_form: float | None = None):
     t = data["time"]
-    diff = wrap_angle(data["leader_euler"] - data["follower_euler"])
+    rig = _rig(data)
+    diffs = {f: wrap_angle(data["leader_euler"] - data[f"{f}_euler"]) for f, _ in rig}
     fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
     for k, (ax, name) in enumerate(zip(axes, ("roll", "pitch", "yaw"))):
-        ax.plot(t, diff[:, k], lw=1)
+        for f, diff in diffs.items():
+            ax.plot(t, diff[:, k], lw=1, **({} if len(rig) == 1 else {"color": _colour(f), "label": f}))
         ax.set_ylabel(f"Δ{name} (rad)")
         _mark_formation(ax, t_form)
         if t_form is not None:
             after = t >= t_form
-            span = max(float(np.abs(diff[after, k]).max()) * 1.5, 1e-3)
+            span = max(max(float(np.abs(d[after, k]).max()) for d in diffs.values()) * 1.5, 1e-3)
             ax.set_ylim(-span, span)  # the join manoeuvre would otherwise hide the formation
+    if len(rig) > 1:
+        axes[0].legend(fontsize="small")
     axes[0].set_title("Leader minus follower attitude (after formation: zoomed)")
     axes[-1].set_xlabel("time (s)")
     return fig
@@ -64,8 +80,13 @@ def attitude_figure(data: dict[str, np.ndarray], t_form: float | None = None):
 
 def baseline_figure(data: dict[str, np.ndarray], t_form: float | None = None):
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(data["time"], data["baseline"], label="distance between the drones")
-    ax.plot(data["time"], data["baseline_reference"], "k--", lw=1, label="desired baseline Dy")
+    rig = _rig(data)
+    if len(rig) == 1:
+        ax.plot(data["time"], data["baseline"], label="distance between the drones")
+        ax.plot(data["time"], data["baseline_reference"], "k--", lw=1, label="desired baseline Dy")
+    for f, prefix in rig if len(rig) > 1 else ():
+        ax.plot(data["time"], data[f"{prefix}baseline"], color=_colour(f), label=f"{f} to the leader")
+        ax.plot(data["time"], data[f"{prefix}baseline_reference"], "--", color=_colour(f), lw=1, label=f"{f}'s slot")
     _mark_formation(ax, t_form)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("baseline (m)")
@@ -75,12 +96,20 @@ def baseline_figure(data: dict[str, np.ndarray], t_form: float | None = None):
 
 def overlap_figure(data: dict[str, np.ndarray], t_form: float | None = None):
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(data["time"], data["overlap"])
+    rig = _rig(data)
+    if len(rig) == 1:
+        ax.plot(data["time"], data["overlap"])
+    for f, prefix in rig if len(rig) > 1 else ():
+        ax.plot(data["time"], data[f"{prefix}overlap"], color=_colour(f), label=f)
+    if len(rig) > 1:
+        ax.legend(fontsize="small")
     _mark_formation(ax, t_form)
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("field-of-view overlap")
     ax.set_title("Fraction of the leader camera's view that the follower camera also sees")
+    if len(rig) > 1:
+        ax.set_title("Fraction of the leader camera's view that each follower's camera also sees")
     return fig
 
 

@@ -183,7 +183,7 @@ def test_reference_table_follows_the_clock():
 
 
 def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
-    monkeypatch.setattr(kernel_module, "_LIBRARY", None)
+    monkeypatch.setattr(kernel_module, "_LIBRARIES", {})
     monkeypatch.setattr(native, "find_compiler", lambda: None)
     monkeypatch.setenv("FLEXRIG_CACHE", str(tmp_path))
     env = flexrig_env.parallel_env()
@@ -191,7 +191,7 @@ def test_without_a_compiler_auto_falls_back_and_c_fails(monkeypatch, tmp_path):
     assert "no C compiler" in env.step_kernel_status
     obs, _ = env.reset(seed=0)
     env.step({a: hover_action(env) for a in env.agents})
-    monkeypatch.setattr(kernel_module, "_LIBRARY", None)
+    monkeypatch.setattr(kernel_module, "_LIBRARIES", {})
     with pytest.raises(RuntimeError, match=r"step_kernel='c'.*no C compiler"):
         flexrig_env.parallel_env(step_kernel="c")
 

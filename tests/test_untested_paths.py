@@ -54,7 +54,7 @@ def test_unpickling_where_no_compiler_exists_falls_back_to_python(monkeypatch, t
     blob = pickle.dumps(env)
     expected = [env.step(hover) for _ in range(30)]
     # Another machine: no compiler, no cached library.
-    monkeypatch.setattr(kernel_module, "_LIBRARY", None)
+    monkeypatch.setattr(kernel_module, "_LIBRARIES", {})
     monkeypatch.setattr(native, "find_compiler", lambda: None)
     monkeypatch.setenv("FLEXRIG_CACHE", str(tmp_path))
     copy = pickle.loads(blob)

@@ -1,10 +1,10 @@
-"""The world of the paper (columns of 1 m cubes on a floor) and the two-drone scene, via ``MjSpec``.
+"""The world of the paper (columns of 1 m cubes on a floor) and the rig's drones, via ``MjSpec``.
 
 :func:`build_scene` returns the compiled model's spec: the world from the scenario's
-:class:`~flexrig_env.scenario.WorldSpec`, lights and sky, and two copies of the drone from
-:func:`~flexrig_env.assets.drone.build_drone` attached with the prefixes ``leader/`` and
-``follower/``. :func:`world_geometry` reads the ground truth back from a compiled model by name, so
-evaluation always sees exactly what was simulated.
+:class:`~flexrig_env.scenario.WorldSpec`, lights and sky, and a copy of the drone from
+:func:`~flexrig_env.assets.drone.build_drone` per agent, attached with the prefixes ``leader/`` and
+``follower/`` (``follower_1/`` .. for a larger rig). :func:`world_geometry` reads the ground truth
+back from a compiled model by name, so evaluation always sees exactly what was simulated.
 
 World geoms live in geom group 0 and the drones in groups 2 (visual) and 3 (collision): ray casts
 against group 0 see the world and nothing else.
@@ -28,10 +28,19 @@ WORLD_GROUP = 0
 FLOOR = "floor"
 CUBE_PREFIX = "cube"
 DRONE_RGBA = {"leader": (0.85, 0.2, 0.15, 1.0), "follower": (0.15, 0.35, 0.85, 1.0)}
+# The followers of a larger rig, in turn (blue, green, amber, violet, ...).
+FOLLOWER_RGBA = ((0.15, 0.35, 0.85, 1.0), (0.15, 0.65, 0.3, 1.0), (0.9, 0.65, 0.1, 1.0), (0.55, 0.25, 0.75, 1.0))
+
+
+def drone_rgba(agent: str) -> tuple[float, float, float, float]:
+    """The colour agent ``agent``'s drone is drawn in."""
+    if agent in DRONE_RGBA:
+        return DRONE_RGBA[agent]
+    return FOLLOWER_RGBA[(int(agent.rsplit("_", 1)[1]) - 1) % len(FOLLOWER_RGBA)]
 
 
 def build_scene(scenario: Scenario, physics_dt: float = PHYSICS_DT) -> mujoco.MjSpec:
-    """The full scene (world and both drones) for ``scenario`` as an uncompiled spec."""
+    """The full scene (world and every drone of ``scenario.agents``) for ``scenario`` as an uncompiled spec."""
     spec = mujoco.MjSpec()
     spec.modelname = f"flexrig_{scenario.name}"
     spec.compiler.autolimits = True
@@ -47,9 +56,9 @@ def build_scene(scenario: Scenario, physics_dt: float = PHYSICS_DT) -> mujoco.Mj
     spec.visual.map.znear = 0.01  # relative to the model extent: about 0.3 m here
 
     _add_world(spec, scenario)
-    for agent in AGENTS:
+    for agent in scenario.agents:
         faults = scenario.disturbances
-        drone = build_drone(scenario.quadrotor, scenario.camera, rgba=DRONE_RGBA[agent],
+        drone = build_drone(scenario.quadrotor, scenario.camera, rgba=drone_rgba(agent),
                             rotor_efficiency=faults.rotor_efficiency.of(agent),
                             motor_time_constant=faults.motor_time_constant)
         spec.attach(drone, prefix=f"{agent}/", frame=spec.worldbody.add_frame())

@@ -48,6 +48,7 @@ from flexrig_env.controllers.ocp import MAX_DYNAMICS_GAP, STOPPED_EARLY, StagedO
 from flexrig_env.params import QuadrotorParams
 
 FLOOR_WEIGHT = 200.0  # :meth:`MPCConfig.for_disturbances`' tilt penalty near the floor
+NO_NEIGHBOUR = 1e4  # m: where an absent neighbour is placed (it costs nothing there)
 
 __all__ = ["FLOOR_WEIGHT", "MAX_DYNAMICS_GAP", "STOPPED_EARLY", "MPCConfig", "MPCProblem", "MPCResult",
            "floor_residual", "stage_residuals"]
@@ -98,6 +99,14 @@ class MPCConfig:
             the last toward its command (:func:`~flexrig_env.controllers.dynamics.rk4_lagged_step`),
             the first from the policy's estimate of the rotors' thrust now, and the Δu cost is on
             the command against that thrust.
+        neighbours: how many other drones the plan keeps clear of (a soft constraint: the residual
+            ``sqrt(avoid_weight) * max(0, d - |p_i - n_i|)`` per stage and neighbour, ``n_i`` the
+            neighbour's predicted position, ``d`` a parameter of each solve); 0, the default, adds
+            nothing. The MPC policy sets it for the followers of a rig of more than two drones.
+        avoid_distance: the distance (m) under which a neighbour is pushed away; the MPC policy
+            uses less for two followers whose slots are closer (``AVOID_SLOT_FRACTION`` of their
+            distance), so that keeping clear never fights the formation.
+        avoid_weight: the avoidance residual's weight (1/m²).
 
     :meth:`for_disturbances` switches the observer and the floor term on.
     """
@@ -123,6 +132,9 @@ class MPCConfig:
     floor_weight: float = 0.0
     floor_clearance: float = 0.3
     motor_time_constant: float = 0.0
+    neighbours: int = 0
+    avoid_distance: float = 0.7
+    avoid_weight: float = 2000.0
 
     @classmethod
     def for_disturbances(cls, **changes) -> MPCConfig:
@@ -159,6 +171,11 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.disturbance_observer must be True or False, got {self.disturbance_observer!r}")
         if not (np.isfinite(self.floor_weight) and self.floor_weight >= 0):
             raise ValueError(f"MPCConfig.floor_weight must be a finite number >= 0, got {self.floor_weight!r}")
+        if not (isinstance(self.neighbours, int) and not isinstance(self.neighbours, bool) and self.neighbours >= 0):
+            raise ValueError(f"MPCConfig.neighbours must be an integer >= 0, got {self.neighbours!r}")
+        for name in ("avoid_distance", "avoid_weight"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"MPCConfig.{name} must be a finite number > 0, got {getattr(self, name)!r}")
         if not (isinstance(self.motor_time_constant, (int, float)) and np.isfinite(self.motor_time_constant)
                 and self.motor_time_constant >= 0):
             raise ValueError("MPCConfig.motor_time_constant must be a finite number >= 0 (s), "
@@ -211,6 +228,9 @@ class MPCProblem(StagedOCP):
         w_att = ca.SX.sym("w_att")
         mask = ca.SX.sym("mask", 3)
         d = [ca.SX.sym("d", ND)] if disturbed else []  # the observer's estimate, held over the horizon
+        # the neighbours' predicted positions, stage by stage (a rig of more than two drones)
+        others = [ca.SX.sym(f"n{j}", 3, n) for j in range(config.neighbours)]
+        reach = [ca.SX.sym(f"d{j}") for j in range(config.neighbours)]  # each one's avoidance distance
 
         residuals, dynamics, memory = [], [], None if lag <= 0 else []
         for i in range(n):
@@ -223,16 +243,31 @@ class MPCProblem(StagedOCP):
                                          ref_v[:, i], ref_q[:, i], w_att, mask)
             if config.floor_weight > 0:
                 residuals.append(floor_residual(config, params, X[:, i + 1]))
-        p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask, *d)
+            residuals += [avoidance_residual(config, X[0:3, i + 1], other[:, i], r) for other, r in zip(others, reach)]
+        p = ca.vertcat(x0, ca.vec(ref_p), ca.vec(ref_v), ca.vec(ref_q), f_prev, w_att, mask, *d,
+                       *[ca.vec(other) for other in others], *reach)
         self._build(params, config, ca.vertcat(*residuals), X, P, F, p, dynamics, ca.vertcat(x0, f_prev), memory)
 
-    def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask, disturbance=None) -> np.ndarray:
+    def pack(self, x0, ref_p, ref_v, ref_q, f_prev, w_att, mask, disturbance=None, neighbours=None,
+             distances=None) -> np.ndarray:
         """The parameter vector; references are (N, 3), (N, 3), (N, 4); ``f_prev`` the last stage's
         thrusts (under a motor lag: the rotors' thrust now); ``disturbance`` (6) the observer's
-        estimate (with ``disturbance_observer``; None: zero)."""
+        estimate (with ``disturbance_observer``; None: zero); ``neighbours`` (up to
+        ``config.neighbours``, N, 3) their predicted positions (None, or fewer: the rest far away,
+        where they cost nothing) and ``distances`` each one's avoidance distance (m; default
+        ``config.avoid_distance``)."""
         extra = []
         if self.config.disturbance_observer:
             extra = [np.zeros(ND) if disturbance is None else np.asarray(disturbance, dtype=float)]
+        if self.config.neighbours:
+            far = np.full((self.config.neighbours, self.n, 3), NO_NEIGHBOUR)
+            reach = np.full(self.config.neighbours, self.config.avoid_distance)
+            if neighbours is not None and len(neighbours):
+                far[:len(neighbours)] = neighbours
+                if distances is not None:
+                    reach[:len(neighbours)] = distances
+            extra += [np.asarray(nb, dtype=float).ravel() for nb in far]  # (N, 3) row by row: vec of (3, N)
+            extra.append(reach)
         return np.concatenate([x0, np.asarray(ref_p).ravel(), np.asarray(ref_v).ravel(), np.asarray(ref_q).ravel(),
                                f_prev, [w_att], mask, *extra])
 
@@ -250,6 +285,12 @@ class MPCProblem(StagedOCP):
         out = self._solve(params, guess)
         return MPCResult(out.success, out.status, out.iterations, out.seconds, *self.split(out.w), out.cost,
                          {"dynamics_gap": out.dynamics_gap})
+
+
+def avoidance_residual(config: MPCConfig, position, other, distance):
+    """How far inside ``distance`` of ``other`` the drone is, weighted (0 outside)."""
+    gap = ca.sqrt(ca.sumsqr(position - other) + 1e-9)
+    return np.sqrt(config.avoid_weight) * ca.fmax(0.0, distance - gap)
 
 
 def floor_residual(config: MPCConfig, params: QuadrotorParams, xi):

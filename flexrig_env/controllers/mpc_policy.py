@@ -24,6 +24,7 @@ does.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +42,7 @@ from flexrig_env.formation import IN_FORMATION_DISTANCE
 from flexrig_env.rotations import yaw_quat
 
 MAX_REFERENCE_DISTANCE = 1.5  # m: a reference governor while joining from far away
+AVOID_SLOT_FRACTION = 0.8  # two followers keep clear to at most this fraction of their slots' distance
 
 __all__ = ["MAX_REFERENCE_DISTANCE", "MPCPolicy", "Plan", "PlanBoard"]
 
@@ -127,7 +129,9 @@ class MPCPolicy(MPCBase):
     Args:
         env: the env whose drone this policy flies (the parallel env, a Gymnasium view of it, or its
             ``env.description``); what the policy needs is read from its description once.
-        agent: ``"leader"`` or ``"follower"``.
+        agent: ``"leader"`` or ``"follower"`` (a larger rig's: ``"follower_1"`` .., each flying its
+            own slot, publishing its plan under its name and keeping clear of the other followers'
+            published plans: ``config.neighbours`` is set to their number).
         config: the :class:`~flexrig_env.controllers.mpc.MPCConfig`.
         board: where plans are shared; default: the env's (``env.description.plans``).
         baseline: for the leader of an env made with ``baseline_control=True``, where its commanded
@@ -139,6 +143,12 @@ class MPCPolicy(MPCBase):
                  baseline: Any = None) -> None:
         super().__init__(env, config, EnvDescription.of(env).check_agent(agent), baseline)
         self.agent = self.description.check_agent(agent)
+        agents = self.description.agents
+        self._slot = max(agents.index(agent) - 1, 0)  # which follower's slot it flies
+        # a rig of more than two drones: the other followers it keeps clear of
+        self.neighbours = tuple(a for a in agents[1:] if a != agent) if len(agents) > 2 and agent != agents[0] else ()
+        if self.neighbours and self.config.neighbours != len(self.neighbours):
+            self.config = dataclasses.replace(self.config, neighbours=len(self.neighbours))
         self.problem = MPCProblem(self.params, self.config)
         self.board = board or self.description.plans
         lag = self.config.motor_time_constant
@@ -192,11 +202,11 @@ class MPCPolicy(MPCBase):
             lp = np.asarray(partner["position"]) + (pos_ref - p0)
             lv = np.asarray(partner["velocity"]) + (vel_ref - v0)
             lq = np.tile(np.asarray(partner["quaternion"]), (len(times), 1))
-        offsets = np.array([self.formation.offset(s) for s in times])
+        offsets = np.array([self.formation.offset(s, self._slot) for s in times])
         target = _governed(np.asarray(info["position"]), lp + offsets, MAX_REFERENCE_DISTANCE)
         if not self._vision:  # in formation: the vision constraints switch on (flexrig_env.formation)
             error = np.linalg.norm(np.asarray(info["position"]) - (np.asarray(partner["position"])
-                                                                    + self.formation.offset(t)))
+                                                                    + self.formation.offset(t, self._slot)))
             self._vision = error < IN_FORMATION_DISTANCE
         if self._vision:
             return target, lv, lq, self.config.attitude_weight, np.ones(3)
@@ -230,6 +240,9 @@ class MPCPolicy(MPCBase):
         self.last_problem = (x0, ref_p, ref_v, ref_q, f_prev.copy(), w_att, mask)  # for replay
         if self.observer is not None:
             self.last_problem += (self._disturbance,)
+        if self.neighbours:
+            self.last_problem = (*self.last_problem[:7], self._disturbance if self.observer is not None else None,
+                                 *self._neighbour_positions(t))
         params = self.problem.pack(*self.last_problem)
         guess = self.problem.initial_guess(x0) if self._guess is None else self._guess
         guess[: len(x0)] = x0
@@ -255,11 +268,27 @@ class MPCPolicy(MPCBase):
         if self.observer is not None:  # the acceleration (world) and angular acceleration (body) it planned with
             self.last_info["disturbance"] = self._disturbance.tolist()
 
+    def _neighbour_positions(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The other followers' positions at the stages ahead, from the plans they published (a
+        neighbour without one is left out: far away), and the distance to keep from each: the
+        config's, or less where their slots are closer (keeping clear must not fight the formation)."""
+        times = self._stage_times(t)
+        agents = self.description.agents
+        own = self.formation.offset(t, self._slot)
+        rows, reach = [], []
+        for agent in self.neighbours:
+            plan = self.board.received(agent, t)
+            if plan is not None:
+                rows.append([plan.state_at(s)[0:3] for s in times])
+                apart = float(np.linalg.norm(own - self.formation.offset(t, agents.index(agent) - 1)))
+                reach.append(min(self.config.avoid_distance, AVOID_SLOT_FRACTION * apart))
+        return np.array(rows, dtype=float).reshape(len(rows), len(times), 3), np.array(reach)
+
     def _use(self, result: MPCResult, t: float) -> None:
         self._plan = Plan(t, self.config.dt, result.states, result.thrusts)
         self._f_prev = result.thrusts[0].copy()
-        if self.agent == "leader":
+        if self.agent == "leader" or self.neighbours:
             self._publish(self._plan, t)
 
     def _publish(self, plan: Plan, t: float) -> None:
-        self.board.publish("leader", plan, t)
+        self.board.publish(self.agent, plan, t)

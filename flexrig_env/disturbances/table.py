@@ -43,7 +43,8 @@ class RotorEfficiency:
         validate(self, self._RULES)
 
     def of(self, agent: str) -> tuple[float, float, float, float]:
-        return getattr(self, agent)
+        """The agent's fractions; every follower of a larger rig (``follower_1`` ..) has ``follower``'s."""
+        return self.leader if agent == "leader" else self.follower
 
     @property
     def ideal(self) -> bool:

@@ -27,6 +27,17 @@ def fast_pair(actions: Any, agents: tuple[str, str]) -> tuple[np.ndarray, np.nda
     return None
 
 
+def fast_rows(actions: Any, agents: list[str]) -> list[np.ndarray] | None:
+    """:func:`fast_pair` for any number of agents: their (4,) arrays in agent order, or None."""
+    if type(actions) is not dict or len(actions) != len(agents):
+        return None
+    rows = [actions.get(a) for a in agents]
+    for r in rows:
+        if not (type(r) is np.ndarray and r.shape == (ACTION_SIZE,) and r.dtype in FAST_DTYPES):
+            return None
+    return rows
+
+
 def validate_actions(actions: Any, agents: list[str]) -> np.ndarray:
     """The actions as a (len(agents), 4) float64 array in agent order, clipped to [-1, 1]; raises on bad input."""
     if not isinstance(actions, dict):

@@ -14,11 +14,11 @@ import gymnasium
 import numpy as np
 from gymnasium.utils import seeding
 
-from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.description import EnvDescription
 from flexrig_env.envs.kernel import CompiledStep, ReferenceTable, StepKernel, load_library
 from flexrig_env.envs.layout import REFERENCE_HORIZONS
 from flexrig_env.envs.python_step import PythonStep
+from flexrig_env.envs.rig_step import RigStep
 from flexrig_env.envs.rewards import ATTITUDE_SCALE, FORMATION_SCALE
 
 
@@ -29,13 +29,14 @@ class RigEnvBase:
 
     def _bind_step(self) -> None:
         """The step's arithmetic: compiled when asked for (``"c"``) or available (``"auto"``), else Python."""
-        python = PythonStep(self.sim, self.actuation, self._path, self.formation, self._obs_low, self._obs_high,
-                            self.substeps)
-        self._stepper: CompiledStep | PythonStep = python
+        rig = len(self.sim.agents) > 2
+        python = (RigStep if rig else PythonStep)(self.sim, self.actuation, self._path, self.formation, self._obs_low,
+                                                  self._obs_high, self.substeps)
+        self._stepper: CompiledStep | PythonStep | RigStep = python
         if self._step_kernel_request == "python":
             self.step_kernel, self.step_kernel_status = "python", "python (requested)"
             return
-        lib, status = load_library()
+        lib, status = load_library(len(self.sim.agents))
         if lib is None:
             if self._step_kernel_request == "c":
                 raise RuntimeError(f"step_kernel='c' but the compiled step kernel is {status}")
@@ -44,8 +45,10 @@ class RigEnvBase:
         kernel = StepKernel(lib, self.sim, self.actuation, self._obs_low, self._obs_high, self._path.heading,
                             self.formation.lateral, (FORMATION_SCALE, ATTITUDE_SCALE))
         table = ReferenceTable(self._path, self.formation, REFERENCE_HORIZONS, self.sim.physics_dt, self.substeps)
-        if self.overlap is not None:
-            kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in AGENTS))
+        if rig:
+            kernel.slots[:-1] = self.formation.slots  # each follower's slot per metre of baseline
+        elif self.overlap is not None:  # (a rig's overlaps are cast in Python, one follower at a time)
+            kernel.bind_overlap(self.overlap, *(self.sim.handles[a].camera for a in self.sim.agents))
         self._stepper = CompiledStep(kernel, table, self.sim, self.actuation.needs_rate_loop, self.substeps)
         self.step_kernel, self.step_kernel_status = "c", status
 
@@ -72,8 +75,8 @@ class RigEnvBase:
             self._stepper.reset(self.reward_weights, self.safe_distance)
 
     def _known(self, agent: str) -> str:
-        if agent not in AGENTS:
-            raise ValueError(f"unknown agent {agent!r}; agents are {list(AGENTS)}")
+        if agent not in self.sim.agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {list(self.sim.agents)}")
         return agent
 
     @property
@@ -166,7 +169,7 @@ class RigEnvBase:
         self.sim.close()
 
     def state(self) -> np.ndarray:
-        """Global state: for each drone position, velocity, quaternion, body rates (26,)."""
+        """Global state: for each drone position, velocity, quaternion, body rates (13 per drone: (26,) for two)."""
         parts = []
         for a in self.possible_agents:
             s = self.sim.state(a)

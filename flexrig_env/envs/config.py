@@ -17,6 +17,7 @@ from flexrig_env.disturbances.randomize import RANDOMIZATIONS, Randomization
 from flexrig_env.envs.actuation import ACTION_TYPES
 from flexrig_env.envs.rewards import RewardWeights
 from flexrig_env.params import PHYSICS_DT
+from flexrig_env.rig import with_baseline
 from flexrig_env.scenario import Scenario
 from flexrig_env.validation import Problem, Rule, validate
 
@@ -90,6 +91,8 @@ class EnvConfig:
                 f"control_rate = {self.control_rate:g} Hz)")))
         if self.baseline_control:
             problems += _commanded_baseline_problems(sc)
+        if sc.followers > 1:
+            problems += _rig_problems(self)
         return problems
 
     @classmethod
@@ -137,9 +140,20 @@ def _commanded_baseline_problems(sc: Scenario) -> list[Problem]:
             "no schedule with baseline_control=True (the leader's action commands the baseline)")))
     for end in (lo, hi):
         try:
-            sc.replace(baseline=end, baseline_schedule=())
+            with_baseline(sc, end).replace(baseline_schedule=())
         except ConfigError as exc:
             problems.append(Problem("baseline_range", sc.baseline_range, (
-                f"a range the follower can fly at either end: at {end:g} m, " + "; ".join(
+                f"a range the {'follower' if sc.followers == 1 else 'followers'} can fly at either end: at {end:g} m, "
+                + "; ".join(
                     str(p) for p in exc.problems))))
     return problems
+
+
+def _rig_problems(cfg: EnvConfig) -> list[Problem]:
+    """What a rig of more than two drones cannot do yet: a map (the SfM and the predicted map pair
+    two cameras)."""
+    n = cfg.scenario.followers + 1
+    if cfg.perception not in (None, "geometric"):
+        return [Problem("perception", cfg.perception, (
+            f"None or 'geometric' for a rig of {n} drones (the SfM and the predicted map pair two cameras)"))]
+    return []

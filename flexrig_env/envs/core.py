@@ -1,4 +1,4 @@
-"""The simulation core: two quadrotors in the scenario's world. No rewards, no RL API.
+"""The simulation core: the rig's quadrotors in the scenario's world. No rewards, no RL API.
 
 :class:`FlexRigSim` owns the MuJoCo model and data, resolves every name once at construction,
 writes rotor thrusts, steps the physics, reads drone states and camera poses, renders the onboard
@@ -14,11 +14,12 @@ import mujoco  # MUJOCO_GL is defaulted by the package's __init__, which runs be
 import numpy as np
 
 from flexrig_env.assets.drone import ROTORS, rest_height
-from flexrig_env.assets.world import AGENTS, FLOOR, build_scene, world_geometry
+from flexrig_env.assets.world import FLOOR, build_scene, world_geometry
 from flexrig_env.disturbances.air import AirLoads
 from flexrig_env.disturbances.table import Disturbances
 from flexrig_env.params import PHYSICS_DT
 from flexrig_env.perception.camera import CameraModel, CameraPose
+from flexrig_env.rig import follower_starts
 from flexrig_env.scenario import Scenario
 
 # Floor contact is a landing, not a crash, when gentle and upright.
@@ -56,7 +57,8 @@ class DroneState:
 
 
 class FlexRigSim:
-    """Two drones, their cameras and the world of one scenario."""
+    """The rig's drones (``scenario.agents``: two, or a leader and k followers), their cameras and
+    the world of one scenario."""
 
     def __init__(self, scenario: Scenario, physics_dt: float = PHYSICS_DT, control_dt: float | None = None) -> None:
         """``control_dt`` (s): the period :meth:`apply_air` is called at (the air's step); default
@@ -67,19 +69,20 @@ class FlexRigSim:
         self.data = mujoco.MjData(self.model)
         self.camera_model = CameraModel(scenario.camera)
         self.world = world_geometry(self.model)
-        self.handles: dict[str, DroneHandle] = {a: self._lookup(a) for a in AGENTS}
+        self.agents = agents = scenario.agents
+        self.handles: dict[str, DroneHandle] = {a: self._lookup(a) for a in agents}
 
-        # Geom owner: -1 world, 0 leader, 1 follower; floor flagged separately.
+        # Geom owner: -1 world, k the k-th agent (0 the leader); floor flagged separately.
         self._geom_owner = np.full(self.model.ngeom, -1, dtype=np.int64)
-        for k, agent in enumerate(AGENTS):
+        for k, agent in enumerate(agents):
             self._geom_owner[self.handles[agent].geoms] = k
         self._owner_list = self._geom_owner.tolist()  # the hot path loops over a few contacts in Python
         self._floor = self.model.geom(FLOOR).id
         self._renderer: mujoco.Renderer | None = None
-        # Index arrays for reading and writing both drones at once (agent order as AGENTS).
-        self.qpos_index = np.array([np.r_[self.handles[a].qpos] for a in AGENTS])
-        self.qvel_index = np.array([np.r_[self.handles[a].qvel] for a in AGENTS])
-        self.ctrl_index = np.concatenate([self.handles[a].actuators for a in AGENTS])
+        # Index arrays for reading and writing every drone at once (agent order).
+        self.qpos_index = np.array([np.r_[self.handles[a].qpos] for a in agents])
+        self.qvel_index = np.array([np.r_[self.handles[a].qvel] for a in agents])
+        self.ctrl_index = np.concatenate([self.handles[a].actuators for a in agents])
         self.warning_index = np.array([int(w) for w in DIVERGENCE_WARNINGS])
         self._warnings = [0] * len(DIVERGENCE_WARNINGS)
         self.flight_volume = (tuple(scenario.flight_volume.lower), tuple(scenario.flight_volume.upper))
@@ -106,27 +109,29 @@ class FlexRigSim:
         reset). A lag needs a model built with one (its ``act`` states)."""
         if faults.motor_time_constant > 0 and not self._lagged:
             raise ValueError("a motor lag needs a model built with one: give the scenario a motor_time_constant > 0")
-        for k, agent in enumerate(AGENTS):
+        agents = self.agents
+        for k, agent in enumerate(agents):
             ids = self.ctrl_index[k * ROTORS:(k + 1) * ROTORS]
             self.model.actuator_gainprm[ids, 0] = faults.rotor_efficiency.of(agent)
         if self._lagged:  # a lag of 0 in a lagged model: as good as instantaneous (MuJoCo's exact filter)
             self.model.actuator_dynprm[self.ctrl_index, 0] = max(faults.motor_time_constant, MIN_LAG)
         self.air = None
-        self.data.xfrc_applied[[self.handles[a].body for a in AGENTS]] = 0.0  # no drag left from the last air
+        self.data.xfrc_applied[[self.handles[a].body for a in agents]] = 0.0  # no drag left from the last air
         if faults.air:
-            thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(AGENTS), ROTORS)
-            self.air = AirLoads(faults, np.array([self.handles[a].body for a in AGENTS]), self.qvel_index[:, :3],
+            thrust_index = (self._act_index if self._lagged else self.ctrl_index).reshape(len(agents), ROTORS)
+            self.air = AirLoads(faults, np.array([self.handles[a].body for a in agents]), self.qvel_index[:, :3],
                                 thrust_index, self._lagged, self.scenario.quadrotor.thrust_coefficient, self._air_dt,
                                 self.scenario.initial.leader.position[2])
         self.conditions = faults
 
     # -- state ------------------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> None:
-        """Put both drones at the scenario's initial poses, perturbed by its noise, at rest."""
+        """Put every drone at the scenario's initial poses, perturbed by its noise, at rest."""
         mujoco.mj_resetData(self.model, self.data)
         init = self.scenario.initial
         floor_z = rest_height(self.scenario.quadrotor)
-        for agent, pose in (("leader", init.leader), ("follower", init.follower)):
+        poses = (init.leader, *follower_starts(self.scenario))  # the noise drawn drone by drone, leader first
+        for agent, pose in zip(self.agents, poses):
             pos = np.asarray(pose.position, dtype=float) + rng.normal(0.0, init.position_noise, 3)
             if pose.position[2] <= floor_z:
                 pos[2] = floor_z  # standing on the floor: only move it horizontally
@@ -135,7 +140,7 @@ class FlexRigSim:
             qpos[:3] = pos
             qpos[3:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         if self._lagged:  # airborne rotors start at hover thrust, as a hovering drone's would be
-            for k, pose in enumerate((init.leader, init.follower)):
+            for k, pose in enumerate(poses):
                 if pose.position[2] > floor_z:
                     self.data.act[self._act_index[k * ROTORS:(k + 1) * ROTORS]] = \
                         self.scenario.quadrotor.hover_thrust / ROTORS
@@ -150,8 +155,8 @@ class FlexRigSim:
         return DroneState(qpos[:3].copy(), qpos[3:].copy(), qvel[:3].copy(), qvel[3:].copy())
 
     def states(self) -> tuple[np.ndarray, np.ndarray]:
-        """Both drones at once: qpos rows (2, 7) = position, quaternion and qvel rows (2, 6) =
-        world velocity, body rates, in AGENTS order (fresh arrays)."""
+        """Every drone at once: qpos rows (n, 7) = position, quaternion and qvel rows (n, 6) =
+        world velocity, body rates, in agent order (fresh arrays)."""
         return self.data.qpos[self.qpos_index], self.data.qvel[self.qvel_index]
 
     @property
@@ -159,7 +164,7 @@ class FlexRigSim:
         return float(self.data.time)
 
     def set_all_rotor_thrusts(self, thrusts: np.ndarray) -> None:
-        """Rotor thrusts (2, 4) of both drones in AGENTS order."""
+        """Rotor thrusts (n, 4) of every drone in agent order."""
         self.data.ctrl[self.ctrl_index] = thrusts.ravel()
 
     def step(self, nstep: int = 1) -> None:
@@ -202,12 +207,17 @@ class FlexRigSim:
         return self.camera_model.distort_image(r.render().copy())
 
     def render_chase(self) -> np.ndarray:
-        """A view from behind and above both drones, looking at their midpoint."""
-        p = [self.data.xpos[self.handles[a].body] for a in AGENTS]
+        """A view from behind and above the drones, looking at their midpoint (of the two farthest apart)."""
+        p = [self.data.xpos[self.handles[a].body] for a in self.agents]
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.lookat[:] = 0.5 * (p[0] + p[1])
-        cam.distance = 3.0 + float(np.linalg.norm(p[0] - p[1]))
+        if len(p) == 2:
+            cam.lookat[:] = 0.5 * (p[0] + p[1])
+            cam.distance = 3.0 + float(np.linalg.norm(p[0] - p[1]))
+        else:
+            lo, hi = np.min(p, axis=0), np.max(p, axis=0)
+            cam.lookat[:] = 0.5 * (lo + hi)
+            cam.distance = 3.0 + float(np.linalg.norm(hi - lo))
         cam.azimuth, cam.elevation = 20.0, -20.0  # behind and to the left, looking along +x
         r = self.renderer
         r.update_scene(self.data, camera=cam)
@@ -231,29 +241,35 @@ class FlexRigSim:
         self._warnings = counts
         q, v = qpos.tolist(), qvel.tolist()
         # A sum is non-finite when any entry is (or when entries are so large that it overflows).
-        flags = 1 if diverged or not math.isfinite(sum(q[0]) + sum(q[1]) + sum(v[0]) + sum(v[1])) else 0
+        flags = 1 if diverged or not math.isfinite(sum(map(sum, q)) + sum(map(sum, v))) else 0
         lo, hi = self.flight_volume
-        for k in range(len(AGENTS)):
+        for k in range(len(q)):
             x, y, z = q[k][:3]
             if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
                 flags |= 2 << k
         return flags
 
     def classify(self, flags: int, qpos: np.ndarray, qvel: np.ndarray) -> dict[str, str | None]:
-        """The failure of each drone (``"diverged"``, ``"collision_with_partner"``, ``"collision_with_world"``,
+        """The failure of each drone (``"diverged"``, ``"collision_with_partner"`` (another drone of the
+        rig: both that touched), ``"collision_with_world"``,
         ``"crash_on_floor"``, ``"out_of_bounds"``, or None) from :meth:`failure_flags`' bits and the
         contacts now; a drone's own contact outranks leaving the volume."""
+        agents = self.agents
         if flags & 1:
-            return {a: "diverged" for a in AGENTS}
-        reasons: list[str | None] = [None] * len(AGENTS)
+            return {a: "diverged" for a in agents}
+        reasons: list[str | None] = [None] * len(agents)
         ncon = self.data.ncon
         if ncon:  # a handful of contacts: plain Python is cheaper than array operations
             own, floor = self._owner_list, self._floor
-            on_floor = [False] * len(AGENTS)
+            on_floor = [False] * len(agents)
+            partners: set[int] = set()
             for g1, g2 in self.data.contact.geom[:ncon].tolist():
                 o1, o2 = own[g1], own[g2]
-                if o1 >= 0 and o2 >= 0:
-                    return {a: "collision_with_partner" for a in AGENTS}
+                if o1 >= 0 and o2 >= 0:  # two drones touched: theirs outranks every other reason
+                    if len(agents) == 2:
+                        return {a: "collision_with_partner" for a in agents}
+                    partners.update((o1, o2))
+                    continue
                 if o1 >= 0:
                     k, other = o1, g2
                 elif o2 >= 0:
@@ -264,14 +280,16 @@ class FlexRigSim:
                     reasons[k] = "collision_with_world"
                 else:
                     on_floor[k] = True
+            for k in partners:
+                reasons[k] = "collision_with_partner"
             q, v = qpos.tolist(), qvel.tolist()
-            for k in range(len(AGENTS)):
+            for k in range(len(agents)):
                 if reasons[k] is None and on_floor[k] and not _gentle(q[k][3:], v[k][:3]):
                     reasons[k] = "crash_on_floor"
-        for k in range(len(AGENTS)):
+        for k in range(len(agents)):
             if reasons[k] is None and flags & (2 << k):
                 reasons[k] = "out_of_bounds"
-        return dict(zip(AGENTS, reasons))
+        return dict(zip(agents, reasons))
 
     # -- pickling: the renderer holds a GL context and is rebuilt on demand -----------------------
     def __getstate__(self) -> dict:

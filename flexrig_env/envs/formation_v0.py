@@ -1,4 +1,4 @@
-"""PettingZoo parallel environment: two camera drones forming a flexible stereo rig.
+"""PettingZoo parallel environment: camera drones (two, or a leader and k followers) forming a flexible stereo rig.
 
 The class docstring is the specification. The plumbing lives beside it: the arguments
 (``config.py``), the accessors and step binding (``base.py``), the layouts (``layout.py``), the
@@ -18,7 +18,6 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.actions import ACTION_SIZE
 from flexrig_env.envs.actuation import ActionType, Actuation
 from flexrig_env.envs.baseline_command import LEADER_ACTION_SIZE, BaselineCommand
@@ -29,9 +28,8 @@ from flexrig_env.disturbances.randomize import Randomization, resolve_randomizat
 from flexrig_env.envs.conditions import EpisodeConditions
 from flexrig_env.envs.description import EnvDescription, PlanBoard
 from flexrig_env.envs.kernel import CompiledStep
-from flexrig_env.envs.layout import BASELINE_OBS_FIELDS, INFO_LAYOUT, STATE_SIZE, observation_layout, \
-    state_bounds
-from flexrig_env.envs.returns import package
+from flexrig_env.envs.layout import BASELINE_OBS_FIELDS, STATE_SIZE, observation_layout, state_bounds
+from flexrig_env.envs.returns import InfoViews, package
 from flexrig_env.envs.rewards import RewardWeights
 from flexrig_env.envs.perception import Perception
 from flexrig_env.formation import Formation
@@ -40,7 +38,6 @@ from flexrig_env.paths import PathEvaluator
 from flexrig_env.scenario import Scenario, resolve_scenario
 
 ObsType = Literal["state", "rgb", "state_rgb"]
-_STATES = slice(INFO_LAYOUT["leader_state"].start, INFO_LAYOUT["follower_state"].stop)  # both drones', in order
 
 
 class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
@@ -59,6 +56,11 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
 
     ``possible_agents = ["leader", "follower"]``. Both act every step (a parallel env). When one
     drone fails, the episode ends for both.
+
+    A scenario with ``followers = k >= 2`` (and a ``[formation]`` table of slots,
+    :mod:`flexrig_env.rig`) flies a rig of ``k + 1`` drones: ``["leader", "follower_1", ...,
+    "follower_k"]``, every one acting every step, the episode ending for all when one fails. What
+    differs from two drones is said under each heading below ("A rig"); two drones are unchanged.
 
     ## Action Space
 
@@ -99,14 +101,21 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     above are unchanged): 34 ``baseline_command``, the baseline the leader commands, and 35
     ``baseline_reference``, the slot's baseline now (m, both within ``baseline_range``).
 
+    A rig: ``Box((41,), float32)`` (:data:`~flexrig_env.envs.layout.RIG_OBS_FIELDS`), the partner's
+    relative pose replaced by two: 13:16 ``leader_relative_position`` and 16:20
+    ``leader_relative_quaternion`` (the leader's own: zeros and (1, 0, 0, 0)), 20:23
+    ``neighbour_relative_position`` and 23:27 ``neighbour_relative_quaternion`` (the nearest other
+    drone, the first of equally near ones), then the reference (27:41) as above; with
+    ``baseline_control=True`` the two baseline entries at 41 and 42.
+
     The bounds are finite: positions within the flight volume plus 1 m, speeds within 30 m/s,
     body rates within 50 rad/s, relative positions within the volume's extent; values beyond are
     clipped (a drone that far out has already ended the episode).
 
     The leader's reference is the scenario's path. The follower's is its slot in the formation:
     ``p_leader(t) + (path(t + h) - path(t)) + offset(t + h)`` with the offset ``Dy`` to the
-    leader's right; its reference velocity is the leader's velocity and its reference yaw the
-    leader's yaw. ``obs_type="rgb"``: the agent's onboard image, ``Box(0, 255, (480, 640, 3),
+    leader's right (in a rig, each follower's own slot); its reference velocity is the leader's
+    velocity and its reference yaw the leader's yaw. ``obs_type="rgb"``: the agent's onboard image, ``Box(0, 255, (480, 640, 3),
     uint8)``, refreshed at the camera rate and held in between. ``obs_type="state_rgb"``:
     ``Dict(state=..., rgb=...)``. The onboard images are also available in every obs_type from
     :meth:`camera_image`.
@@ -123,7 +132,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       sees that the follower camera sees too, by ray casting against ground truth, updated at the
       camera rate); 0 with ``perception=None``.
     - ``safety``: -1 on failure, minus ``1 - d / safe_distance`` when the drones are closer than
-      ``safe_distance``.
+      ``safe_distance`` (a rig: ``d`` to the drone's nearest neighbour).
+    - a rig's ``overlap``: each follower's with the leader's camera; the leader's the largest of them.
     - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 1000, at most 1;
       0 between keyframes) and ``match_overlap`` (RANSAC-verified matches between the two images at
       the last keyframe / detected features, in [0, 1]).
@@ -144,13 +154,14 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
 
     ## Episode End
 
-    Termination (for both agents) when a drone touches a cube or the other drone, hits the floor
+    Termination (for every agent) when a drone touches a cube or another drone, hits the floor
     faster than 0.75 m/s or tilted more than 30 degrees, leaves ``scenario.flight_volume``, or the
     simulation diverges (non-finite state or a MuJoCo warning; MuJoCo's auto-reset is disabled).
     ``infos[agent]["termination_reason"]`` says which (``"partner_terminated"`` for the other
     drone), and ``infos[agent]["failures"]`` gives every drone's own failure (``{"leader": None,
     "follower": "crash_on_floor"}``: the follower ended the episode; both when both failed in the
-    same step). Truncation after ``max_cycles`` steps (default: the scenario's duration).
+    same step; in a rig, two drones that touched both say ``"collision_with_partner"``, the others
+    ``"partner_terminated"``). Truncation after ``max_cycles`` steps (default: the scenario's duration).
 
     ## Formation
 
@@ -168,7 +179,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     The follower is *in formation* within 0.1 m of its slot (the MPC's vision constraints switch on;
     the SfM gate also wants the attitudes within 0.05 rad); the metrics count the formation as
     *reached* once it stays within 0.05 m and 0.05 rad of yaw for 1 s. Both are defined once, in
-    :mod:`flexrig_env.formation`.
+    :mod:`flexrig_env.formation`. A rig: ``env.formation.offset(t, k)`` is follower ``k``'s slot
+    (0: ``follower_1``), ``offsets(t)`` all of them; the baseline is the rig's longest (the leader to
+    the farthest slot), and setting or commanding it stretches every slot in proportion.
 
     Policies are built from ``env.description`` (:class:`~flexrig_env.envs.description.EnvDescription`:
     agents, action type, control rate, drone parameters, path, formation, the plan board the leader's
@@ -180,7 +193,10 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     ``position`` (3,), ``quaternion`` (4,) (w, x, y, z), ``velocity`` (3,), ``angular_velocity``
     (3,), ``euler`` (roll, pitch, yaw), ``reference`` (dict: position, velocity, acceleration,
     yaw), ``partner`` (dict: the other drone's position, quaternion, velocity, angular_velocity), ``reward_terms``, ``termination_reason`` (None while flying), ``failures`` (agent -> its own failure or None), ``overlap``, ``baseline``
-    (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s);
+    (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s). In a
+    rig, ``partner`` is the leader's state (the leader's: its nearest follower's) with its
+    ``agent`` name, ``baseline`` the follower's distance to the leader and ``baseline_reference``
+    its slot's (the leader's: the largest of them);
     with ``baseline_control=True`` also ``baseline_command`` (the commanded baseline, m). With
     ``perception="sfm"`` or ``"predicted"``: ``map`` (the SfM's summary, the prediction's under
     ``map["predicted"]``; with ``"predicted"`` the prediction's: ``predicted_completeness``,
@@ -219,7 +235,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       SfM's outcome predicted at each camera tick without rendering, by ray casting against the
       ground truth and a stereo error model calibrated on real SfM flights
       (:mod:`flexrig_env.perception.predicted`), its map terms in the reward. Neither ``None`` nor
-      ``"predicted"`` computes the geometric overlap (its term is 0).
+      ``"predicted"`` computes the geometric overlap (its term is 0). A rig of more than two drones
+      takes None or ``"geometric"`` (the map pairs two cameras; anything else raises ``ValueError``).
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
@@ -232,14 +249,16 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       observations, rewards, infos, failure checks) runs in a small C library compiled with the
       system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
       step), or in pure Python. ``"auto"`` falls back to Python when there is no compiler;
-      ``"c"`` raises instead. Both agree to rounding, not bit for bit (qpos within 1e-11 m over 500 steps; tested); ``env.step_kernel`` and
+      ``"c"`` raises instead. Both agree to rounding, not bit for bit (qpos within 1e-11 m over 500 steps; tested);
+      a rig of more than two drones has its own library, one per size; ``env.step_kernel`` and
       ``env.step_kernel_status`` say which runs and why.
 
     ## Version History
 
     - v0: initial release. Since added, the defaults unchanged bit for bit: ``baseline_control``,
       ``perception="predicted"``, the prediction beside ``"sfm"``, ``infos[agent]["scene_depth"]``
-      (changed since: only with a map and ``baseline_control=True``, where a baseline is decided on it).
+      (changed since: only with a map and ``baseline_control=True``, where a baseline is decided on it),
+      rigs of more than two drones (``followers`` in the scenario).
     """
 
     metadata = {"name": "flexrig_formation_v0", "render_modes": ["rgb_array"], "render_fps": 100,
@@ -286,19 +305,22 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         self._perception = Perception(self.sim, cfg.perception, cfg.overlap_grid, scene_depth=cfg.baseline_control)
         self.overlap, self._sfm, self._predicted = self._perception.overlap, self._perception.sfm, \
             self._perception.predicted
-        self.obs_layout = observation_layout(cfg.baseline_control)
-        self.possible_agents = list(AGENTS)
+        self.possible_agents = list(self.scenario.agents)
+        n = len(self.possible_agents)
+        self.obs_layout = observation_layout(cfg.baseline_control, n)
         self.agents: list[str] = []
-        self._obs_low, self._obs_high = state_bounds(self.scenario.flight_volume)
+        self._views = InfoViews(self.scenario.agents)
+        self._obs_low, self._obs_high = state_bounds(self.scenario.flight_volume, n)
         self._observation_spaces = {a: self._make_observation_space() for a in self.possible_agents}
-        sizes = {"leader": LEADER_ACTION_SIZE if cfg.baseline_control else ACTION_SIZE, "follower": ACTION_SIZE}
+        sizes = {a: LEADER_ACTION_SIZE if cfg.baseline_control and a == "leader" else ACTION_SIZE
+                 for a in self.possible_agents}
         self._action_spaces = {a: spaces.Box(-1.0, 1.0, (sizes[a],), np.float32) for a in self.possible_agents}
-        self.state_space = spaces.Box(-np.inf, np.inf, (26,), np.float32)
+        self.state_space = spaces.Box(-np.inf, np.inf, (13 * n,), np.float32)
         self._np_random: np.random.Generator | None = None
         self._np_random_seed: int | None = None
         self._steps = 0
         self._started = False
-        self._failures: dict[str, str | None] = dict.fromkeys(AGENTS)
+        self._failures: dict[str, str | None] = dict.fromkeys(self.possible_agents)
         self._images: dict[str, np.ndarray] = {}
         self._image_tick = -1
         self._path = PathEvaluator(self.scenario)
@@ -376,7 +398,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         sim = self.sim
         failed = False
         if flags or sim.data.ncon:
-            rows = info[_STATES].reshape(2, STATE_SIZE)
+            rows = info[self._views.positions].reshape(len(self.possible_agents), STATE_SIZE)
             failures = sim.classify(flags, rows[:, :7], rows[:, 7:])  # qpos (position, quaternion), qvel
             failed = any(r is not None for r in failures.values())
         if failed:
@@ -395,19 +417,19 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
         """The state observations (2, 34) float32, the info vector (``layout.INFO_LAYOUT``) and the
         failure flags, all fresh, by the compiled kernel or by the same arithmetic in Python."""
-        return self._stepper.observe(self._perception.overlap_value, self.reward_weights, self.safe_distance)
+        return self._stepper.observe(self._perception.overlaps, self.reward_weights, self.safe_distance)
 
     def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
         command = self.baseline_command
         terms, map_info = self._perception.returns()
-        if command is not None:  # both drones observe the command and the slot's baseline after their 34
-            wide = np.empty((2, state_obs.shape[1] + 2), dtype=np.float32)
+        if command is not None:  # every drone observes the command and the slot's baseline after its state
+            wide = np.empty((state_obs.shape[0], state_obs.shape[1] + 2), dtype=np.float32)
             wide[:, :-2] = state_obs
             wide[:, -2:] = command.observed(self.sim.time)
             state_obs = wide
         obs, rewards, infos = package(state_obs, info, reasons, self._failures, obs_type=self.obs_type, images=self._images,
-                       heading=self._path.heading, overlap=self._perception.overlap_value, weights=self.reward_weights,
-                       map_terms=terms, map_info=map_info, time=self.sim.time)
+                       heading=self._path.heading, overlap=self._perception.overlaps, weights=self.reward_weights,
+                       map_terms=terms, map_info=map_info, time=self.sim.time, views=self._views)
         if command is not None:
             for agent in infos:
                 infos[agent]["baseline_command"] = command.target

@@ -68,6 +68,9 @@ class FollowerEnv(_View):
     def __init__(self, leader_policy: Any = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         par = self.parallel_env
+        if len(par.possible_agents) != 2:
+            raise ValueError(f"FollowerEnv flies the follower of two drones; this scenario's rig has "
+                             f"{len(par.possible_agents)} ({par.possible_agents}): use PairEnv or the parallel env")
         if leader_policy is None:
             leader_policy = ReferenceController
         if isinstance(leader_policy, type) or not hasattr(leader_policy, "act"):
@@ -95,21 +98,22 @@ class FollowerEnv(_View):
 
 
 class PairEnv(_View):
-    """Both drones under one learner.
+    """Both drones (every drone of a rig) under one learner.
 
     ## Action Space
 
     ``Box(-1, 1, (8,), float32)``: the leader's four action entries, then the follower's (each as in
     the parallel env); ``(9,)`` with ``baseline_control=True`` (the leader's five, then the follower's four).
+    A rig: four per drone, in ``possible_agents`` order.
 
     ## Observation Space
 
     With ``obs_type="state"``: ``Box((68,), float32)``, the leader's observation then the
-    follower's. Otherwise a ``Dict`` with keys ``"leader"`` and ``"follower"``.
+    follower's (a rig: every drone's 41, in order). Otherwise a ``Dict`` keyed by agent.
 
     ## Rewards
 
-    The sum of both agents' rewards. ``info`` holds ``"leader"`` and ``"follower"`` (their infos).
+    The sum of the agents' rewards. ``info`` holds each agent's info under its name.
     """
 
     def __init__(self, **kwargs: Any) -> None:

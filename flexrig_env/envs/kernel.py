@@ -20,9 +20,11 @@ import numpy as np
 
 import mujoco
 
-from flexrig_env.envs.actions import fast_pair, validate_actions
-from flexrig_env.envs.layout import AGENTS_N, INFO_SIZE, OBS_SIZE, REF_LAYOUT, REF_SIZE, REFERENCE_HORIZONS, c_defines
+from flexrig_env.envs.actions import fast_pair, fast_rows, validate_actions
+from flexrig_env.envs.layout import (AGENTS_N, INFO_SIZE, OBS_SIZE, REF_LAYOUT, REF_SIZE, REFERENCE_HORIZONS, c_defines,
+                                     info_fields, obs_fields)
 from flexrig_env.native import load_c_library
+from flexrig_env.rig import MAX_FOLLOWERS, agent_names
 
 SOURCE = Path(__file__).with_name("step_kernel.c")
 OBS_N, INFO_N, REF_COLS, HORIZONS_N = OBS_SIZE, INFO_SIZE, REF_SIZE, len(REFERENCE_HORIZONS)
@@ -32,49 +34,68 @@ MAX_WARNINGS = 8
 ACTION_CODES = {"thrust_torque": 0, "rotor_speeds": 1, "thrust_rates": 2}
 
 
-class FrConfig(ctypes.Structure):
-    """Mirror of ``FrConfig`` in step_kernel.c (the size is checked against the library's)."""
-
-    _fields_ = [
+def _config_fields(n: int) -> list[tuple[str, type]]:
+    """``FrConfig``'s fields for a rig of ``n`` drones (the pair's: :class:`FrConfig`)."""
+    obs_n = sum(size for _, size in obs_fields(n))
+    info_n = sum(size for _, size in info_fields(agent_names(n - 1)))
+    return [
         ("qpos", ctypes.c_void_p), ("qvel", ctypes.c_void_p), ("ctrl", ctypes.c_void_p),
         ("warnings", ctypes.c_void_p), ("warning_stride", ctypes.c_long), ("nwarn", ctypes.c_int),
         ("warning_index", ctypes.c_int * MAX_WARNINGS), ("warning_last", ctypes.c_int * MAX_WARNINGS),
-        ("qadr", ctypes.c_int * AGENTS_N), ("vadr", ctypes.c_int * AGENTS_N), ("cadr", ctypes.c_int * (AGENTS_N * 4)),
-        ("action_type", ctypes.c_int), ("actions", ctypes.c_double * (AGENTS_N * 4)),
+        ("qadr", ctypes.c_int * n), ("vadr", ctypes.c_int * n), ("cadr", ctypes.c_int * (n * 4)),
+        ("action_type", ctypes.c_int), ("actions", ctypes.c_double * (n * 4)),
         ("W", ctypes.c_double * 16), ("c", ctypes.c_double * 4), ("fmax", ctypes.c_double),
         ("omega_max", ctypes.c_double), ("thrust_coefficient", ctypes.c_double),
         ("u_lo", ctypes.c_double), ("u_hi", ctypes.c_double), ("inertia", ctypes.c_double * 3),
         ("rate_gain", ctypes.c_double), ("max_rate", ctypes.c_double), ("mixer_inv", ctypes.c_double * 16),
-        ("obs_lo", ctypes.c_float * OBS_N), ("obs_hi", ctypes.c_float * OBS_N),
+        ("obs_lo", ctypes.c_float * obs_n), ("obs_hi", ctypes.c_float * obs_n),
         ("heading", ctypes.c_double), ("heading_quat", ctypes.c_double * 4), ("lateral", ctypes.c_double * 3),
         ("vol_lo", ctypes.c_double * 3), ("vol_hi", ctypes.c_double * 3),
         ("formation_scale", ctypes.c_double), ("attitude_scale", ctypes.c_double),
         ("safe_distance", ctypes.c_double), ("weights", ctypes.c_double * 4),
-        ("obs", ctypes.c_float * (AGENTS_N * OBS_N)), ("info", ctypes.c_double * INFO_N),
+        ("obs", ctypes.c_float * (n * obs_n)), ("info", ctypes.c_double * info_n),
+        ("slots", ctypes.c_double * (n * 3)), ("overlaps", ctypes.c_double * n),
     ]
 
 
-_LIBRARY: tuple[ctypes.PyDLL | None, str] | None = None
+class FrConfig(ctypes.Structure):
+    """Mirror of ``FrConfig`` in step_kernel.c for two drones (the size is checked against the library's)."""
+
+    _fields_ = _config_fields(AGENTS_N)
 
 
-def load_library() -> tuple[ctypes.PyDLL | None, str]:
-    """The compiled kernel (built and cached on first use) and a status line; (None, reason) when
-    it cannot be built or loaded. Once per process."""
-    global _LIBRARY
-    if _LIBRARY is None:
-        _LIBRARY = _build()
-    return _LIBRARY
+def config_class(n: int) -> type[ctypes.Structure]:
+    """The ``FrConfig`` mirror of a rig of ``n`` drones."""
+    if n == AGENTS_N:
+        return FrConfig
+    return _CONFIGS.setdefault(n, type(f"FrConfig{n}", (ctypes.Structure,), {"_fields_": _config_fields(n)}))
 
 
-def _build() -> tuple[ctypes.PyDLL | None, str]:
+_CONFIGS: dict[int, type[ctypes.Structure]] = {}
+
+
+_LIBRARIES: dict[int, tuple[ctypes.PyDLL | None, str]] = {}
+
+
+def load_library(n: int = AGENTS_N) -> tuple[ctypes.PyDLL | None, str]:
+    """The compiled kernel of a rig of ``n`` drones (built and cached on first use; one library per
+    size) and a status line; (None, reason) when it cannot be built or loaded. Once per process and size."""
+    if not 2 <= n <= MAX_FOLLOWERS + 1:
+        raise ValueError(f"the step kernel flies 2 to {MAX_FOLLOWERS + 1} drones, not {n}")
+    if n not in _LIBRARIES:
+        _LIBRARIES[n] = _build(n)
+    return _LIBRARIES[n]
+
+
+def _build(n: int) -> tuple[ctypes.PyDLL | None, str]:
     # IEEE arithmetic, as Python's; the layouts' offsets as macros
-    lib, status = load_c_library(SOURCE, "kernel", ["-O2", "-fno-fast-math", *c_defines()])
+    lib, status = load_c_library(SOURCE, "kernel", ["-O2", "-fno-fast-math", *c_defines(n)])
     if lib is None:
         return None, status
-    mismatch = config_mismatch(lib)
+    mismatch = config_mismatch(lib, n)
     if mismatch is not None:
         return None, f"unavailable: the library does not match FrConfig: {mismatch} ({status})"
-    ptr = ctypes.POINTER(FrConfig)
+    ptr = ctypes.POINTER(config_class(n))
     lib.fr_actuate.argtypes, lib.fr_actuate.restype = [ptr], ctypes.c_int
     lib.fr_sync_warnings.argtypes, lib.fr_sync_warnings.restype = [ptr], None
     lib.fr_observe.argtypes, lib.fr_observe.restype = [ptr, ctypes.c_void_p, ctypes.c_double], ctypes.c_int
@@ -86,9 +107,10 @@ def _build() -> tuple[ctypes.PyDLL | None, str]:
     return lib, status
 
 
-def config_mismatch(lib: ctypes.PyDLL) -> str | None:
-    """Where the library's FrConfig differs from the ctypes mirror (its size, then every field's
-    offset, in declaration order), or None."""
+def config_mismatch(lib: ctypes.PyDLL, n: int = AGENTS_N) -> str | None:
+    """Where the library's FrConfig differs from the ctypes mirror of a rig of ``n`` drones (its
+    size, then every field's offset, in declaration order), or None."""
+    FrConfig = config_class(n)  # the mirror's name, as in the C source
     lib.fr_config_size.restype = ctypes.c_long
     lib.fr_config_offset.restype, lib.fr_config_offset.argtypes = ctypes.c_long, [ctypes.c_int]
     if lib.fr_config_size() != ctypes.sizeof(FrConfig):
@@ -109,18 +131,21 @@ class StepKernel:
     """The kernel bound to one simulation: pointers into its MjData, the actuation's and the
     observation's constants. It does not pickle (the env rebinds one after unpickling).
 
-    ``actions`` (2, 4) is where the env stages the raw actions; :meth:`actuate` clips them in place
-    and writes the rotor thrusts. ``obs`` (2, 34) float32 and ``info`` (58,) are the outputs of
-    :meth:`observe` (overwritten by the next call: copy what is kept).
+    ``actions`` (n, 4) is where the env stages the raw actions; :meth:`actuate` clips them in place
+    and writes the rotor thrusts. ``obs`` (n, 34) float32 ((n, 41) for a rig of more than two) and
+    ``info`` (58,) for two drones are the outputs of :meth:`observe` (overwritten by the next call:
+    copy what is kept). A rig's kernel also holds each follower's slot per metre of baseline
+    (``slots``, from the formation) and each drone's overlap term (``overlaps``, set before observing).
     """
 
     def __init__(self, lib: ctypes.PyDLL, sim, actuation, obs_low: np.ndarray, obs_high: np.ndarray,
                  heading: float, lateral: np.ndarray, scales: tuple[float, float]) -> None:
-        """``sim``: the FlexRigSim; ``actuation``: its Actuation; ``obs_low``/``obs_high``: the state
-        observation's bounds; ``heading``: the path's yaw; ``lateral``: the unit vector to the
+        """``sim``: the FlexRigSim; ``actuation``: its Actuation; ``obs_low``/``obs_high``: one drone's
+        state observation's bounds; ``heading``: the path's yaw; ``lateral``: the unit vector to the
         follower's slot; ``scales``: the formation and attitude terms' scales (m, rad)."""
         self.lib = lib
-        cf = self.config = FrConfig()
+        self.n = n = len(sim.agents)
+        cf = self.config = config_class(n)()
         data = sim.data
         self._data = data  # keeps the buffers the pointers point into alive
         for name in ("qpos", "qvel", "ctrl"):
@@ -132,7 +157,7 @@ class StepKernel:
         cf.nwarn = len(idx)
         cf.warning_index[:len(idx)] = idx
         model = sim.model
-        for k in range(AGENTS_N):
+        for k in range(n):
             cf.qadr[k], cf.vadr[k] = sim.qpos_index[k][0], sim.qvel_index[k][0]
             if list(sim.qpos_index[k]) != list(range(cf.qadr[k], cf.qadr[k] + 7)) or \
                     list(sim.qvel_index[k]) != list(range(cf.vadr[k], cf.vadr[k] + 6)):
@@ -159,9 +184,11 @@ class StepKernel:
         (cf.vol_lo[:], cf.vol_hi[:]) = [list(v) for v in sim.flight_volume]
         cf.formation_scale, cf.attitude_scale = scales
         self._ptr = ctypes.pointer(cf)
-        self.actions = np.frombuffer(cf.actions, dtype=np.float64).reshape(AGENTS_N, 4)
-        self.obs = np.frombuffer(cf.obs, dtype=np.float32).reshape(AGENTS_N, OBS_N)
+        self.actions = np.frombuffer(cf.actions, dtype=np.float64).reshape(n, 4)
+        self.obs = np.frombuffer(cf.obs, dtype=np.float32).reshape(n, len(obs_low))
         self.info = np.frombuffer(cf.info, dtype=np.float64)
+        self.slots = np.frombuffer(cf.slots, dtype=np.float64).reshape(n, 3)
+        self.overlaps = np.frombuffer(cf.overlaps, dtype=np.float64)
         self._actuate = lib.fr_actuate
         self._observe = lib.fr_observe
 
@@ -310,14 +337,14 @@ class CompiledStep:
         self._rewards = (w, safe_distance)  # a user may replace them mid-episode
 
     def advance(self, actions, agents: list[str]) -> None:
-        """Stage both actions and write the thrusts (raising on bad input with nothing written), then
+        """Stage every action and write the thrusts (raising on bad input with nothing written), then
         step the physics."""
         kernel, sim = self.kernel, self.sim
-        pair = fast_pair(actions, agents)
+        pair = fast_pair(actions, agents) if kernel.n == 2 else fast_rows(actions, agents)
         staged = kernel.actions
         if pair is not None:  # the common case: the kernel checks finiteness itself
-            staged[0] = pair[0]
-            staged[1] = pair[1]
+            for k, row in enumerate(pair):
+                staged[k] = row
         if pair is None or not kernel.actuate():
             staged[:] = validate_actions(actions, agents)  # raises with the reason
             if not kernel.actuate():
@@ -336,5 +363,8 @@ class CompiledStep:
         if self._rewards[0] is not weights or self._rewards[1] != safe_distance:
             self._configure(weights, safe_distance)
         kernel = self.kernel
+        if type(overlap) is list:  # a rig: each drone's
+            kernel.overlaps[:] = overlap
+            overlap = 0.0
         flags = kernel.observe(self.table.address(self.sim.data.time), overlap)
         return kernel.obs.copy(), kernel.info.copy(), flags

@@ -39,6 +39,14 @@ class Perception:
         self.scene_depth = SceneDepth(sim.model, camera) if self.predicted is not None and scene_depth else None
         self.overlap_value = 0.0
         self.depth: dict[str, float] = {}
+        # a rig of more than two drones: each follower's overlap is with the leader's camera, the
+        # leader's the largest of them
+        self.rig_overlaps = [0.0] * len(sim.agents) if len(sim.agents) > 2 else None
+
+    @property
+    def overlaps(self) -> float | list[float]:
+        """The overlap term: one for two drones, each drone's for a larger rig."""
+        return self.overlap_value if self.rig_overlaps is None else self.rig_overlaps
 
     @property
     def needs_images(self) -> bool:
@@ -61,7 +69,12 @@ class Perception:
         """One camera tick: ``kernel`` casts the overlap when compiled (else the Python overlap does);
         ``offset``: the follower's slot from the leader now; ``images``: the frames just rendered
         (with SfM); ``rng``: the env's generator (the odometry noise)."""
-        if self.overlap is not None:
+        if self.overlap is not None and self.rig_overlaps is not None:
+            leader = sim.camera_pose("leader")
+            each = [self.overlap.fraction(sim.data, leader, sim.camera_pose(a)) for a in sim.agents[1:]]
+            self.rig_overlaps = [max(each), *each]
+            self.overlap_value = max(each)
+        elif self.overlap is not None:
             self.overlap_value = kernel.overlap_fraction() if kernel is not None else self.overlap.fraction(
                 sim.data, sim.camera_pose("leader"), sim.camera_pose("follower"))
         if self.predicted is None:

@@ -14,23 +14,27 @@
 #if !defined(FR_INFO) || !defined(FR_OBS) || !defined(FR_REF_COLS) || !defined(FR_STATE)
 #error "compile with the layout macros of flexrig_env.envs.layout.c_defines()"
 #endif
-/* What the loops below take for granted of the layouts. */
-#if FR_AGENTS != 2
-#error "the kernel flies two drones"
+/* What the loops below take for granted of the layouts. Two drones (the pair's layouts, every
+ * field by name) or a rig of up to 8 (one library per size: the info vector's per-drone blocks
+ * by where the first drone's begins, the drones side by side in each). */
+#if FR_AGENTS < 2 || FR_AGENTS > 8
+#error "the kernel flies 2 to 8 drones"
 #endif
 #if FR_STATE_QUATERNION != FR_STATE_POSITION + 3 || FR_STATE_ANGULAR_VELOCITY != FR_STATE_VELOCITY + 3
 #error "a drone's state: position and quaternion (qpos), velocity and body rates (qvel), each contiguous"
 #endif
+#if FR_AGENTS == 2
 #if FR_INFO_FOLLOWER_EULER != FR_INFO_LEADER_EULER + 3 || FR_INFO_FOLLOWER_REWARD != FR_INFO_LEADER_REWARD + 1
 #error "the drones' euler angles and rewards side by side"
 #endif
-
-#define FR_MAX_WARNINGS 8
 /* A drone's block in the info vector, and its reward terms. */
 #define STATE_AT(k) ((k) == 0 ? FR_INFO_LEADER_STATE : FR_INFO_FOLLOWER_STATE)
 #define FORMATION_AT(k) ((k) == 0 ? FR_INFO_LEADER_FORMATION : FR_INFO_FOLLOWER_FORMATION)
 #define ATTITUDE_AT(k) ((k) == 0 ? FR_INFO_LEADER_ATTITUDE : FR_INFO_FOLLOWER_ATTITUDE)
 #define PROXIMITY_AT(k) ((k) == 0 ? FR_INFO_LEADER_PROXIMITY : FR_INFO_FOLLOWER_PROXIMITY)
+#endif
+
+#define FR_MAX_WARNINGS 8
 
 typedef struct {
     double *qpos, *qvel, *ctrl;
@@ -51,6 +55,8 @@ typedef struct {
     double formation_scale, attitude_scale, safe_distance, weights[4];
     float obs[FR_AGENTS * FR_OBS];
     double info[FR_INFO];
+    double slots[FR_AGENTS * 3]; /* a rig: each follower's slot per metre of baseline (world), from row 0 */
+    double overlaps[FR_AGENTS];  /* a rig: each drone's overlap term */
 } FrConfig;
 
 #include <stddef.h>
@@ -71,7 +77,8 @@ long fr_config_offset(int i) {
         offsetof(FrConfig, obs_hi), offsetof(FrConfig, heading), offsetof(FrConfig, heading_quat),
         offsetof(FrConfig, lateral), offsetof(FrConfig, vol_lo), offsetof(FrConfig, vol_hi),
         offsetof(FrConfig, formation_scale), offsetof(FrConfig, attitude_scale), offsetof(FrConfig, safe_distance),
-        offsetof(FrConfig, weights), offsetof(FrConfig, obs), offsetof(FrConfig, info),
+        offsetof(FrConfig, weights), offsetof(FrConfig, obs), offsetof(FrConfig, info), offsetof(FrConfig, slots),
+        offsetof(FrConfig, overlaps),
     };
     return i >= 0 && i < (int)(sizeof offsets / sizeof offsets[0]) ? offsets[i] : -1;
 }
@@ -138,27 +145,58 @@ static double dist3(const double *a, const double *b) {
 
 static double sq(double x) { return x * x; }
 
-/* Observations, reward terms and infos of both drones from the state now and ``ref``, this step's
- * reference row. Returns failure flags: 1 diverged (a MuJoCo warning counter rose or the state is
- * not finite), 2 the leader and 4 the follower outside the flight volume. */
-int fr_observe(FrConfig *cf, const double *ref, double overlap) {
-    double *inf = cf->info;
+/* 1 when a MuJoCo warning counter rose since the last call (counters only grow), else 0. */
+static int warning_flags(FrConfig *cf) {
     int flags = 0;
     for (int i = 0; i < cf->nwarn; i++) {
         int n = cf->warnings[cf->warning_stride * cf->warning_index[i]];
         if (n != cf->warning_last[i]) flags |= 1;
         cf->warning_last[i] = n;
     }
+    return flags;
+}
+
+/* Drone k's state into s (qpos then qvel) and its angles into e; flags: 1 not finite, 2 << k
+ * outside the flight volume. */
+static int read_state(FrConfig *cf, int k, double *s, double *e) {
+    int flags = 0;
+    for (int j = 0; j < 7; j++) s[FR_STATE_POSITION + j] = cf->qpos[cf->qadr[k] + j];
+    for (int j = 0; j < 6; j++) s[FR_STATE_VELOCITY + j] = cf->qvel[cf->vadr[k] + j];
+    for (int j = 0; j < FR_STATE; j++)
+        if (!isfinite(s[j])) flags |= 1;
+    for (int j = 0; j < 3; j++)
+        if (!(cf->vol_lo[j] <= s[FR_STATE_POSITION + j] && s[FR_STATE_POSITION + j] <= cf->vol_hi[j]))
+            flags |= 2 << k;
+    euler(s + FR_STATE_QUATERNION, e);
+    return flags;
+}
+
+/* q* (x) qo into r. */
+static void conj_mul(const double *q, const double *qo, double *r) {
+    double aw = q[0], ax = -q[1], ay = -q[2], az = -q[3];
+    r[0] = aw * qo[0] - ax * qo[1] - ay * qo[2] - az * qo[3];
+    r[1] = aw * qo[1] + ax * qo[0] + ay * qo[3] - az * qo[2];
+    r[2] = aw * qo[2] - ax * qo[3] + ay * qo[0] + az * qo[1];
+    r[3] = aw * qo[3] + ax * qo[2] - ay * qo[1] + az * qo[0];
+}
+
+/* One drone's observation row, clipped into the bounds, as float32 into out. */
+static void store_row(FrConfig *cf, const double *row, float *out) {
+    for (int j = 0; j < FR_OBS; j++) {
+        float v = (float)row[j];
+        out[j] = v < cf->obs_lo[j] ? cf->obs_lo[j] : (v > cf->obs_hi[j] ? cf->obs_hi[j] : v);
+    }
+}
+
+#if FR_AGENTS == 2
+/* Observations, reward terms and infos of both drones from the state now and ``ref``, this step's
+ * reference row. Returns failure flags: 1 diverged (a MuJoCo warning counter rose or the state is
+ * not finite), 2 the leader and 4 the follower outside the flight volume. */
+int fr_observe(FrConfig *cf, const double *ref, double overlap) {
+    double *inf = cf->info;
+    int flags = warning_flags(cf);
     for (int k = 0; k < FR_AGENTS; k++) {
-        double *s = inf + STATE_AT(k);
-        for (int j = 0; j < 7; j++) s[FR_STATE_POSITION + j] = cf->qpos[cf->qadr[k] + j];
-        for (int j = 0; j < 6; j++) s[FR_STATE_VELOCITY + j] = cf->qvel[cf->vadr[k] + j];
-        for (int j = 0; j < FR_STATE; j++)
-            if (!isfinite(s[j])) flags |= 1;
-        for (int j = 0; j < 3; j++)
-            if (!(cf->vol_lo[j] <= s[FR_STATE_POSITION + j] && s[FR_STATE_POSITION + j] <= cf->vol_hi[j]))
-                flags |= 2 << k;
-        euler(s + FR_STATE_QUATERNION, inf + FR_INFO_LEADER_EULER + 3 * k);
+        flags |= read_state(cf, k, inf + STATE_AT(k), inf + FR_INFO_LEADER_EULER + 3 * k);
     }
     const double *lead = inf + FR_INFO_LEADER_STATE, *fol = inf + FR_INFO_FOLLOWER_STATE;
     const double *lp = lead + FR_STATE_POSITION, *lq = lead + FR_STATE_QUATERNION, *lv = lead + FR_STATE_VELOCITY;
@@ -195,23 +233,13 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
             row[FR_OBS_REFERENCE_VELOCITY + j] = rvel[j];
         }
         for (int j = 0; j < 4; j++) row[FR_OBS_QUATERNION + j] = q[j];
-        /* q* (x) qo */
-        double aw = q[0], ax = -q[1], ay = -q[2], az = -q[3];
-        double *rq = row + FR_OBS_PARTNER_RELATIVE_QUATERNION;
-        rq[0] = aw * qo[0] - ax * qo[1] - ay * qo[2] - az * qo[3];
-        rq[1] = aw * qo[1] + ax * qo[0] + ay * qo[3] - az * qo[2];
-        rq[2] = aw * qo[2] - ax * qo[3] + ay * qo[0] + az * qo[1];
-        rq[3] = aw * qo[3] + ax * qo[2] - ay * qo[1] + az * qo[0];
+        conj_mul(q, qo, row + FR_OBS_PARTNER_RELATIVE_QUATERNION);
         for (int h = 0; h < FR_HORIZONS; h++)
             for (int j = 0; j < 3; j++)
                 row[FR_OBS_REFERENCE_RELATIVE_POSITION + 3 * h + j] = rf[3 * h + j] - s[FR_STATE_POSITION + j];
         row[FR_OBS_REFERENCE_YAW] = cos(ryaw);
         row[FR_OBS_REFERENCE_YAW + 1] = sin(ryaw);
-        float *out = cf->obs + FR_OBS * k;
-        for (int j = 0; j < FR_OBS; j++) {
-            float v = (float)row[j];
-            out[j] = v < cf->obs_lo[j] ? cf->obs_lo[j] : (v > cf->obs_hi[j] ? cf->obs_hi[j] : v);
-        }
+        store_row(cf, row, cf->obs + FR_OBS * k);
     }
 
     const double *hq = cf->heading_quat;
@@ -234,6 +262,98 @@ int fr_observe(FrConfig *cf, const double *ref, double overlap) {
     inf[FR_INFO_BASELINE] = dys[0];
     return flags;
 }
+#else
+/* A rig of FR_AGENTS drones (flexrig_env.envs.rig_step in Python): every follower's reference is its
+ * slot, every drone observes the leader's relative pose and its nearest neighbour's, and its safety
+ * term reads that neighbour's distance; each drone's overlap term is in cf->overlaps. Flags as the
+ * pair's, 2 << k for drone k outside the flight volume. */
+int fr_observe(FrConfig *cf, const double *ref, double overlap) {
+    (void)overlap;
+    double *inf = cf->info;
+    int flags = warning_flags(cf);
+    const double *st[FR_AGENTS];
+    for (int k = 0; k < FR_AGENTS; k++) {
+        flags |= read_state(cf, k, inf + FR_INFO_STATES + FR_STATE * k, inf + FR_INFO_EULERS + 3 * k);
+        st[k] = inf + FR_INFO_STATES + FR_STATE * k;
+    }
+    const double *lp = st[0] + FR_STATE_POSITION, *lq = st[0] + FR_STATE_QUATERNION, *lv = st[0] + FR_STATE_VELOCITY;
+    const double *path = ref + FR_REF_PATH_POSITION, *path_vel = ref + FR_REF_PATH_VELOCITY;
+    const double *path_acc = ref + FR_REF_PATH_ACCELERATION, *dys = ref + FR_REF_BASELINE;
+    double leader_yaw = inf[FR_INFO_EULERS + 2];
+    double refs[FR_HORIZONS][FR_AGENTS][3];
+    for (int h = 0; h < FR_HORIZONS; h++)
+        for (int j = 0; j < 3; j++) {
+            refs[h][0][j] = path[3 * h + j];
+            for (int k = 1; k < FR_AGENTS; k++)
+                refs[h][k][j] = (lp[j] + (path[3 * h + j] - path[j])) + dys[h] * cf->slots[3 * (k - 1) + j];
+        }
+    for (int j = 0; j < 3; j++) {
+        inf[FR_INFO_LEADER_REFERENCE_POSITION + j] = refs[0][0][j];
+        inf[FR_INFO_PATH_VELOCITY + j] = path_vel[j];
+        for (int k = 1; k < FR_AGENTS; k++) inf[FR_INFO_REFERENCES + 3 * (k - 1) + j] = refs[0][k][j];
+        inf[FR_INFO_LEADER_VELOCITY + j] = lv[j];
+        inf[FR_INFO_PATH_ACCELERATION + j] = path_acc[j];
+    }
+    int nearest[FR_AGENTS];
+    double gap[FR_AGENTS];
+    for (int k = 0; k < FR_AGENTS; k++) { /* the first of equally near drones, as NumPy's argmin */
+        gap[k] = INFINITY;
+        nearest[k] = k == 0 ? 1 : 0;
+        for (int j = 0; j < FR_AGENTS; j++) {
+            if (j == k) continue;
+            double d = dist3(st[k] + FR_STATE_POSITION, st[j] + FR_STATE_POSITION);
+            if (d < gap[k]) gap[k] = d, nearest[k] = j;
+        }
+    }
+    const double *hq = cf->heading_quat;
+    for (int k = 0; k < FR_AGENTS; k++) {
+        const double *s = st[k], *p = s + FR_STATE_POSITION, *q = s + FR_STATE_QUATERNION;
+        const double *o = st[nearest[k]];
+        double row[FR_OBS];
+        for (int j = 0; j < 3; j++) {
+            row[FR_OBS_POSITION + j] = p[j];
+            row[FR_OBS_VELOCITY + j] = s[FR_STATE_VELOCITY + j];
+            row[FR_OBS_ANGULAR_VELOCITY + j] = s[FR_STATE_ANGULAR_VELOCITY + j];
+            row[FR_OBS_LEADER_RELATIVE_POSITION + j] = lp[j] - p[j];
+            row[FR_OBS_NEIGHBOUR_RELATIVE_POSITION + j] = o[FR_STATE_POSITION + j] - p[j];
+            row[FR_OBS_REFERENCE_VELOCITY + j] = k == 0 ? path_vel[j] : lv[j];
+        }
+        for (int j = 0; j < 4; j++) row[FR_OBS_QUATERNION + j] = q[j];
+        if (k == 0) {
+            double *r = row + FR_OBS_LEADER_RELATIVE_QUATERNION;
+            r[0] = 1.0, r[1] = r[2] = r[3] = 0.0;
+        } else {
+            conj_mul(q, lq, row + FR_OBS_LEADER_RELATIVE_QUATERNION);
+        }
+        conj_mul(q, o + FR_STATE_QUATERNION, row + FR_OBS_NEIGHBOUR_RELATIVE_QUATERNION);
+        for (int h = 0; h < FR_HORIZONS; h++)
+            for (int j = 0; j < 3; j++) row[FR_OBS_REFERENCE_RELATIVE_POSITION + 3 * h + j] = refs[h][k][j] - p[j];
+        double ryaw = k == 0 ? cf->heading : leader_yaw;
+        row[FR_OBS_REFERENCE_YAW] = cos(ryaw);
+        row[FR_OBS_REFERENCE_YAW + 1] = sin(ryaw);
+        store_row(cf, row, cf->obs + FR_OBS * k);
+
+        const double *rq = k == 0 ? hq : lq;
+        double cos_half = fabs(q[0] * rq[0] + q[1] * rq[1] + q[2] * rq[2] + q[3] * rq[3]);
+        double formation = exp(-sq(dist3(p, refs[0][k]) / cf->formation_scale));
+        double attitude = exp(-sq(2.0 * acos(fmin(1.0, cos_half)) / cf->attitude_scale));
+        double proximity = cf->safe_distance > 0 ? fmax(0.0, 1.0 - gap[k] / cf->safe_distance) : 0.0;
+        inf[FR_INFO_TERMS + 3 * k] = formation;
+        inf[FR_INFO_TERMS + 3 * k + 1] = attitude;
+        inf[FR_INFO_TERMS + 3 * k + 2] = -proximity;
+        inf[FR_INFO_REWARDS + k] = cf->weights[0] * formation + cf->weights[1] * attitude
+                                   + cf->weights[2] * cf->overlaps[k] + cf->weights[3] * -proximity;
+        if (k > 0) {
+            inf[FR_INFO_DISTANCES + k - 1] = dist3(p, lp);
+            double slot[3] = {dys[0] * cf->slots[3 * (k - 1)], dys[0] * cf->slots[3 * (k - 1) + 1],
+                              dys[0] * cf->slots[3 * (k - 1) + 2]};
+            inf[FR_INFO_SLOTS + k - 1] = sqrt(slot[0] * slot[0] + slot[1] * slot[1] + slot[2] * slot[2]);
+        }
+    }
+    inf[FR_INFO_LEADER_YAW] = leader_yaw;
+    return flags;
+}
+#endif
 
 /* -- the geometric overlap's arithmetic (flexrig_env.perception.overlap in Python) ---------------
  * Camera rotations come from MuJoCo's cam_xmat (x right, y up, z back); OpenCV axes are x right,

@@ -6,7 +6,8 @@ Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 ``<!-- mpc-table -->`` from ``benchmarks/results/mpc_solve.json``, ``<!-- env-table -->`` from
 ``benchmarks/results/env_throughput.json``, ``<!-- predicted-table -->`` from
 ``benchmarks/results/predicted_map.json`` (and ``env_throughput_predicted.json``) and
-``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json`` and ``<!-- colmap-table -->``
+``<!-- active-table -->`` from ``benchmarks/results/active_sensing.json``, ``<!-- rig-speed -->`` from
+``benchmarks/results/env_throughput_rigs.json`` and ``<!-- colmap-table -->``
 from ``benchmarks/results/colmap_compare.json``, ``<!-- disturbance-table -->`` from
 ``benchmarks/results/disturbance_targets.json``, ``<!-- rl-benchmark -->`` from
 ``baselines/results/benchmark.md`` (``python baselines/benchmark.py``), ``<!-- scaling-table -->``
@@ -370,6 +371,20 @@ def sensor_table(d: dict) -> str:
                                f"({'met' if t['aligned_precision_5cm']['met'] else 'not met'}).")
 
 
+def rig_speed_table(d: dict) -> str:
+    """The state-only speed of 2, 3 and 4 drones (``env_throughput.py --only-rigs``)."""
+    lines = ["| drones | scenario | steps/s | drone-steps/s | per drone, against two drones |", "|---|---|---|---|---|"]
+    for n, c in d["cases"].items():
+        lines.append(f"| {n} | `{c['scenario']}` | {c['steps_per_s_median']:,.0f} | "
+                     f"{c['drone_steps_per_s_median']:,.0f} | {c['per_drone_ratio_to_two']:.2f}x |")
+    t = d["target"]
+    return "\n".join(lines) + (f"\n\nMedians of {len(d['cases']['2']['runs'])} interleaved repeats of "
+                               f"{d['cases']['2']['steps']:,} steps each (`perception=None`, random actions around "
+                               f"hover, the compiled step kernel), on {d['machine']['cores']} cores. Target: per "
+                               f"drone with 4 drones >= {t['target']}x two drones' "
+                               f"({'met' if t['met'] else 'not met'}: {t['measured']:.2f}x).")
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -400,6 +415,9 @@ def main() -> None:
         path = ROOT / "benchmarks/results" / name
         if path.exists():
             text = fill(text, tag, fn(json.loads(path.read_text())))
+    rigs = ROOT / "benchmarks/results/env_throughput_rigs.json"
+    if rigs.exists():
+        text = fill(text, "rig-speed", rig_speed_table(json.loads(rigs.read_text())))
     disturbances = ROOT / "benchmarks/results/disturbance_targets.json"
     if disturbances.exists():
         text = fill(text, "disturbance-table", disturbance_table(json.loads(disturbances.read_text())))

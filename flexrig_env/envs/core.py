@@ -262,13 +262,13 @@ class FlexRigSim:
         if ncon:  # a handful of contacts: plain Python is cheaper than array operations
             own, floor = self._owner_list, self._floor
             on_floor = [False] * len(agents)
-            partners: set[int] = set()
+            partners: list[int] = []  # a rig's drones that touched another
             for g1, g2 in self.data.contact.geom[:ncon].tolist():
                 o1, o2 = own[g1], own[g2]
                 if o1 >= 0 and o2 >= 0:  # two drones touched: theirs outranks every other reason
                     if len(agents) == 2:
                         return {a: "collision_with_partner" for a in agents}
-                    partners.update((o1, o2))
+                    partners += (o1, o2)
                     continue
                 if o1 >= 0:
                     k, other = o1, g2

@@ -247,7 +247,7 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       place of the scenario's; ``env.conditions.episode_scenario`` is what the episode flies.
     - ``step_kernel``: ``"auto"`` (default), ``"c"`` or ``"python"``. The step's arithmetic (thrusts,
       observations, rewards, infos, failure checks) runs in a small C library compiled with the
-      system's C compiler on first use and cached (``envs/step_kernel.c``; about 3x faster per
+      system's C compiler on first use and cached (``envs/step_kernel.c``; 2.5-4.5x faster per
       step), or in pure Python. ``"auto"`` falls back to Python when there is no compiler;
       ``"c"`` raises instead. Both agree to rounding, not bit for bit (qpos within 1e-11 m over 500 steps; tested);
       a rig of more than two drones has its own library, one per size; ``env.step_kernel`` and
@@ -417,7 +417,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     def _compute(self) -> tuple[np.ndarray, np.ndarray, int]:
         """The state observations (2, 34) float32, the info vector (``layout.INFO_LAYOUT``) and the
         failure flags, all fresh, by the compiled kernel or by the same arithmetic in Python."""
-        return self._stepper.observe(self._perception.overlaps, self.reward_weights, self.safe_distance)
+        p = self._perception  # the pair's overlap term, or each drone's of a rig
+        overlap = p.overlap_value if p.rig_overlaps is None else p.rig_overlaps
+        return self._stepper.observe(overlap, self.reward_weights, self.safe_distance)
 
     def _package(self, state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None]):
         command = self.baseline_command

@@ -340,11 +340,17 @@ class CompiledStep:
         """Stage every action and write the thrusts (raising on bad input with nothing written), then
         step the physics."""
         kernel, sim = self.kernel, self.sim
-        pair = fast_pair(actions, agents) if kernel.n == 2 else fast_rows(actions, agents)
         staged = kernel.actions
-        if pair is not None:  # the common case: the kernel checks finiteness itself
-            for k, row in enumerate(pair):
-                staged[k] = row
+        if kernel.n == 2:
+            pair = fast_pair(actions, agents)
+            if pair is not None:  # the common case: the kernel checks finiteness itself
+                staged[0] = pair[0]
+                staged[1] = pair[1]
+        else:
+            pair = fast_rows(actions, agents)
+            if pair is not None:
+                for k, row in enumerate(pair):
+                    staged[k] = row
         if pair is None or not kernel.actuate():
             staged[:] = validate_actions(actions, agents)  # raises with the reason
             if not kernel.actuate():

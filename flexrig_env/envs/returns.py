@@ -35,6 +35,8 @@ class InfoViews:
         self.reference_velocity = [layout["path_velocity"]] + [layout["leader_velocity"]] * (self.n - 1)
         self.acceleration = layout["path_acceleration"]
         self.positions = slice(layout[f"{agents[0]}_state"].start, layout[f"{agents[-1]}_state"].stop)
+        # per agent, in one tuple for the loop: name, own state, angles, reference position and velocity
+        self.rows = tuple(zip(agents, self.states, self.euler, self.reference, self.reference_velocity))
 
     @staticmethod
     def _state_views(layout: dict[str, slice], agent: str) -> dict[str, slice]:
@@ -60,6 +62,7 @@ class InfoViews:
 
 
 _PAIR = InfoViews(AGENTS)
+_PAIR_PARTNERS = (1, 0)
 
 
 def package(state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | None],
@@ -71,12 +74,18 @@ def package(state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | No
     each agent's; ``map_terms``/``map_info``: the SfM task's (None without it); ``views``: the
     rig's (:class:`InfoViews`; default two drones)."""
     views = views or _PAIR
-    base, leader_yaw, distances, slots = views.scalars(info)
-    partners = views.partners(distances)
+    rig = views.n > 2
+    if rig:
+        base, leader_yaw, distances, slots = views.scalars(info)
+        partners, overlaps = views.partners(distances), overlap
+    else:  # the pair's hot path: one unpacking (InfoViews.scalars' order)
+        f0, a0, s0, f1, a1, s1, r0, r1, distance, leader_yaw, dy = info[views.first:].tolist()
+        base, distances, slots = ((f0, a0, s0, r0), (f1, a1, s1, r1)), (distance, distance), (dy, dy)
+        partners, overlaps = _PAIR_PARTNERS, (overlap, overlap)
     accel = info[views.acceleration]
     obs, rewards, infos = {}, {}, {}
-    overlaps = overlap if isinstance(overlap, list) else [overlap] * views.n
-    for k, agent in enumerate(views.agents):
+    states = views.states
+    for k, (agent, own, euler, ref, ref_vel) in enumerate(views.rows):
         if obs_type == "state":
             obs[agent] = state_obs[k]
         elif obs_type == "rgb":  # a copy: callers keep what they are given
@@ -94,19 +103,19 @@ def package(state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | No
             if any(map_terms.values()):  # zero map terms add exactly nothing to the kernel's sum
                 reward = None
         rewards[agent] = weights.total(terms) if reward is None else reward
-        own, other = views.states[k], views.states[partners[k]]
+        other = states[partners[k]]
         infos[agent] = {
             "position": info[own["position"]], "quaternion": info[own["quaternion"]],
             "velocity": info[own["velocity"]], "angular_velocity": info[own["angular_velocity"]],
-            "euler": info[views.euler[k]],
-            "reference": {"position": info[views.reference[k]], "velocity": info[views.reference_velocity[k]],
+            "euler": info[euler],
+            "reference": {"position": info[ref], "velocity": info[ref_vel],
                           "acceleration": accel, "yaw": heading if k == 0 else leader_yaw},
             "partner": {"position": info[other["position"]], "quaternion": info[other["quaternion"]],
                         "velocity": info[other["velocity"]], "angular_velocity": info[other["angular_velocity"]]},
             "reward_terms": terms, "termination_reason": reason, "failures": dict(failures),
             "overlap": overlaps[k], "baseline": distances[k], "baseline_reference": slots[k], "time": time,
         }
-        if views.n > 2:
+        if rig:
             infos[agent]["partner"]["agent"] = views.agents[partners[k]]
         if map_info is not None:
             infos[agent]["map"] = dict(map_info)

@@ -280,3 +280,24 @@ def test_flexrig_fly_flies_a_three_drone_rig(tmp_path):
     again = json.loads((out / "metrics.json").read_text())
     assert {k: again[k] for k in before} == before
     assert again["followers"]["follower_2"] == metrics["followers"]["follower_2"]
+
+
+def test_the_centralized_mpc_plans_a_three_drone_line():
+    """The centralized NMPC with every drone of the rig in one problem (the followers' states from the
+    leader's info): the line held within 5 cm of the slots after the first second."""
+    from flexrig_env.controllers.centralized import CentralizedMPC
+
+    env = flexrig_env.parallel_env(scenario=rig(THREE_DRONE_LINE, in_formation=True, duration=6.0), perception=None)
+    central = CentralizedMPC(env)
+    assert central.problem.followers == 2
+    policies = central.policies()
+    obs, infos = env.reset(seed=5)
+    assert set(infos["leader"]["followers"]) == {"follower_1", "follower_2"}
+    worst = 0.0
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
+        if infos["leader"]["time"] > 1.0:
+            worst = max(worst, *(np.linalg.norm(infos[a]["position"] - infos[a]["reference"]["position"])
+                                 for a in ("follower_1", "follower_2")))
+    assert all(info["termination_reason"] is None for info in infos.values())
+    assert worst < 0.05 and central.last_info["success"]

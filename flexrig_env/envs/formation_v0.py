@@ -196,7 +196,8 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     (the actual distance between the drones, m), ``baseline_reference`` (Dy now), ``time`` (s). In a
     rig, ``partner`` is the leader's state (the leader's: its nearest follower's) with its
     ``agent`` name, ``baseline`` the follower's distance to the leader and ``baseline_reference``
-    its slot's (the leader's: the largest of them);
+    its slot's (the leader's: the largest of them), and the leader's info also holds
+    ``followers`` (agent -> position, quaternion, velocity, angular_velocity);
     with ``baseline_control=True`` also ``baseline_command`` (the commanded baseline, m). With
     ``perception="sfm"`` or ``"predicted"``: ``map`` (the SfM's summary, the prediction's under
     ``map["predicted"]``; with ``"predicted"`` the prediction's: ``predicted_completeness``,

@@ -117,6 +117,11 @@ def package(state_obs: np.ndarray, info: np.ndarray, reasons: dict[str, str | No
         }
         if rig:
             infos[agent]["partner"]["agent"] = views.agents[partners[k]]
+            if k == 0:  # the leader of a rig also sees every follower (what a centralized planner needs)
+                infos[agent]["followers"] = {
+                    f: {name: info[states[j][name]] for name in ("position", "quaternion", "velocity",
+                                                                  "angular_velocity")}
+                    for j, f in enumerate(views.agents[1:], start=1)}
         if map_info is not None:
             infos[agent]["map"] = dict(map_info)
     return obs, rewards, infos

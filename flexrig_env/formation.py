@@ -39,12 +39,25 @@ def formation_gate(sim, offset: np.ndarray) -> bool:
     """Whether the follower of ``sim`` (a :class:`~flexrig_env.envs.core.FlexRigSim`) is in formation
     for the map (the paper activates the sensor then; the SfM and the predicted map's gate): within
     ``IN_FORMATION_DISTANCE`` of its slot (``offset`` from the leader, world frame), the two
-    attitudes within ``IN_FORMATION_ANGLE``."""
+    attitudes within ``IN_FORMATION_ANGLE``. A rig of more than two drones: ``offset`` (k, 3), every
+    follower in formation so."""
+    if len(sim.agents) > 2:
+        return _rig_gate(sim, offset)
     (lx, ly, lz, *ql), (fx, fy, fz, *qf) = sim.data.qpos[sim.qpos_index].tolist()  # at every tick: no copies
     if abs(sum(a * b for a, b in zip(ql, qf))) <= _COS_HALF_ANGLE:
         return False
     ox, oy, oz = offset.tolist()
     return math.sqrt((fx - lx - ox) ** 2 + (fy - ly - oy) ** 2 + (fz - lz - oz) ** 2) <= IN_FORMATION_DISTANCE
+
+
+def _rig_gate(sim, offsets: np.ndarray) -> bool:
+    (lx, ly, lz, *ql), *followers = sim.data.qpos[sim.qpos_index].tolist()
+    for (fx, fy, fz, *qf), (ox, oy, oz) in zip(followers, np.asarray(offsets).tolist()):
+        if abs(sum(a * b for a, b in zip(ql, qf))) <= _COS_HALF_ANGLE:
+            return False
+        if math.sqrt((fx - lx - ox) ** 2 + (fy - ly - oy) ** 2 + (fz - lz - oz) ** 2) > IN_FORMATION_DISTANCE:
+            return False
+    return True
 
 
 def value_at(t: float, base: float, schedule: tuple[tuple[float, float], ...]) -> float:

@@ -190,7 +190,8 @@ def test_bad_formation_tables_give_named_errors(table, key):
 
 
 def test_what_a_rig_cannot_do_yet_is_refused_by_name():
-    with pytest.raises(ValueError, match="perception = 'sfm': expected None or 'geometric' for a rig of 3 drones"):
+    with pytest.raises(ValueError, match="perception = 'sfm': expected None, 'geometric' or 'predicted' for a rig "
+                                         "of 3 drones"):
         flexrig_env.parallel_env(scenario=rig(THREE_DRONE_LINE), perception="sfm")
     with pytest.raises(ValueError, match="FollowerEnv flies the follower of two drones; this scenario's rig has 3"):
         flexrig_env.envs.gym_views.FollowerEnv(scenario=rig(THREE_DRONE_LINE))
@@ -253,8 +254,8 @@ def test_a_collision_between_two_followers_names_them():
 
 def test_flexrig_fly_flies_a_three_drone_rig(tmp_path):
     """``flexrig fly --scenario paper_three_drones``: every drone in the run folder (trajectory,
-    figures, every onboard stream in cameras.mp4), per-follower metrics, and ``flexrig evaluate``
-    recomputing them from the files alone."""
+    figures, every onboard stream in cameras.mp4, the Rerun recording), per-follower metrics, and
+    ``flexrig evaluate`` recomputing them from the files alone."""
     import json
 
     import cv2
@@ -263,8 +264,9 @@ def test_flexrig_fly_flies_a_three_drone_rig(tmp_path):
 
     out = tmp_path / "run"
     assert main(["fly", "--scenario", "paper_three_drones", "--duration", "4", "--out", str(out), "--video",
-                 "--quiet"]) == 0
+                 "--rerun", "--quiet"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
+    assert (out / "run.rrd").stat().st_size > 0 and metrics["rerun_image_frames"] == 21  # t = 0, 0.2, .., 4 s
     assert metrics["outcome"] == "completed" and set(metrics["followers"]) == {"follower_1", "follower_2"}
     assert metrics["time_to_formation"] == max(m["time_to_formation"] for m in metrics["followers"].values())
     for m in metrics["followers"].values():
@@ -301,3 +303,30 @@ def test_the_centralized_mpc_plans_a_three_drone_line():
                                  for a in ("follower_1", "follower_2")))
     assert all(info["termination_reason"] is None for info in infos.values())
     assert worst < 0.05 and central.last_info["success"]
+
+
+def test_the_predicted_map_of_a_rig_takes_every_pair():
+    """perception="predicted" on the line rig: each keyframe integrates the leader's pair with each
+    follower. The leader and the first follower fly exactly as the 0.6 m pair does (the same reset
+    draws, controllers that do not see the third drone), so the rig's map holds the pair's and the
+    second pair's besides: more expected covered cells, the same keyframes, counted once each."""
+    from flexrig_env.scenario import DronePose
+
+    def fly(sc):
+        env = flexrig_env.parallel_env(scenario=sc, perception="predicted")
+        policies = {a: ReferenceController(env, a) for a in env.possible_agents}
+        obs, infos = env.reset(seed=0)
+        while env.agents:
+            obs, rewards, _, _, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
+        return env.predicted.summary(), infos
+
+    three, infos = fly(rig(THREE_DRONE_LINE, in_formation=True, duration=8.0))
+    pair = builtin_scenario("paper_in_formation")
+    pair = pair.replace(duration=8.0, baseline=0.6,
+                        initial=pair.initial.__class__(follower=DronePose((0.0, -0.6, 2.0), 0.0)))
+    two, _ = fly(pair)
+    assert three["keyframes"] == two["keyframes"] > 0 and three["failed_keyframes"] == two["failed_keyframes"]
+    assert three["expected_cells_covered"] > two["expected_cells_covered"] + 1.0
+    assert three["cells_stereo_seen"] >= two["cells_stereo_seen"]
+    assert infos["follower_2"]["map"]["keyframes"] == three["keyframes"]
+    assert "predicted_coverage" in infos["follower_2"]["reward_terms"]

@@ -150,10 +150,10 @@ def _commanded_baseline_problems(sc: Scenario) -> list[Problem]:
 
 
 def _rig_problems(cfg: EnvConfig) -> list[Problem]:
-    """What a rig of more than two drones cannot do yet: a map (the SfM and the predicted map pair
-    two cameras)."""
+    """What a rig of more than two drones cannot do yet: the SfM (it pairs two cameras; the
+    predicted map takes every leader-follower pair)."""
     n = cfg.scenario.followers + 1
-    if cfg.perception not in (None, "geometric"):
+    if cfg.perception == "sfm":
         return [Problem("perception", cfg.perception, (
-            f"None or 'geometric' for a rig of {n} drones (the SfM and the predicted map pair two cameras)"))]
+            f"None, 'geometric' or 'predicted' for a rig of {n} drones (the SfM pipeline pairs two cameras)"))]
     return []

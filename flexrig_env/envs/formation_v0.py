@@ -237,7 +237,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       ground truth and a stereo error model calibrated on real SfM flights
       (:mod:`flexrig_env.perception.predicted`), its map terms in the reward. Neither ``None`` nor
       ``"predicted"`` computes the geometric overlap (its term is 0). A rig of more than two drones
-      takes None or ``"geometric"`` (the map pairs two cameras; anything else raises ``ValueError``).
+      takes None, ``"geometric"`` or ``"predicted"`` (each keyframe predicted for every
+      leader-follower pair, the map's gate open when every follower is in formation); ``"sfm"``
+      raises ``ValueError`` (the pipeline pairs two cameras).
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).
@@ -444,8 +446,10 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
         tick = self._steps // self.camera_period
         if self.obs_type != "state" or self._perception.needs_images:
             self._render_images(tick)
-        self._perception.camera_tick(self.sim, self._kernel, self.formation.offset(self.sim.time), self._images,
-                                     self._np_random, self.odometry_noise)
+        t = self.sim.time  # the slot (a rig: every follower's) the map's gate reads
+        offset = self.formation.offset(t) if self.formation.followers == 1 else self.formation.offsets(t)
+        self._perception.camera_tick(self.sim, self._kernel, offset, self._images, self._np_random,
+                                     self.odometry_noise)
 
 
 def parallel_env(**kwargs: Any) -> FlexRigParallelEnv:

@@ -57,15 +57,21 @@ class PredictedTask:
             return
         if leader is None:
             leader = sim.camera_pose("leader")
-        obs = self.map.tick(sim.data, leader, lambda: sim.camera_pose("follower"))
+        if len(sim.agents) == 2:
+            obs = self.map.tick(sim.data, leader, lambda: sim.camera_pose("follower"))
+        else:  # a rig: every leader-follower pair at a keyframe, one after the other
+            obs = self.map.tick(sim.data, leader, lambda: [sim.camera_pose(a) for a in sim.agents[1:]])
         if obs is None:  # between keyframes: the summary stands (recomputing it would cost more than the tick)
             self.terms = dict.fromkeys(PREDICTED_TERMS, 0.0)
             if self.info["keyframe"] or self.info["last_reason"] is not None:  # the env copies it out: shared
                 self.info = {**self.info, "keyframe": False, "last_reason": None}
             return
         gained = self.map.last_gain
-        weight = float(obs.p_point.sum()) if obs.ok else 0.0
-        error = float((obs.p_point * obs.sigma).sum()) * math.sqrt(2.0 / math.pi) / weight if weight > 0 else 0.0
+        pairs = obs if isinstance(obs, list) else [obs]
+        weight = sum(float(o.p_point.sum()) for o in pairs if o.ok)
+        error = sum(float((o.p_point * o.sigma).sum()) for o in pairs if o.ok) * math.sqrt(2.0 / math.pi) / weight \
+            if weight > 0 else 0.0
+        obs = next((o for o in pairs if o.ok), pairs[0])  # the keyframe maps when any pair does
         self.terms = {"predicted_coverage": min(1.0, max(0.0, gained) / COVERAGE_CELLS),
                       "predicted_error": min(1.0, error / ERROR_SCALE)}
         self.info = self._info(keyframe=obs.ok, reason=None if obs.ok else "too few shared cells")

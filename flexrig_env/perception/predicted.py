@@ -155,13 +155,27 @@ class PredictedMap:
     def tick(self, data: mujoco.MjData, left: CameraPose, right) -> KeyframeObservation | None:
         """One frame pair seen by the pipeline: a keyframe (observed and integrated) when the tracked
         cells fall below the pipeline's keyframe ratio or after its longest interval, else None.
-        ``right``: the right camera's pose, or a function returning it (only keyframes need it)."""
+        ``right``: the right camera's pose, or a function returning it (only keyframes need it). A
+        rig of more than two drones: a list of poses (every follower's), each pair with the left
+        camera observed and integrated in turn (each another chance for a cell, correlated with the
+        others through the cells' texture quantiles as keyframes are), and the list of observations
+        returned."""
         if not self.needs_keyframe(left):
             return None
-        obs = self.observe(data, left, right() if callable(right) else right)
+        rights = right() if callable(right) else right
         self._since = 0
-        self.last_gain = self.integrate(obs)
-        return obs
+        if isinstance(rights, CameraPose):
+            obs = self.observe(data, left, rights)
+            self.last_gain = self.integrate(obs)
+            return obs
+        counts = self.keyframes, self.failed_keyframes
+        pairs, self.last_gain = [], 0.0
+        for r in rights:  # each observed after the last pair's integration: it sees what that one mapped
+            pairs.append(self.observe(data, left, r))
+            self.last_gain += self.integrate(pairs[-1])
+        ok = any(o.ok for o in pairs)  # one keyframe of the rig, however many pairs map
+        self.keyframes, self.failed_keyframes = counts[0] + ok, counts[1] + (not ok)
+        return pairs
 
     def needs_keyframe(self, left: CameraPose) -> bool:
         """Whether the pipeline would make this frame a keyframe (counts the frame)."""

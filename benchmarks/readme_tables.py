@@ -385,6 +385,28 @@ def rig_speed_table(d: dict) -> str:
                                f"({'met' if t['met'] else 'not met'}: {t['measured']:.2f}x).")
 
 
+def rig_reconstruction_table(d: dict) -> str:
+    """The line rig's SfM map against pairs (``rig_reconstruction.py``)."""
+    names = {"three_drones_0.6+1.4": "3 drones, 0.6 m + 1.4 m", "pair_0.6": "2 drones, 0.6 m",
+             "pair_1.0": "2 drones, 1 m", "pair_2.0": "2 drones, 2 m"}
+    lines = ["| rig | voxels | median | precision at 5 cm | completeness | median of the points merged at 4-6 / 6-8 / "
+             "8-10 m |", "|---|---|---|---|---|---|"]
+    for key, r in d["results"].items():
+        bins = " / ".join("n/a" if b["median"] is None else f"{100 * b['median']:.2f}"
+                          for b in r["merged_points_by_depth"].values())
+        lines.append(f"| {names.get(key, key)} | {r['points']:,} | {100 * r['median']:.2f} cm | "
+                     f"{r['precision_5cm']:.2f} | {r['completeness']:.2f} | {bins} cm |")
+    g = d["goal"]
+    tail = ""
+    if g is not None:
+        tail = (f"\n\nThe issue's goal, the rig's median at 8-10 m at most half the best pair's at equal or better "
+                f"completeness: the best pair there is {names.get(g['best_pair'], g['best_pair'])} (completeness "
+                f"{d['results'][g['best_pair']]['completeness']:.2f}), and the rig's median is {g['ratio_8_10m']:.2f}x "
+                f"its ({'met' if g['met'] else 'not met'}).")
+    return "\n".join(lines) + (f"\n\nSeed {d['seed']}, {d['duration_s']:g} s of the paper's path from formation, "
+                               f"the reference controllers, on {d['machine']['cores']} cores." + tail)
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -415,6 +437,9 @@ def main() -> None:
         path = ROOT / "benchmarks/results" / name
         if path.exists():
             text = fill(text, tag, fn(json.loads(path.read_text())))
+    rig_maps = ROOT / "benchmarks/results/rig_reconstruction.json"
+    if rig_maps.exists():
+        text = fill(text, "rig-reconstruction", rig_reconstruction_table(json.loads(rig_maps.read_text())))
     rigs = ROOT / "benchmarks/results/env_throughput_rigs.json"
     if rigs.exists():
         text = fill(text, "rig-speed", rig_speed_table(json.loads(rigs.read_text())))

@@ -33,14 +33,15 @@ KEYS = ("cells_stereo_seen", "cells_covered", "expected_cells_covered", "of_ster
         "keyframes", "failed_keyframes")
 
 
-def cases() -> dict:
-    """The rig and the pairs, all starting in formation on the paper's path."""
-    pair = builtin_scenario("paper_in_formation")
+def cases(duration: float = 40.0) -> dict:
+    """The rig and the pairs, all starting in formation on the paper's path (also the measured
+    comparison's, ``rig_reconstruction.py``)."""
+    pair = builtin_scenario("paper_in_formation").replace(duration=duration)
 
     def at(dy: float):
         return pair.replace(baseline=dy, initial=pair.initial.__class__(follower=DronePose((0.0, -dy, 2.0), 0.0)))
 
-    rig = builtin_scenario("paper_three_drones")
+    rig = builtin_scenario("paper_three_drones").replace(duration=duration)
     first = THREE_DRONE_LINE[0]
     rig = rig.replace(initial=rig.initial.__class__(follower=DronePose((first[0], first[1], 2.0), 0.0)))
     return {"three_drones_0.6+1.4": rig, "pair_0.6": at(0.6), "pair_1.0": at(1.0), "pair_2.0": at(2.0)}

@@ -133,8 +133,7 @@ def fly(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else int(run.get("seed", 0))
     leader = args.leader or run.get("leader", "mpc")
     follower = args.follower or run.get("follower", "mpc")
-    # the map pairs two cameras: a rig of more flies with the geometric overlap unless told otherwise
-    perception = args.perception or run.get("perception", "sfm" if scenario.followers == 1 else "geometric")
+    perception = args.perception or run.get("perception", "sfm")
     for agent, spec in (("leader", leader), ("follower", follower)):
         if policy_problem(spec) is not None:
             raise ValueError(f"--{agent} {spec!r}: expected {policy_problem(spec)}")
@@ -150,6 +149,9 @@ def fly(args: argparse.Namespace) -> int:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
+    if args.export and scenario.followers > 1:
+        raise ValueError(f"--export {args.export} writes the images of two cameras: not yet for a rig of "
+                         f"{scenario.followers + 1} drones")
     if args.export and perception != "sfm":
         raise ValueError(f"--export {args.export} exports the SfM's keyframes and map: use --perception sfm, "
                          f"not {perception}")
@@ -365,8 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
                        f"checkpoint directory (default mpc){rig}")
     f.add_argument("--action-type", choices=ACTION_TYPES, help="default: the one an SB3 checkpoint given as "
                    "--leader or --follower was trained for, else thrust_torque")
-    f.add_argument("--perception", choices=PERCEPTION_CHOICES, help="default sfm (a rig of more than two drones: "
-                   "geometric)")
+    f.add_argument("--perception", choices=PERCEPTION_CHOICES, help="default sfm")
     f.add_argument("--out", default="runs/latest", help="run folder, replaced whole (default runs/latest)")
     f.add_argument("--overwrite", action="store_true",
                    help="replace --out even when it is a folder that is not a flexrig run folder")

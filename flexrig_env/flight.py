@@ -125,9 +125,10 @@ def fly_and_write(folder, env, policies, setup, args, seed, leader, follower) ->
 
 
 def _keyframe_poses(env, infos, poses: list) -> None:
-    """The true camera poses of a keyframe made at this step (the map's completeness is judged from them)."""
+    """The true camera poses of a keyframe made at this step, the leader's first (the map's
+    completeness is judged from them; a rig's: every camera's)."""
     if "map" in infos["leader"] and infos["leader"]["map"].get("keyframes", 0) > len(poses):
-        poses.append((env.camera_pose("leader"), env.camera_pose("follower")))
+        poses.append(tuple(env.camera_pose(a) for a in env.possible_agents))
 
 
 def _write_results(path, env, policies, recorder, solves, keyframe_poses, infos, outcome, wall, setup, args,

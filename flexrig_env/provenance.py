@@ -113,14 +113,16 @@ def map_completeness(env: Any, keyframe_poses: list[tuple[Any, Any]]) -> dict[st
     """Completeness of ``env.sfm.map`` as the reconstruction benchmark measures it: the fraction of
     the 25 cm surface cells seen by both cameras of some keyframe (and by either camera) that hold a
     map point within 5 cm of the true surface, over every voxel and over the confirmed map.
-    ``keyframe_poses``: the true (leader, follower) camera poses at each keyframe."""
+    ``keyframe_poses``: the true (leader, follower) camera poses at each keyframe (a rig's: the
+    leader's and every follower's; a cell is stereo-seen when the leader and any follower see it)."""
     from flexrig_env.perception.evaluation import completeness, seen_cells, stereo_seen_cells, surface_cells
 
     voxel_map, world = env.sfm.map, env.world
     cells = surface_cells(world)
     cam = env.scenario.camera
     view = (env.intrinsics, cam.width, cam.height)
-    stereo = stereo_seen_cells(env.model, env.data, cells, keyframe_poses, *view)
+    pairs = [(k[0], other) for k in keyframe_poses for other in k[1:]]
+    stereo = stereo_seen_cells(env.model, env.data, cells, pairs, *view)
     either = seen_cells(env.model, env.data, cells, [p for pair in keyframe_poses for p in pair], *view)
     points = voxel_map.points
     confirmed = points[voxel_map.confirmed(2)]

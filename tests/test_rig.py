@@ -26,6 +26,25 @@ def rig(offsets, in_formation: bool = False, **changes) -> Scenario:
     return Scenario.from_dict(table)
 
 
+def short_pair(duration: float) -> Scenario:
+    """Two drones from formation at the line rig's first baseline, 0.6 m: its first pair alone."""
+    from flexrig_env.scenario import DronePose
+
+    pair = builtin_scenario("paper_in_formation")
+    return pair.replace(duration=duration, baseline=0.6,
+                        initial=pair.initial.__class__(follower=DronePose((0.0, -0.6, 2.0), 0.0)))
+
+
+def fly_reference(sc: Scenario, perception: str | None):
+    """A whole flight of ``sc`` by the reference controllers from seed 0: the env and the last infos."""
+    env = flexrig_env.parallel_env(scenario=sc, perception=perception)
+    policies = {a: ReferenceController(env, a) for a in env.possible_agents}
+    obs, infos = env.reset(seed=0)
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
+    return env, infos
+
+
 def test_two_drone_layouts_are_unchanged():
     """The layouts of two drones are what they were (the compiled kernel and every fixture read them)."""
     assert info_fields(("leader", "follower")) == INFO_FIELDS
@@ -189,12 +208,15 @@ def test_bad_formation_tables_give_named_errors(table, key):
     assert key in str(info.value), str(info.value)
 
 
-def test_what_a_rig_cannot_do_yet_is_refused_by_name():
-    with pytest.raises(ValueError, match="perception = 'sfm': expected None, 'geometric' or 'predicted' for a rig "
-                                         "of 3 drones"):
-        flexrig_env.parallel_env(scenario=rig(THREE_DRONE_LINE), perception="sfm")
+def test_what_a_rig_cannot_do_yet_is_refused_by_name(tmp_path, capsys):
+    from flexrig_env.cli import main
+
     with pytest.raises(ValueError, match="FollowerEnv flies the follower of two drones; this scenario's rig has 3"):
         flexrig_env.envs.gym_views.FollowerEnv(scenario=rig(THREE_DRONE_LINE))
+    assert main(["fly", "--scenario", "paper_three_drones", "--export", "colmap", "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2
+    assert "--export colmap writes the images of two cameras: not yet for a rig of 3 drones" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("offsets", [THREE_DRONE_LINE, FOUR_DRONE_LINE], ids=["3 drones", "4 drones"])
@@ -310,23 +332,30 @@ def test_the_predicted_map_of_a_rig_takes_every_pair():
     follower. The leader and the first follower fly exactly as the 0.6 m pair does (the same reset
     draws, controllers that do not see the third drone), so the rig's map holds the pair's and the
     second pair's besides: more expected covered cells, the same keyframes, counted once each."""
-    from flexrig_env.scenario import DronePose
-
-    def fly(sc):
-        env = flexrig_env.parallel_env(scenario=sc, perception="predicted")
-        policies = {a: ReferenceController(env, a) for a in env.possible_agents}
-        obs, infos = env.reset(seed=0)
-        while env.agents:
-            obs, rewards, _, _, infos = env.step({a: policies[a].act(obs[a], infos[a]) for a in env.agents})
-        return env.predicted.summary(), infos
-
-    three, infos = fly(rig(THREE_DRONE_LINE, in_formation=True, duration=8.0))
-    pair = builtin_scenario("paper_in_formation")
-    pair = pair.replace(duration=8.0, baseline=0.6,
-                        initial=pair.initial.__class__(follower=DronePose((0.0, -0.6, 2.0), 0.0)))
-    two, _ = fly(pair)
+    rig_env, infos = fly_reference(rig(THREE_DRONE_LINE, in_formation=True, duration=8.0), "predicted")
+    pair_env, _ = fly_reference(short_pair(8.0), "predicted")
+    three, two = rig_env.predicted.summary(), pair_env.predicted.summary()
     assert three["keyframes"] == two["keyframes"] > 0 and three["failed_keyframes"] == two["failed_keyframes"]
     assert three["expected_cells_covered"] > two["expected_cells_covered"] + 1.0
     assert three["cells_stereo_seen"] >= two["cells_stereo_seen"]
     assert infos["follower_2"]["map"]["keyframes"] == three["keyframes"]
     assert "predicted_coverage" in infos["follower_2"]["reward_terms"]
+
+
+@pytest.mark.slow
+def test_the_sfm_of_a_rig_maps_from_every_pair():
+    """perception="sfm" on the line rig from formation: a pipeline per leader-follower pair, both
+    keyframing on the leader's images, merging into one map near the true surfaces; the first pair's
+    pipeline sees the images a 0.6 m pair would (the same reset draws and trajectories), so the rig's
+    map holds more voxels than that pair's alone."""
+    from flexrig_env.perception.evaluation import map_report
+
+    rig_env, infos = fly_reference(rig(THREE_DRONE_LINE, in_formation=True, duration=5.0), "sfm")
+    pair_env, _ = fly_reference(short_pair(5.0), "sfm")
+    first, second = rig_env._sfm.pipelines
+    assert first.map is second.map is rig_env.sfm.map
+    assert first.keyframes == second.keyframes == pair_env.sfm.keyframes > 0
+    assert len(rig_env.sfm.map) > len(pair_env.sfm.map)
+    assert infos["follower_2"]["map"]["points"] == len(rig_env.sfm.map)
+    report = map_report(rig_env.sfm.map, rig_env.world, rig_env.sfm.keyframes)
+    assert report["median"] < 0.03, report["median"]

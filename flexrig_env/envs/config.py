@@ -91,8 +91,6 @@ class EnvConfig:
                 f"control_rate = {self.control_rate:g} Hz)")))
         if self.baseline_control:
             problems += _commanded_baseline_problems(sc)
-        if sc.followers > 1:
-            problems += _rig_problems(self)
         return problems
 
     @classmethod
@@ -148,12 +146,3 @@ def _commanded_baseline_problems(sc: Scenario) -> list[Problem]:
                     str(p) for p in exc.problems))))
     return problems
 
-
-def _rig_problems(cfg: EnvConfig) -> list[Problem]:
-    """What a rig of more than two drones cannot do yet: the SfM (it pairs two cameras; the
-    predicted map takes every leader-follower pair)."""
-    n = cfg.scenario.followers + 1
-    if cfg.perception == "sfm":
-        return [Problem("perception", cfg.perception, (
-            f"None, 'geometric' or 'predicted' for a rig of {n} drones (the SfM pipeline pairs two cameras)"))]
-    return []

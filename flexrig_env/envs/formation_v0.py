@@ -236,10 +236,11 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       SfM's outcome predicted at each camera tick without rendering, by ray casting against the
       ground truth and a stereo error model calibrated on real SfM flights
       (:mod:`flexrig_env.perception.predicted`), its map terms in the reward. Neither ``None`` nor
-      ``"predicted"`` computes the geometric overlap (its term is 0). A rig of more than two drones
-      takes None, ``"geometric"`` or ``"predicted"`` (each keyframe predicted for every
-      leader-follower pair, the map's gate open when every follower is in formation); ``"sfm"``
-      raises ``ValueError`` (the pipeline pairs two cameras).
+      ``"predicted"`` computes the geometric overlap (its term is 0). A rig of more than two drones:
+      the map's gate opens when every follower is in formation; ``"sfm"`` runs a pipeline per
+      leader-follower pair (``env._sfm.pipelines``), every one keyframing on the leader's images and
+      merging into one map (``env.sfm.map``; ``coverage`` counts every pair's new voxels), and
+      ``"predicted"`` predicts each keyframe for every pair.
     - ``odometry_noise`` (m; default: the scenario's, 0): standard deviation of the noise on the
       baseline length that the SfM pipeline takes from odometry as its scale.
     - ``overlap_grid``: (columns, rows) of the rays used for the overlap (12, 9).

@@ -46,12 +46,19 @@ def map_returns(sfm: SfMTask | None, predicted) -> tuple[dict[str, float] | None
 
 class SfMTask:
     """The SfM pipeline of one env (``pipeline``, new at every :meth:`reset`), its reward terms
-    (``terms``) and its map summary (``info``), fed through the scenario's ``sensors``."""
+    (``terms``) and its map summary (``info``), fed through the scenario's ``sensors``.
 
-    def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None) -> None:
+    A rig of more than two drones (``agents``): one pipeline per leader-follower pair
+    (``pipelines``; ``pipeline`` is the first), every one tracking the leader's images (so they
+    keyframe together) and merging into one map, the first pipeline's."""
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None,
+                 agents: tuple[str, ...] = AGENTS) -> None:
         self.K, self.dist = K, dist
+        self.agents = tuple(agents)
         self.set_sensors(sensors or Sensors())
         self.pipeline: SfMPipeline | None = None
+        self.pipelines: list[SfMPipeline] = []
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info: dict[str, Any] = {}
         self.keyframe_poses: list[tuple[CameraPose, CameraPose]] = []
@@ -61,13 +68,18 @@ class SfMTask:
     def set_sensors(self, sensors: Sensors) -> None:
         """The sensors from the next :meth:`reset` on."""
         self.sensors = sensors
-        self.vio = VioOdometry(sensors, AGENTS) if sensors.odometry == "vio" else None
+        self.vio = VioOdometry(sensors, self.agents) if sensors.odometry == "vio" else None
         self.camera = CameraSensor(sensors, float(self.K[0, 0])) if sensors.active else None
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """A new map. With sensors that draw (a drift, lost frames, noise), one draw from ``rng`` (the
         env's generator) seeds their own generator; exact sensors leave ``rng`` untouched."""
         self.pipeline = SfMPipeline(self.K, self.dist)
+        self.pipelines = [self.pipeline]
+        for _ in self.agents[2:]:  # a rig: a pipeline per further follower, merging into the first one's map
+            other = SfMPipeline(self.K, self.dist)
+            other.map = self.pipeline.map
+            self.pipelines.append(other)
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
         self.keyframe_poses = []  # (true, estimated) left camera pose of each keyframe
@@ -89,9 +101,13 @@ class SfMTask:
             self.vio.step(0.0 if self._last_tick is None else now - self._last_tick)
             self._last_tick = now
         if not gate_open:
-            self.pipeline.times.end_frame()  # the frame's rendering, spent waiting for the formation
+            for p in self.pipelines:
+                p.times.end_frame()  # the frame's rendering, spent waiting for the formation
             self.terms = {"coverage": 0.0, "match_overlap": self.info["match_overlap"]}
             self.info.update({"last_reason": "waiting for formation", "keyframe": False, "new_voxels": 0})
+            return
+        if len(self.agents) > 2:
+            self._rig_tick(sim, images, rng, odometry_noise)
             return
         sfm = self.pipeline
         true_l, true_f = sim.camera_pose("leader"), sim.camera_pose("follower")
@@ -114,6 +130,35 @@ class SfMTask:
             self.keyframe_poses.append((true_l, pl))
             self.keyframe_baselines.append((float(np.linalg.norm(true_f.position - true_l.position)), baseline))
         self._summarise(res)
+
+    def _rig_tick(self, sim, images: dict[str, np.ndarray], rng: np.random.Generator, odometry_noise: float) -> None:
+        """A rig's tick: the leader's frame paired with each follower's, each pair through its own
+        pipeline into the one map; a lost frame of the leader skips every pair, a follower's its own."""
+        true = {a: sim.camera_pose(a) for a in self.agents}
+        dropped = {a: self.camera.dropped() for a in self.agents} if self.camera is not None else {}
+        frames = dict(images)
+        if self.camera is not None and self.sensors.images:
+            frames = {a: self.camera.deliver(images[a], *camera_motion(sim, a, true[a])) for a in self.agents}
+        est = {a: self.vio.estimate(a, true[a]) for a in self.agents} if self.vio is not None else true
+        results = []
+        for follower, pipeline in zip(self.agents[1:], self.pipelines):
+            if dropped.get("leader") or dropped.get(follower):
+                results.append(pipeline.skip("frame dropped"))
+                continue
+            baseline = float(np.linalg.norm(est[follower].position - est["leader"].position))
+            if odometry_noise > 0:
+                baseline = max(1e-3, baseline + float(rng.normal(0.0, odometry_noise)))
+            results.append(pipeline.process(frames["leader"], frames[follower], est["leader"], baseline,
+                                            right_pose=est[follower]))
+            if results[-1].keyframe and pipeline is self.pipeline:  # the rig's keyframes: its first pair's
+                self.keyframe_poses.append((true["leader"], est["leader"]))
+                self.keyframe_baselines.append((float(np.linalg.norm(true[follower].position
+                                                                     - true["leader"].position)), baseline))
+        first = results[0]
+        first.new_voxels = sum(r.new_voxels for r in results)  # the map's growth over every pair
+        first.map_points = len(self.pipeline.map)
+        first.keyframe = any(r.keyframe for r in results)
+        self._summarise(first)
 
     def _summarise(self, res) -> None:
         sfm = self.pipeline

@@ -146,3 +146,16 @@ def slot_gap_problems(sc: Scenario, min_gap: float, what: str) -> list[Problem]:
                     f"formation.offsets: {names[a]} and {names[b]} are {gap:.3g} m apart at baseline {smallest:g} m: "
                     f"expected more than {min_gap:g} m ({what})"))]
     return []
+
+
+def baseline_from_slots(data: typing.Any) -> typing.Any:
+    """A table of more than one follower without ``baseline`` gets it from its slots (the longest)."""
+    if not isinstance(data, dict) or "baseline" in data or not isinstance(data.get("formation"), dict):
+        return data
+    offsets, followers = data["formation"].get("offsets"), data.get("followers", 1)
+    try:
+        if isinstance(followers, int) and followers > 1 and offsets:
+            return {**data, "baseline": span([[float(v) for v in o] for o in offsets])}
+    except (TypeError, ValueError):  # not numbers: the table's own checks name them
+        pass
+    return data

@@ -31,7 +31,7 @@ from flexrig_env.sensors.table import Sensors
 from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
 from flexrig_env.paths import PathEvaluator
-from flexrig_env.rig import FormationSpec, agent_names, slot_offsets, span
+from flexrig_env.rig import FormationSpec, agent_names, baseline_from_slots, slot_offsets
 from flexrig_env.toml_io import dump_toml, read_toml, tomllib
 from flexrig_env.validation import ConfigError, Problem, Rule, from_plain, to_plain, validate
 
@@ -372,7 +372,7 @@ class Scenario:
                 the value and what was expected: an unknown key, a value of the wrong type, a value
                 out of range, a scenario that cannot be flown.
         """
-        return from_plain(cls, _baseline_from_slots(_renamed_keys(data)), "")
+        return from_plain(cls, baseline_from_slots(_renamed_keys(data)), "")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
@@ -411,19 +411,6 @@ def _renamed_keys(data: Any) -> Any:
     warnings.warn("the scenario key 'odometry_noise' is now 'sensors.baseline_noise' (read as that)", FutureWarning,
                   stacklevel=3)
     data["sensors"] = {**sensors, "baseline_noise": noise}
-    return data
-
-
-def _baseline_from_slots(data: Any) -> Any:
-    """A table of more than one follower without ``baseline`` gets it from its slots (the longest)."""
-    if not isinstance(data, dict) or "baseline" in data or not isinstance(data.get("formation"), dict):
-        return data
-    offsets, followers = data["formation"].get("offsets"), data.get("followers", 1)
-    try:
-        if isinstance(followers, int) and followers > 1 and offsets:
-            return {**data, "baseline": span([[float(v) for v in o] for o in offsets])}
-    except (TypeError, ValueError):  # not numbers: the table's own checks name them
-        pass
     return data
 
 

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from flexrig_env.assets.world import AGENTS
 from flexrig_env.envs.layout import STATE_LAYOUT, _slices, info_fields
 
-AGENTS = ("leader", "follower")
 
 
 class InfoViews:

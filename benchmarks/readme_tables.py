@@ -386,25 +386,35 @@ def rig_speed_table(d: dict) -> str:
 
 
 def rig_reconstruction_table(d: dict) -> str:
-    """The line rig's SfM map against pairs (``rig_reconstruction.py``)."""
-    names = {"three_drones_0.6+1.4": "3 drones, 0.6 m + 1.4 m", "pair_0.6": "2 drones, 0.6 m",
-             "pair_1.0": "2 drones, 1 m", "pair_2.0": "2 drones, 2 m"}
+    """The line rig's SfM map against pairs (``rig_reconstruction.py``): the paper's world in full,
+    the issue's goal on every world."""
+    names = {"three_drones_0.6+1.4": "3 drones, 0.6 m + 1.4 m", "three_drones_pairs_only":
+             "3 drones, the multi-view step off", "four_drones_0.6+0.8+1.0": "4 drones, 0.6 + 0.8 + 1.0 m",
+             "pair_0.6": "2 drones, 0.6 m", "pair_1.0": "2 drones, 1 m", "pair_2.0": "2 drones, 2 m"}
     lines = ["| rig | voxels | median | precision at 5 cm | completeness | median of the points merged at 4-6 / 6-8 / "
              "8-10 m |", "|---|---|---|---|---|---|"]
-    for key, r in d["results"].items():
+    for key, r in d["worlds"]["paper"].items():
         bins = " / ".join("n/a" if b["median"] is None else f"{100 * b['median']:.2f}"
                           for b in r["merged_points_by_depth"].values())
         lines.append(f"| {names.get(key, key)} | {r['points']:,} | {100 * r['median']:.2f} cm | "
                      f"{r['precision_5cm']:.2f} | {r['completeness']:.2f} | {bins} cm |")
-    g = d["goal"]
-    tail = ""
-    if g is not None:
-        tail = (f"\n\nThe issue's goal, the rig's median at 8-10 m at most half the best pair's at equal or better "
-                f"completeness: the best pair there is {names.get(g['best_pair'], g['best_pair'])} (completeness "
-                f"{d['results'][g['best_pair']]['completeness']:.2f}), and the rig's median is {g['ratio_8_10m']:.2f}x "
-                f"its ({'met' if g['met'] else 'not met'}).")
-    return "\n".join(lines) + (f"\n\nSeed {d['seed']}, {d['duration_s']:g} s of the paper's path from formation, "
-                               f"the reference controllers, on {d['machine']['cores']} cores." + tail)
+    lines += ["", f"Seed {d['seed']}, {d['duration_s']:g} s of the paper's path from formation, the reference "
+              f"controllers, on {d['machine']['cores']} cores. The issue's goal on every world (the rig's median "
+              "at 8-10 m at most half the best pair's, at equal or better completeness):", "",
+              "| world | 3 drones at 8-10 m | the step off | best pair there | ratio | completeness, 3 drones / "
+              "best pair | goal |", "|---|---|---|---|---|---|---|"]
+    for world, results in d["worlds"].items():
+        g = d["goal"][world]
+        if g is None:
+            lines.append(f"| {world} | n/a | | | | | not met |")
+            continue
+        far = {k: f"{100 * r['merged_points_by_depth']['8-10']['median']:.2f} cm" for k, r in results.items()
+               if r["merged_points_by_depth"]["8-10"]["median"] is not None}
+        lines.append(f"| {world} | {far['three_drones_0.6+1.4']} | {far.get('three_drones_pairs_only', 'n/a')} | "
+                     f"{names[g['best_pair']]}: {far[g['best_pair']]} | {g['ratio_8_10m']:.2f}x | "
+                     f"{results['three_drones_0.6+1.4']['completeness']:.2f} / "
+                     f"{results[g['best_pair']]['completeness']:.2f} | {'met' if g['met'] else 'not met'} |")
+    return "\n".join(lines)
 
 
 def fill(text: str, tag: str, body: str) -> str:

@@ -346,16 +346,21 @@ def test_the_predicted_map_of_a_rig_takes_every_pair():
 def test_the_sfm_of_a_rig_maps_from_every_pair():
     """perception="sfm" on the line rig from formation: a pipeline per leader-follower pair, both
     keyframing on the leader's images, merging into one map near the true surfaces; the first pair's
-    pipeline sees the images a 0.6 m pair would (the same reset draws and trajectories), so the rig's
-    map holds more voxels than that pair's alone."""
+    pipeline sees the images a 0.6 m pair would (the same reset draws and trajectories). Once both
+    pairs' bias estimates have settled (ten keyframes), the multi-view step triangulates points
+    from all three cameras and leaves out those the far camera should see and does not find, so
+    that the rig's map is more precise than the 0.6 m pair's alone (measured 1.15 cm median and
+    0.94 within 5 cm, against 1.26 cm and 0.92)."""
     from flexrig_env.perception.evaluation import map_report
 
-    rig_env, infos = fly_reference(rig(THREE_DRONE_LINE, in_formation=True, duration=5.0), "sfm")
-    pair_env, _ = fly_reference(short_pair(5.0), "sfm")
+    rig_env, infos = fly_reference(rig(THREE_DRONE_LINE, in_formation=True, duration=12.0), "sfm")
+    pair_env, _ = fly_reference(short_pair(12.0), "sfm")
     first, second = rig_env._sfm.pipelines
     assert first.map is second.map is rig_env.sfm.map
-    assert first.keyframes == second.keyframes == pair_env.sfm.keyframes > 0
-    assert len(rig_env.sfm.map) > len(pair_env.sfm.map)
+    assert first.keyframes == second.keyframes == pair_env.sfm.keyframes > 10
     assert infos["follower_2"]["map"]["points"] == len(rig_env.sfm.map)
     report = map_report(rig_env.sfm.map, rig_env.world, rig_env.sfm.keyframes)
+    alone = map_report(pair_env.sfm.map, pair_env.world, pair_env.sfm.keyframes)
     assert report["median"] < 0.03, report["median"]
+    assert report["median"] < alone["median"] and report["precision_5cm"] > alone["precision_5cm"]
+    assert rig_env._sfm.views.settled and rig_env._sfm.views.points_seen.get(3, 0) > 500

@@ -21,6 +21,7 @@ import mujoco
 from flexrig_env.assets.world import AGENTS, WORLD_GROUP
 from flexrig_env.perception.bundle import rotation_vector
 from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.multibaseline import RigViews
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.sensors import CameraSensor, Sensors, VioOdometry
 
@@ -50,12 +51,17 @@ class SfMTask:
 
     A rig of more than two drones (``agents``): one pipeline per leader-follower pair
     (``pipelines``; ``pipeline`` is the first), every one tracking the leader's images (so they
-    keyframe together) and merging into one map, the first pipeline's."""
+    keyframe together) and merging into one map, the first pipeline's; with ``multiview`` (the
+    default) each pair's points are also looked for in the other followers' images and
+    triangulated from every camera that found them (:mod:`~flexrig_env.perception.multibaseline`,
+    ``views``)."""
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None,
-                 agents: tuple[str, ...] = AGENTS) -> None:
+                 agents: tuple[str, ...] = AGENTS, multiview: bool = True) -> None:
         self.K, self.dist = K, dist
         self.agents = tuple(agents)
+        self.multiview = bool(multiview)
+        self.views: RigViews | None = None
         self.set_sensors(sensors or Sensors())
         self.pipeline: SfMPipeline | None = None
         self.pipelines: list[SfMPipeline] = []
@@ -80,6 +86,7 @@ class SfMTask:
             other = SfMPipeline(self.K, self.dist)
             other.map = self.pipeline.map
             self.pipelines.append(other)
+        self.views = RigViews(self.K, self.dist, self.pipelines) if self.multiview and len(self.agents) > 2 else None
         self.terms = dict.fromkeys(MAP_TERMS, 0.0)
         self.info = {"points": 0, "keyframes": 0, "last_reason": None, "match_overlap": 0.0}
         self.keyframe_poses = []  # (true, estimated) left camera pose of each keyframe
@@ -140,20 +147,34 @@ class SfMTask:
         if self.camera is not None and self.sensors.images:
             frames = {a: self.camera.deliver(images[a], *camera_motion(sim, a, true[a])) for a in self.agents}
         est = {a: self.vio.estimate(a, true[a]) for a in self.agents} if self.vio is not None else true
-        results = []
-        for follower, pipeline in zip(self.agents[1:], self.pipelines):
+        baselines = {}
+        for follower in self.agents[1:]:  # drawn for every follower in turn, as the pairs had them
             if dropped.get("leader") or dropped.get(follower):
-                results.append(pipeline.skip("frame dropped"))
                 continue
             baseline = float(np.linalg.norm(est[follower].position - est["leader"].position))
             if odometry_noise > 0:
                 baseline = max(1e-3, baseline + float(rng.normal(0.0, odometry_noise)))
+            baselines[follower] = baseline
+        frame = self.pipeline.frames
+        if self.views is not None and not dropped.get("leader"):
+            seen = [a for a in self.agents if not dropped.get(a)]
+            self.views.record(frame, {self.agents.index(a): frames[a] for a in seen},
+                              {self.agents.index(a): est[a] for a in seen},
+                              {self.agents.index(a): b for a, b in baselines.items()})
+        results = []
+        for follower, pipeline in zip(self.agents[1:], self.pipelines):
+            if follower not in baselines:
+                results.append(pipeline.skip("frame dropped"))
+                continue
+            baseline = baselines[follower]
             results.append(pipeline.process(frames["leader"], frames[follower], est["leader"], baseline,
                                             right_pose=est[follower]))
             if results[-1].keyframe and pipeline is self.pipeline:  # the rig's keyframes: its first pair's
                 self.keyframe_poses.append((true["leader"], est["leader"]))
                 self.keyframe_baselines.append((float(np.linalg.norm(true[follower].position
                                                                      - true["leader"].position)), baseline))
+        if self.views is not None:
+            self.views.finish(frame)
         first = results[0]
         first.new_voxels = sum(r.new_voxels for r in results)  # the map's growth over every pair
         first.map_points = len(self.pipeline.map)

@@ -159,6 +159,9 @@ class SfMPipeline:
         self.skipped: Counter[str] = Counter()  # frames not used, by reason (a lost frame, a bad image, bad odometry)
         self.last_odometry: tuple[CameraPose, float, CameraPose | None] | None = None  # the last process()'s
         self.last_result: FrameResult | None = None
+        # A rig's multi-view step (:class:`.multibaseline.RigViews`): called with every keyframe
+        # cloud about to be merged (refits too), it returns the cloud to merge instead.
+        self.views = None
         self._gray: np.ndarray | None = None
         self._track: np.ndarray | None = None
         self._track_start = 0
@@ -234,7 +237,9 @@ class SfMPipeline:
             self._previous = (gray, left_pose, rec.observations, odometry[0], b_left)
         # Settled once either estimator has enough measurements (a hovering leader measures nothing
         # by its motion, and the provisional keyframes must not wait for it forever).
-        settling = max(len(self._motion_bias), len(self._bias)) < self._settle
+        settling = not self.settled
+        if self.views is not None and not settling:  # a rig's pair waits for the other pairs' views
+            settling = not self.views.settled and len(self._provisional) < self.rotation_window
         with self.times.stage("adjustment"):
             fused_rec = self._fuse(rec, odometry, baseline, left_pose)
         merged = [self._integrate(fused_rec, left_pose, images)]
@@ -269,6 +274,26 @@ class SfMPipeline:
     def _settle(self) -> int:
         return min(self.rotation_settle, self.rotation_window)
 
+    @property
+    def settled(self) -> bool:
+        """Whether odometry's relative attitude is trusted as corrected now: no bias estimation at
+        all (``rotation_window`` 0), or enough measurements of the bias for its estimate to settle."""
+        return not self.rotation_window or max(len(self._motion_bias), len(self._bias)) >= self._settle
+
+    @property
+    def provisional_frames(self) -> list[int]:
+        """The frames of the keyframes merged provisionally, to be merged again once settled."""
+        return [entry[0].frame for entry in self._provisional]
+
+    def corrected_odometry(self, odometry: tuple[np.ndarray, np.ndarray], baseline: float) -> tuple[np.ndarray,
+                                                                                                     np.ndarray]:
+        """Odometry's relative pose ``(R, t)`` corrected by the current bias estimate, ``t`` scaled to
+        ``baseline``: the pose :meth:`_fuse` holds a keyframe near (odometry's own while unsettled)."""
+        R_odo, t_odo = odometry
+        correction = np.eye(3) if (bias := self._bias_estimate()) is None else rotation_matrix(bias)
+        R, t = correction @ R_odo, correction @ t_odo
+        return R, t * (baseline / max(float(np.linalg.norm(t)), 1e-12))
+
     def _fuse(self, rec: PairReconstruction, odometry: tuple[np.ndarray, np.ndarray], baseline: float,
               left_pose: CameraPose) -> PairReconstruction:
         """Re-adjust a keyframe with its rotation held near ``bias R_odometry`` (the bias: the robust
@@ -276,11 +301,7 @@ class SfMPipeline:
         the images' translation or, when that fails (the images' solution can sit degrees off and
         then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
         on the result when neither fits and the images' own adjustment is kept."""
-        R_odo, t_odo = odometry
-        correction = np.eye(3) if (bias := self._bias_estimate()) is None else rotation_matrix(bias)
-        R_fused = correction @ R_odo
-        t_fused = correction @ t_odo
-        t_fused *= baseline / max(float(np.linalg.norm(t_fused)), 1e-12)
+        R_fused, t_fused = self.corrected_odometry(odometry, baseline)
         y1, y2 = rec.observations
         for t_start in (rec.t, t_fused):
             fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
@@ -314,6 +335,8 @@ class SfMPipeline:
         pair's earlier dense cloud, triangulated again with ``rec``'s pose instead of matching the
         pair again (a provisional keyframe's refit: its pose changed by the settled bias, a few
         hundredths of a degree)."""
+        if self.views is not None:
+            rec = self.views(self, rec, left_pose)
         depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
         points, colors = rec.points[near], rec.colors[near]

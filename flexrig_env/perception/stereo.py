@@ -60,6 +60,7 @@ class PairReconstruction:
     merged_information: np.ndarray | None = None  # their information matrices (a map fusing by them)
     dense_points: int = 0  # how many block-matched points the pipeline added beside the features'
     dense_reason: str | None = None  # why the pipeline's dense stage added none
+    views: np.ndarray | None = None  # how many cameras each point was triangulated from (None: the pair's two)
 
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.dense import DenseCloud
 from flexrig_env.perception.multibaseline import RigViews
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import PairReconstruction
@@ -156,6 +157,23 @@ def test_a_frame_not_recorded_or_forgotten_passes_the_cloud_through():
     _record(views, _images(_texture()), frame=5)
     views.finish(5)  # not provisional anywhere: its images are let go
     assert views(pipelines[0], rec, LEADER) is rec
+
+
+def test_the_block_matched_points_go_through_the_step_when_asked():
+    """``dense_step``: a pair's block-matched cloud (its rays in both cameras, its points off in depth)
+    is triangulated from the three views as the features are; two pairs' dense points are not the
+    same points, so none are taken as owned by another pair."""
+    pipelines, views = _rig(dense_step=True)
+    _record(views, _images(_texture()))
+    y1, y2, points, truth = _pair_points()
+    rays = (np.column_stack([y1, np.ones(len(y1))]), np.column_stack([y2, np.ones(len(y2))]))
+    cloud = DenseCloud(points.copy(), np.full((len(points), 3), 128, np.uint8), None, (0, 16), rays)
+    views(pipelines[0], _rec(y1, y2, points), LEADER)  # the features first, owning these leader pixels
+    out = views.dense(pipelines[0], _rec(y1, y2, points), cloud, LEADER)
+    assert len(out) == len(cloud) and views.dense_points_seen[3] > 0.8 * len(cloud)
+    three = np.abs(out.points[:, 2] - truth[:, 2])[np.abs(out.points[:, 2] - points[:, 2]) > 0]
+    assert np.median(three) < 0.006
+    np.testing.assert_array_equal(out.rays[0], rays[0])
 
 
 @pytest.mark.parametrize("name", ["max_rms_px", "max_residual_px", "max_shift_px", "fb_px", "max_angle_deg"])

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from flexrig_env.perception.camera import CameraPose
+from flexrig_env.perception.dense import DenseCloud
 from flexrig_env.perception.features import SUBPIXEL_LK
 from flexrig_env.perception.multiview import triangulate_views
 from flexrig_env.perception.stereo import PairReconstruction
@@ -77,11 +78,16 @@ class RigViews:
             leader's ray to it.
         drop_unconfirmed: leave out a point a chosen camera should have found and did not (False:
             keep the pair's point).
+        dense_step: the block-matched points too (:meth:`dense`), not only the features. Off by
+            default: on the paper's path (20 s, seed 0) it took the points merged at 6-8 m from
+            1.11 to 0.91 cm, but the map's completeness from 0.70 to 0.63 (the points it left out)
+            or, keeping those, the map's median from 1.22 to 1.27 cm (the matcher's grid pixels
+            are poorer to follow than corners).
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None, pipelines: list, max_rms_px: float = 1.0,
                  max_residual_px: float = 2.0, max_shift_px: float = 3.0, fb_px: float = 0.5,
-                 max_angle_deg: float = 20.0, drop_unconfirmed: bool = True) -> None:
+                 max_angle_deg: float = 20.0, drop_unconfirmed: bool = True, dense_step: bool = False) -> None:
         for name, value in (("max_rms_px", max_rms_px), ("max_residual_px", max_residual_px),
                             ("max_shift_px", max_shift_px), ("fb_px", fb_px), ("max_angle_deg", max_angle_deg)):
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
@@ -92,9 +98,12 @@ class RigViews:
         self.max_rms_px, self.max_residual_px = float(max_rms_px), float(max_residual_px)
         self.max_shift_px, self.fb_px = float(max_shift_px), float(fb_px)
         self.max_angle_deg, self.drop_unconfirmed = float(max_angle_deg), bool(drop_unconfirmed)
+        self.dense_step = bool(dense_step)
         self.unconfirmed = 0  # points left out: another camera should have found them and did not
         self._frames: dict[int, _Frame] = {}
-        self.points_seen: dict[int, int] = {}  # points merged through this step, by how many cameras saw them
+        # points merged through this step, by how many cameras triangulated them (features, block-matched)
+        self.points_seen: dict[int, int] = {}
+        self.dense_points_seen: dict[int, int] = {}
         for p in self.pipelines:
             p.views = self
 
@@ -126,6 +135,7 @@ class RigViews:
             del self._frames[f]
 
     def __call__(self, pipeline, rec: PairReconstruction, left_pose: CameraPose) -> PairReconstruction:
+        """A pair's feature cloud about to be merged: the cloud to merge instead."""
         data = self._frames.get(rec.frame)
         if data is None or rec.observations is None or not len(rec.points):
             return rec
@@ -133,9 +143,41 @@ class RigViews:
         y1, y2 = rec.observations
         keys = [row.tobytes() for row in np.ascontiguousarray(y1, dtype=np.float64)]
         keep = np.array([data.owner.setdefault(k, index) == index for k in keys], dtype=bool)
-        y1, y2, points, colors = y1[keep], y2[keep], rec.points[keep], rec.colors[keep]
+        y1, y2 = y1[keep], y2[keep]
+        points, views, confirmed = self._all_views(data, index, y1, y2, rec.R, rec.t, rec.points[keep], left_pose)
+        self._count(views, confirmed)
+        return dataclasses.replace(rec, points=points[confirmed], colors=rec.colors[keep][confirmed],
+                                   observations=(y1[confirmed], y2[confirmed]), views=views[confirmed])
+
+    def dense(self, pipeline, rec: PairReconstruction, cloud: DenseCloud, left_pose: CameraPose) -> DenseCloud:
+        """A pair's block-matched cloud (made with ``rec``'s pose) about to be merged: the cloud to
+        merge instead. Its points come from the pair's rectified grid, not the leader's keypoints, so
+        two pairs' dense points are not the same points and each pair merges its own."""
+        data = self._frames.get(rec.frame)
+        if data is None or cloud.rays is None or not len(cloud):
+            return cloud
+        index = self.pipelines.index(pipeline)
+        r1, r2 = cloud.rays
+        points, views, confirmed = self._all_views(data, index, r1[:, :2] / r1[:, 2:3], r2[:, :2] / r2[:, 2:3],
+                                                   rec.R, rec.t, cloud.points, left_pose)
+        self._count(views, confirmed, dense=True)
+        return dataclasses.replace(cloud, points=points[confirmed], colors=cloud.colors[confirmed],
+                                   rays=(r1[confirmed], r2[confirmed]))
+
+    def _count(self, views: np.ndarray, confirmed: np.ndarray, dense: bool = False) -> None:
+        tally = self.dense_points_seen if dense else self.points_seen
+        for k, count in zip(*np.unique(views[confirmed], return_counts=True)):
+            tally[int(k)] = tally.get(int(k), 0) + int(count)
+        self.unconfirmed += int((~confirmed).sum())
+
+    def _all_views(self, data: _Frame, index: int, y1: np.ndarray, y2: np.ndarray, R_pair: np.ndarray,
+                   t_pair: np.ndarray, points: np.ndarray, left_pose: CameraPose) -> tuple[np.ndarray, ...]:
+        """Pair ``index``'s points (world, N x 3) with their normalised coordinates in the leader's
+        and its follower's image, looked for in every other settled follower's: the points (each
+        triangulated from every view that found it, where that fits), how many views made each, and
+        which are kept (all, or with ``drop_unconfirmed`` those no chosen view missed)."""
         n = len(y1)
-        projections = [np.hstack([np.eye(3), np.zeros((3, 1))]), np.hstack([rec.R, rec.t.reshape(3, 1)])]
+        projections = [np.hstack([np.eye(3), np.zeros((3, 1))]), np.hstack([R_pair, t_pair.reshape(3, 1)])]
         observations, seen = [y1, y2], [np.ones(n, bool), np.ones(n, bool)]
         expected = np.zeros(n, dtype=bool)  # a further camera should have found the point
         cam = left_pose.world_to_camera(points)
@@ -168,11 +210,7 @@ class RigViews:
         # A point another camera should see but that is not found there, or found where it does not fit,
         # is occluded there or mismatched in its pair: left out (multi-view consistency).
         confirmed = fits | ~expected if self.drop_unconfirmed else np.ones(n, dtype=bool)
-        self.unconfirmed += int((~confirmed).sum())
-        for k, count in zip(*np.unique(views[confirmed], return_counts=True)):
-            self.points_seen[int(k)] = self.points_seen.get(int(k), 0) + int(count)
-        return dataclasses.replace(rec, points=points[confirmed], colors=colors[confirmed],
-                                   observations=(y1[confirmed], y2[confirmed]), views=views[confirmed])
+        return points, views, confirmed
 
     def _pixels(self, x: np.ndarray) -> np.ndarray:
         """Normalised coordinates (N, 2) to the image's (distorted) pixels (N, 2)."""

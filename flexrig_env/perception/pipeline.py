@@ -351,7 +351,9 @@ class SfMPipeline:
                     cloud = retriangulate(matched, rec.R, rec.t, left_pose, *depths)
                 else:
                     cloud = dense_points(*images, self.K, self.dist, rec.R, rec.t, left_pose, *depths, self.dense)
-            self._last_dense = cloud
+            self._last_dense = cloud  # the pair's own matches, for a refit to triangulate again
+            if self.views is not None and self.views.dense_step:
+                cloud = self.views.dense(self, rec, cloud, left_pose)
             rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
             points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
         with self.times.stage("map_merge"):

@@ -149,9 +149,6 @@ def fly(args: argparse.Namespace) -> int:
         scenario = scenario.replace(baseline=args.baseline)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
-    if args.export and scenario.followers > 1:
-        raise ValueError(f"--export {args.export} writes the images of two cameras: not yet for a rig of "
-                         f"{scenario.followers + 1} drones")
     if args.export and perception != "sfm":
         raise ValueError(f"--export {args.export} exports the SfM's keyframes and map: use --perception sfm, "
                          f"not {perception}")

@@ -1,12 +1,13 @@
 """A flight's images and poses in COLMAP's text format (``flexrig fly --export colmap``).
 
 :class:`ColmapExport` watches an env with ``perception="sfm"`` step by step and, at each SfM
-keyframe (or at ``rate`` Hz of camera ticks), keeps both onboard images as PNG with three poses
+keyframe (or at ``rate`` Hz of camera ticks), keeps every onboard image as PNG with three poses
 per image; :meth:`ColmapExport.write` then writes ``colmap/``::
 
-    images/000123_leader.png, 000123_follower.png   both cameras at camera tick 123 (the tick first:
+    images/000123_leader.png, 000123_follower.png   every camera at camera tick 123 (the tick first:
                                                     in name order the cameras interleave, as
-                                                    COLMAP's sequential matcher pairs them)
+                                                    COLMAP's sequential matcher pairs them; a rig's
+                                                    followers are follower_1 .. follower_k)
     sparse/truth/{cameras,images,points3D}.txt      the simulator's true camera poses
     sparse/odometry/...                             what the rig's odometry told the pipeline
     sparse/sfm/...                                  the keyframes' poses as the pipeline solved them
@@ -17,11 +18,14 @@ per image; :meth:`ColmapExport.write` then writes ``colmap/``::
   by ``odometry_noise``; they part from the truth as sensor models are added).
 - **sfm** (keyframes only): what the pipeline believed: the leader's odometry pose, the follower's
   from the keyframe pair's fused relative pose (the one its points were triangulated with), and
-  the pipeline's intrinsics (``env.intrinsics``, half a pixel off the renderer's).
+  the pipeline's intrinsics (``env.intrinsics``, half a pixel off the renderer's). A rig has a
+  pipeline per leader-follower pair: each follower's pose is its pair's (a follower whose pair
+  made no keyframe at that tick is left out of this model).
 
 ``points3D.txt`` holds every voxel of the map (the point ``map.ply`` holds) in all three, with
 its track: the keyframe features that the pipeline triangulated and merged into that voxel, seen
-in the leader's and the follower's image of their keyframe (a block-matched point has no track).
+in the leader's and the follower's image of their keyframe (a block-matched point has no track;
+a rig's point triangulated from more than two cameras keeps its pair's two views).
 Its ``ERROR`` is the RMS reprojection error (px) of the voxel's point in its track in that model's
 poses (-1, COLMAP's "not computed", without a track). The camera of ``truth`` and ``odometry`` is
 the renderer's true pinhole (with the scenario's distortion), see
@@ -43,17 +47,17 @@ from flexrig_env.perception.colmap_model import (ColmapCamera, ColmapImage, Colm
 from flexrig_env.runs import save_png, write_json
 
 POSE_SETS = ("truth", "odometry", "sfm")
-AGENTS = ("leader", "follower")
 
 
 @dataclass
 class _Shot:
-    """One exported tick: both cameras' true and odometry poses, and the pipeline frame if a keyframe."""
+    """One exported tick: every camera's true and odometry poses (the leader's first), and the
+    pipeline frame if a keyframe."""
 
     tick: int
-    frame: int | None  # the pipeline's frame index of a keyframe, else None
-    truth: tuple[CameraPose, CameraPose]
-    odometry: tuple[CameraPose, CameraPose]
+    frame: int | None  # the pipelines' frame index of a keyframe, else None
+    truth: tuple[CameraPose, ...]
+    odometry: tuple[CameraPose, ...]
 
 
 @dataclass
@@ -91,46 +95,57 @@ class ColmapExport:
                 raise ValueError(f"export rate {rate!r}: expected images per second in (0, "
                                  f"{env.scenario.camera.rate:g}] (the camera's rate)")
         self.env, self.folder, self.rate = env, Path(folder), rate
+        self.agents = tuple(env.possible_agents)  # the leader, then follower j with pipeline j - 1
         self._period = None if rate is None else max(1, round(env.scenario.camera.rate / rate))
         self._shots: list[_Shot] = []
-        self._frames_seen = 0  # the pipeline's frame count at the last look
-        self._merged: dict[int, _Keyframe] = {}  # pipeline frame -> its latest merge
+        self._frames_seen = 0  # the pipelines' frame count at the last look
+        self._merged: dict[tuple[int, int], _Keyframe] = {}  # (pair, frame) -> its latest merge
         self._left: dict[int, CameraPose] = {}  # pipeline frame -> the left pose it was given
 
     def observe(self) -> None:
         """After the reset and after each env step: keep this tick's images when it is an export
         frame (the reset is a camera tick too: a flight that starts in formation keyframes there)."""
-        env, pipeline = self.env, self.env.sfm
-        if pipeline is None or env.step_count % env.camera_period:  # between camera ticks: nothing new
+        env, pipelines = self.env, self.env.sfm_pipelines
+        if not pipelines or env.step_count % env.camera_period:  # between camera ticks: nothing new
             return
         tick = env.step_count // env.camera_period
-        new_frame = pipeline.frames > self._frames_seen
-        result = pipeline.last_result if new_frame else None
-        keyframe = bool(result is not None and result.keyframe)
-        self._frames_seen = pipeline.frames
+        new_frame = pipelines[0].frames > self._frames_seen
+        results = [p.last_result for p in pipelines] if new_frame else []
+        keyframe = any(r is not None and r.keyframe for r in results)
+        self._frames_seen = pipelines[0].frames
         export = (keyframe if self._period is None else tick % self._period == 0) and not (
             self._shots and self._shots[-1].tick == tick)
-        frame = pipeline.frames - 1 if keyframe and export else None
+        frame = pipelines[0].frames - 1 if keyframe and export else None
         if frame is not None:
-            self._left[frame] = pipeline.last_odometry[0]
-        if result is not None:
-            for rec in result.merged:  # this keyframe, and provisional ones merged again
+            self._left[frame] = next(p.last_odometry[0] for p, r in zip(pipelines, results) if r.keyframe)
+        for pair, result in enumerate(results):
+            for rec in result.merged if result is not None else ():  # this keyframe, and refits
                 if rec.frame in self._left:
-                    self._merged[rec.frame] = _Keyframe.of(rec, self._left[rec.frame], pipeline.max_depth)
+                    self._merged[pair, rec.frame] = _Keyframe.of(rec, self._left[rec.frame], pipelines[pair].max_depth)
         if not export:
             return
-        truth = (env.camera_pose("leader"), env.camera_pose("follower"))
+        truth = tuple(env.camera_pose(a) for a in self.agents)
         odometry = self._odometry(truth) if new_frame else truth
-        for agent in AGENTS:
+        for agent in self.agents:
             save_png(self.folder / "images" / self.image_name(agent, tick), env.camera_image(agent))
         self._shots.append(_Shot(tick, frame, truth, odometry))  # after its images: no entry without them
 
-    def _odometry(self, truth: tuple[CameraPose, CameraPose]) -> tuple[CameraPose, CameraPose]:
-        left, baseline, right = self.env.sfm.last_odometry
-        right = truth[1] if right is None else right
-        direction = right.position - left.position
-        direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
-        return left, CameraPose(right.rotation, left.position + baseline * direction)
+    def _odometry(self, truth: tuple[CameraPose, ...]) -> tuple[CameraPose, ...]:
+        """Each camera's pose as odometry gave its pair's pipeline this tick (a pipeline that has had
+        none yet: the truth): the follower on its pair's direction at the measured baseline."""
+        out = [None]
+        for j, pipeline in enumerate(self.env.sfm_pipelines, start=1):
+            if pipeline.last_odometry is None:
+                out.append(truth[j])
+                continue
+            left, baseline, right = pipeline.last_odometry
+            out[0] = left
+            right = truth[j] if right is None else right
+            direction = right.position - left.position
+            direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
+            out.append(CameraPose(right.rotation, left.position + baseline * direction))
+        out[0] = truth[0] if out[0] is None else out[0]
+        return tuple(out)
 
     @staticmethod
     def image_name(agent: str, tick: int) -> str:
@@ -150,15 +165,16 @@ class ColmapExport:
         vmap = env.sfm.map
         xyz, rgb = vmap.points, vmap.colors
         tracks = self._tracks()
-        summary: dict[str, Any] = {"images": 2 * len(self._shots), "keyframes": sum(s.frame is not None
-                                                                                  for s in self._shots),
+        summary: dict[str, Any] = {"images": len(self.agents) * len(self._shots),
+                                   "keyframes": sum(s.frame is not None for s in self._shots),
                                    "points": len(xyz), "track_error_median_px": {},
                                    "rate": None if self._period is None else cam.rate / self._period}
-        sets = [n for n in POSE_SETS if n != "sfm" or any(s.frame in self._merged for s in self._shots)]
+        merged_frames = {frame for _, frame in self._merged}
+        sets = [n for n in POSE_SETS if n != "sfm" or any(s.frame in merged_frames for s in self._shots)]
         for name in sets:
             K = cameras[name]
             camera = ColmapCamera.from_opencv(1, K, env.distortion, cam.width, cam.height)
-            shots = [s for s in self._shots if name != "sfm" or s.frame in self._merged]
+            shots = [s for s in self._shots if name != "sfm" or s.frame in merged_frames]
             images, observed = self._images(shots, name, tracks, camera)
             errors = self._errors(xyz, observed, images, K)
             points = [ColmapPoint(row + 1, xyz[row], rgb[row], errors[row],
@@ -172,43 +188,54 @@ class ColmapExport:
         write_json(self.folder / "export.json", summary)
         return summary
 
-    def _tracks(self) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per exported keyframe tick, from the keyframe's latest merge: the map row each of its
-        feature points joined (-1: the voxel is gone) and their COLMAP pixels in the leader's and
-        the follower's image."""
-        env, pipeline = self.env, self.env.sfm
+    def _tracks(self) -> dict[int, dict[int, tuple[np.ndarray, np.ndarray]]]:
+        """Per exported keyframe tick and camera (0 the leader), from each pair's latest merge of
+        that keyframe: the map row each feature point joined (-1: the voxel is gone) and its COLMAP
+        pixel in that camera's image (the leader's holds every pair's points, in pair order)."""
+        env = self.env
         model = env.sim.camera_model
-        out: dict[int, list] = {}
+        out: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
         for shot in self._shots:
-            kf = self._merged.get(shot.frame) if shot.frame is not None else None
-            if kf is None or kf.codes is None:
+            if shot.frame is None:
                 continue
-            rows = pipeline.map.rows(kf.codes)
-            pixels = []
-            for y in kf.observations:
-                uv, _ = model.project(np.column_stack([y, np.ones(len(y))]))
-                pixels.append(to_colmap_pixels(uv))
-            out[shot.tick] = (rows, pixels[0], pixels[1])
+            per_camera: dict[int, list] = {}
+            for pair, pipeline in enumerate(env.sfm_pipelines):
+                kf = self._merged.get((pair, shot.frame))
+                if kf is None or kf.codes is None:
+                    continue
+                rows = pipeline.map.rows(kf.codes)
+                for camera, y in ((0, kf.observations[0]), (pair + 1, kf.observations[1])):
+                    uv, _ = model.project(np.column_stack([y, np.ones(len(y))]))
+                    per_camera.setdefault(camera, []).append((rows, to_colmap_pixels(uv)))
+            if per_camera:
+                out[shot.tick] = {c: (np.concatenate([r for r, _ in parts]), np.vstack([p for _, p in parts]))
+                                  for c, parts in per_camera.items()}
         return out
 
     def _images(self, shots: list[_Shot], name: str, tracks: dict, camera: ColmapCamera):
         images: list[ColmapImage] = []
         observed: dict[int, list[tuple[int, int, np.ndarray]]] = {}  # row -> (image id, point2d idx, pixel)
         index = {shot.tick: k for k, shot in enumerate(self._shots)}  # one id per image in every model
+        n = len(self.agents)
         for shot in shots:
             k = index[shot.tick]
-            poses = shot.truth if name == "truth" else shot.odometry
+            poses: tuple = shot.truth if name == "truth" else shot.odometry
             if name == "sfm":
-                rec, left = self._merged[shot.frame], self._left[shot.frame]
-                right_rot = left.rotation @ rec.R.T
-                poses = (left, CameraPose(right_rot, left.position - right_rot @ rec.t))
-            for side, agent in enumerate(AGENTS):
-                image_id = 2 * k + side + 1
+                left = self._left[shot.frame]
+                poses = (left,)
+                for pair in range(n - 1):
+                    rec = self._merged.get((pair, shot.frame))
+                    right_rot = None if rec is None else left.rotation @ rec.R.T
+                    poses += (None if rec is None else CameraPose(right_rot, left.position - right_rot @ rec.t),)
+            for side, agent in enumerate(self.agents):
+                if poses[side] is None:  # this follower's pair made no keyframe here
+                    continue
+                image_id = n * k + side + 1
                 pts2d, ids = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-                if shot.tick in tracks:
-                    rows, *pixels = tracks[shot.tick]
+                if side in tracks.get(shot.tick, {}):
+                    rows, pixels = tracks[shot.tick][side]
                     keep = rows >= 0
-                    pts2d, ids = pixels[side][keep], rows[keep] + 1
+                    pts2d, ids = pixels[keep], rows[keep] + 1
                     for idx, (row, px) in enumerate(zip(rows[keep], pts2d)):
                         observed.setdefault(int(row), []).append((image_id, idx, px))
                 images.append(ColmapImage(image_id, camera.camera_id, self.image_name(agent, shot.tick),

@@ -292,3 +292,64 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
     assert main(["fly", "--out", str(tmp_path / "p"), "--perception", "predicted", "--export", "colmap"]) == 2
     assert main(["fly", "--out", str(tmp_path / "p"), "--export-rate", "2"]) == 2
     assert "not a run folder" in capsys.readouterr().err
+
+
+def test_a_rig_exports_every_camera(tmp_path):
+    """The three-drone line rig from formation: every camera's image at each keyframe (leader,
+    follower_1, follower_2), the truth model's poses the env's, each follower's sfm pose its own
+    pair's fused one, the tracks of both pairs' points in the leader's image and each in its
+    follower's, reprojecting within the pipeline's tolerance; pycolmap reads it."""
+    scenario = flexrig_env.Scenario.from_dict({
+        "followers": 2, "duration": 4.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
+        "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}})
+    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    export = ColmapExport(env, tmp_path / "colmap")
+    poses = {}
+    steps = episode(env, policies, 0)
+    next(steps)
+    while True:
+        export.observe()
+        if env.step_count % env.camera_period == 0:
+            poses[env.step_count // env.camera_period] = {a: env.camera_pose(a) for a in env.possible_agents}
+        if next(steps, None) is None:
+            break
+    summary = export.write()
+    env.close()
+    agents = ("leader", "follower_1", "follower_2")
+    assert summary["keyframes"] >= 3 and summary["images"] == 3 * summary["keyframes"]
+    ticks = sorted({int(p.name[:6]) for p in (tmp_path / "colmap" / "images").iterdir()})
+    assert sorted(p.name for p in (tmp_path / "colmap" / "images").iterdir()) == sorted(
+        ColmapExport.image_name(a, t) for t in ticks for a in agents)
+    _, truth, _ = read_model(tmp_path / "colmap" / "sparse" / "truth")
+    for im in truth.values():
+        true = poses[int(im.name[:6])][im.name[7:-4]]
+        np.testing.assert_allclose(im.pose.rotation, true.rotation, atol=1e-9)
+        np.testing.assert_allclose(im.pose.position, true.position, atol=1e-9)
+    _, sfm, points = read_model(tmp_path / "colmap" / "sparse" / "sfm")
+    by_agent = {a: [im for im in sfm.values() if im.name.endswith(f"_{a}.png")] for a in agents}
+    assert all(len(ims) >= 3 for ims in by_agent.values())
+    leader_at = {im.name[:6]: im.pose for im in by_agent["leader"]}
+    for a in agents[1:]:  # each follower's pose is its own pair's: at its pair's baseline from the leader
+        for im in by_agent[a]:
+            true = poses[int(im.name[:6])]
+            length = np.linalg.norm(im.pose.position - leader_at[im.name[:6]].position)
+            assert length == pytest.approx(np.linalg.norm(true[a].position - true["leader"].position), abs=0.01)
+        assert sum(len(im.point3d_ids) for im in by_agent[a]) > 100
+    leader_points = sum(len(im.point3d_ids) for im in by_agent["leader"])
+    assert leader_points == sum(len(im.point3d_ids) for a in agents[1:] for im in by_agent[a])
+    tracked = [p for p in points.values() if p.track]
+    assert len(tracked) > 100 and np.median([p.error for p in tracked]) <= 1.0
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra (CI installs it)")
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "sfm"))
+    assert rec.num_images() == len(sfm) and rec.num_points3D() == summary["points"]
+
+
+def test_flexrig_fly_exports_a_rig(tmp_path):
+    """``flexrig fly --export colmap`` on the built-in three-drone rig: its three cameras' images."""
+    assert main(["fly", "--scenario", "paper_three_drones", "--duration", "1", "--export", "colmap",
+                 "--export-rate", "2", "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    names = sorted(p.name for p in (tmp_path / "run" / "colmap" / "images").iterdir())
+    assert names and {n[7:-4] for n in names} == {"leader", "follower_1", "follower_2"}
+    summary = json.loads((tmp_path / "run" / "colmap" / "export.json").read_text())
+    assert summary["images"] == len(names) == 3 * len({n[:6] for n in names})

@@ -149,6 +149,20 @@ def test_a_pipeline_not_settled_lends_no_view():
     assert (out.views == 2).all()
 
 
+def test_a_lost_frame_of_the_far_camera_lends_no_view():
+    """The far follower's frame of this tick never arrived (a sensor model's lost frame): the tick is
+    recorded without it, and the pair's points stay as they are."""
+    pipelines, views = _rig()
+    images = _images(_texture())
+    poses = {c: CameraPose(np.eye(3), np.array([x, 0.0, 0.0])) for c, x in enumerate(CENTRES)}
+    del poses[2]
+    views.record(0, {0: images[0], 1: images[1]}, poses, {1: CENTRES[1]})
+    y1, y2, points, _ = _pair_points()
+    out = views(pipelines[0], _rec(y1, y2, points), LEADER)
+    assert (out.views == 2).all() and views.unconfirmed == 0
+    np.testing.assert_array_equal(out.points, points)
+
+
 def test_a_frame_not_recorded_or_forgotten_passes_the_cloud_through():
     pipelines, views = _rig()
     y1, y2, points, _ = _pair_points()

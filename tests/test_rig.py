@@ -208,15 +208,9 @@ def test_bad_formation_tables_give_named_errors(table, key):
     assert key in str(info.value), str(info.value)
 
 
-def test_what_a_rig_cannot_do_yet_is_refused_by_name(tmp_path, capsys):
-    from flexrig_env.cli import main
-
+def test_what_a_rig_cannot_do_yet_is_refused_by_name():
     with pytest.raises(ValueError, match="FollowerEnv flies the follower of two drones; this scenario's rig has 3"):
         flexrig_env.envs.gym_views.FollowerEnv(scenario=rig(THREE_DRONE_LINE))
-    assert main(["fly", "--scenario", "paper_three_drones", "--export", "colmap", "--out", str(tmp_path / "x"),
-                 "--quiet"]) == 2
-    assert "--export colmap writes the images of two cameras: not yet for a rig of 3 drones" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("offsets", [THREE_DRONE_LINE, FOUR_DRONE_LINE], ids=["3 drones", "4 drones"])

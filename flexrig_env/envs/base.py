@@ -112,6 +112,12 @@ class RigEnvBase:
         return None if self._sfm is None else self._sfm.pipeline
 
     @property
+    def sfm_pipelines(self) -> tuple:
+        """Every leader-follower pair's SfM pipeline, in follower order (one for two drones; all
+        merge into ``env.sfm.map``); empty without ``perception="sfm"`` or before a reset."""
+        return () if self._sfm is None or self._sfm.pipeline is None else tuple(self._sfm.pipelines)
+
+    @property
     def _overlap_value(self) -> float:
         """The overlap term now (the tests set it to put both step kernels on one value)."""
         return self._perception.overlap_value

@@ -25,7 +25,7 @@ per image; :meth:`ColmapExport.write` then writes ``colmap/``::
 ``points3D.txt`` holds every voxel of the map (the point ``map.ply`` holds) in all three, with
 its track: the keyframe features that the pipeline triangulated and merged into that voxel, seen
 in the leader's and the follower's image of their keyframe (a block-matched point has no track;
-a rig's point triangulated from more than two cameras keeps its pair's two views).
+a rig's point triangulated from more than two cameras is seen in every one of them).
 Its ``ERROR`` is the RMS reprojection error (px) of the voxel's point in its track in that model's
 poses (-1, COLMAP's "not computed", without a track). The camera of ``truth`` and ``odometry`` is
 the renderer's true pinhole (with the scenario's distortion), see
@@ -71,15 +71,17 @@ class _Keyframe:
     t: np.ndarray
     observations: tuple[np.ndarray, np.ndarray] | None
     codes: np.ndarray | None
+    others: dict[int, np.ndarray]  # a rig's further cameras that saw the points (NaN: not that one)
 
     @classmethod
     def of(cls, rec, left: CameraPose, max_depth: float) -> _Keyframe:
         if rec.observations is None or rec.merged_codes is None:
-            return cls(rec.R, rec.t, None, None)
+            return cls(rec.R, rec.t, None, None, {})
         # the pipeline merges the feature points within max_depth first, then the dense ones
         near = (rec.points - left.position) @ left.rotation[:, 2] <= max_depth
+        others = {c: x[near] for c, x in (rec.other_views or {}).items()}
         return cls(rec.R.copy(), rec.t.copy(), (rec.observations[0][near], rec.observations[1][near]),
-                   rec.merged_codes[:int(near.sum())].copy())
+                   rec.merged_codes[:int(near.sum())].copy(), others)
 
 
 class ColmapExport:
@@ -191,7 +193,8 @@ class ColmapExport:
     def _tracks(self) -> dict[int, dict[int, tuple[np.ndarray, np.ndarray]]]:
         """Per exported keyframe tick and camera (0 the leader), from each pair's latest merge of
         that keyframe: the map row each feature point joined (-1: the voxel is gone) and its COLMAP
-        pixel in that camera's image (the leader's holds every pair's points, in pair order)."""
+        pixel in that camera's image (the leader's holds every pair's points, in pair order; a
+        follower's its pair's, then those of other pairs triangulated with it too)."""
         env = self.env
         model = env.sim.camera_model
         out: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
@@ -204,9 +207,11 @@ class ColmapExport:
                 if kf is None or kf.codes is None:
                     continue
                 rows = pipeline.map.rows(kf.codes)
-                for camera, y in ((0, kf.observations[0]), (pair + 1, kf.observations[1])):
+                views = [(0, kf.observations[0], rows), (pair + 1, kf.observations[1], rows)]
+                views += [(c, y[np.isfinite(y[:, 0])], rows[np.isfinite(y[:, 0])]) for c, y in kf.others.items()]
+                for camera, y, r in views:
                     uv, _ = model.project(np.column_stack([y, np.ones(len(y))]))
-                    per_camera.setdefault(camera, []).append((rows, to_colmap_pixels(uv)))
+                    per_camera.setdefault(camera, []).append((r, to_colmap_pixels(uv)))
             if per_camera:
                 out[shot.tick] = {c: (np.concatenate([r for r, _ in parts]), np.vstack([p for _, p in parts]))
                                   for c, parts in per_camera.items()}

@@ -297,21 +297,26 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
 def test_a_rig_exports_every_camera(tmp_path):
     """The three-drone line rig from formation: every camera's image at each keyframe (leader,
     follower_1, follower_2), the truth model's poses the env's, each follower's sfm pose its own
-    pair's fused one, the tracks of both pairs' points in the leader's image and each in its
-    follower's, reprojecting within the pipeline's tolerance; pycolmap reads it."""
+    pair's fused one, the tracks of both pairs' points in the leader's image and in their
+    followers' (once the pairs have settled, after ten keyframes, points triangulated from all
+    three cameras are seen in all three images of their tick), reprojecting within the pipeline's
+    tolerance; pycolmap reads it."""
     scenario = flexrig_env.Scenario.from_dict({
-        "followers": 2, "duration": 4.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
+        "followers": 2, "duration": 12.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
         "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}})
     env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
     policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
     export = ColmapExport(env, tmp_path / "colmap")
-    poses = {}
+    poses, recs = {}, {}
     steps = episode(env, policies, 0)
     next(steps)
     while True:
         export.observe()
         if env.step_count % env.camera_period == 0:
             poses[env.step_count // env.camera_period] = {a: env.camera_pose(a) for a in env.possible_agents}
+            for pair, pipeline in enumerate(env.sfm_pipelines):
+                for rec in pipeline.last_result.merged if pipeline.last_result else []:
+                    recs[pair, rec.frame] = rec
         if next(steps, None) is None:
             break
     summary = export.write()
@@ -336,13 +341,56 @@ def test_a_rig_exports_every_camera(tmp_path):
             length = np.linalg.norm(im.pose.position - leader_at[im.name[:6]].position)
             assert length == pytest.approx(np.linalg.norm(true[a].position - true["leader"].position), abs=0.01)
         assert sum(len(im.point3d_ids) for im in by_agent[a]) > 100
-    leader_points = sum(len(im.point3d_ids) for im in by_agent["leader"])
-    assert leader_points == sum(len(im.point3d_ids) for a in agents[1:] for im in by_agent[a])
-    tracked = [p for p in points.values() if p.track]
-    assert len(tracked) > 100 and np.median([p.error for p in tracked]) <= 1.0
+    agent_of = {image_id: im.name[7:-4] for image_id, im in sfm.items()}
+    tick_of = {image_id: im.name[:6] for image_id, im in sfm.items()}
+    three = 0
+    for p in points.values():
+        by_tick = {}
+        for image_id, _ in p.track:
+            by_tick.setdefault(tick_of[image_id], set()).add(agent_of[image_id])
+        three += any(len(seen) == 3 for seen in by_tick.values())
+    assert three > 100, three
+    # Each pair's keyframe points land where its pipeline found them in the sfm model's leader and
+    # follower images, as a pair's do (measured 0.15 px at the median, 1.4 at most); where the
+    # multi-view step found them in a further follower's image they land within the true cameras'
+    # half pixel (the pipeline's principal point: 0.64 px at the median, 0.97 at the 95th percentile):
+    # in the sfm model, which poses that follower by its own pair's fused pose, not the corrected
+    # odometry the step used, 0.47 px at the median.
+    pair, further = _rig_reprojection(tmp_path / "colmap", "sfm", scenario, export, recs, agents)
+    assert np.median(pair) < 0.25 and np.mean(pair <= 1.0) >= 0.95 and pair.max() <= 2.0 + 1e-6
+    assert len(further) > 1000 and np.median(further) < 1.0
+    _, further_true = _rig_reprojection(tmp_path / "colmap", "truth", scenario, export, recs, agents)
+    assert np.median(further_true) == pytest.approx(np.sqrt(0.5), abs=0.15) and np.percentile(further_true, 95) < 1.5
+    assert len([p for p in points.values() if p.track]) > 100
     pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the optional [compare] extra (CI installs it)")
     rec = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "sfm"))
     assert rec.num_images() == len(sfm) and rec.num_points3D() == summary["points"]
+
+
+def _rig_reprojection(folder, name, scenario, export, recs, agents):
+    """Each rig pair's keyframe feature points projected into model ``name``'s images of their tick
+    against the pixels they were found at: in the leader's and the pair's follower's images, and
+    in the further followers' images the multi-view step found them in."""
+    fx, fy, cx, cy = read_model(folder / "sparse" / name)[0][1].params
+    model = CameraModel(scenario.camera)
+    by_name = {im.name: im for im in read_model(folder / "sparse" / name)[1].values()}
+    errors = {"pair": [], "further": []}
+    for (pair, frame), rec in recs.items():
+        tick = next((shot.tick for shot in export._shots if shot.frame == frame), None)
+        if tick is None:
+            continue
+        views = [(0, rec.observations[0], "pair"), (pair + 1, rec.observations[1], "pair")]
+        views += [(c, y, "further") for c, y in (rec.other_views or {}).items()]
+        for camera, y, kind in views:
+            image = ColmapExport.image_name(agents[camera], tick)
+            if image not in by_name:
+                continue
+            cam = by_name[image].pose.world_to_camera(rec.points)
+            uv = np.column_stack([fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy])
+            found = np.isfinite(y[:, 0])
+            measured = to_colmap_pixels(model.project(np.column_stack([y[found], np.ones(found.sum())]))[0])
+            errors[kind].append(np.linalg.norm(uv[found] - measured, axis=1))
+    return [np.concatenate(errors[k]) for k in ("pair", "further")]
 
 
 def test_flexrig_fly_exports_a_rig(tmp_path):

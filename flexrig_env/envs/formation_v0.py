@@ -136,7 +136,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
     - a rig's ``overlap``: each follower's with the leader's camera; the leader's the largest of them.
     - with ``perception="sfm"`` also ``coverage`` (new map voxels at a keyframe / 1000, at most 1;
       0 between keyframes) and ``match_overlap`` (RANSAC-verified matches between the two images at
-      the last keyframe / detected features, in [0, 1]).
+      the last keyframe / detected features, in [0, 1]). A rig's: the new voxels of every pair's
+      pipeline (each follower paired with the leader; points seen by three or more cameras
+      triangulated from all, :mod:`flexrig_env.perception.multibaseline`), the first pair's matches.
     - with ``perception="predicted"`` instead ``predicted_coverage`` (the predicted map's newly
       covered 25 cm cells at an emulated keyframe / 100, at most 1) and ``predicted_error`` (the
       keyframe's mean predicted error / 5 cm, at most 1: a penalty, weighted -0.5), both 0 between

@@ -144,10 +144,12 @@ class RigViews:
         keys = [row.tobytes() for row in np.ascontiguousarray(y1, dtype=np.float64)]
         keep = np.array([data.owner.setdefault(k, index) == index for k in keys], dtype=bool)
         y1, y2 = y1[keep], y2[keep]
-        points, views, confirmed = self._all_views(data, index, y1, y2, rec.R, rec.t, rec.points[keep], left_pose)
+        points, views, confirmed, others = self._all_views(data, index, y1, y2, rec.R, rec.t, rec.points[keep],
+                                                           left_pose)
         self._count(views, confirmed)
         return dataclasses.replace(rec, points=points[confirmed], colors=rec.colors[keep][confirmed],
-                                   observations=(y1[confirmed], y2[confirmed]), views=views[confirmed])
+                                   observations=(y1[confirmed], y2[confirmed]), views=views[confirmed],
+                                   other_views={c: x[confirmed] for c, x in others.items()})
 
     def dense(self, pipeline, rec: PairReconstruction, cloud: DenseCloud, left_pose: CameraPose) -> DenseCloud:
         """A pair's block-matched cloud (made with ``rec``'s pose) about to be merged: the cloud to
@@ -158,8 +160,8 @@ class RigViews:
             return cloud
         index = self.pipelines.index(pipeline)
         r1, r2 = cloud.rays
-        points, views, confirmed = self._all_views(data, index, r1[:, :2] / r1[:, 2:3], r2[:, :2] / r2[:, 2:3],
-                                                   rec.R, rec.t, cloud.points, left_pose)
+        points, views, confirmed, _ = self._all_views(data, index, r1[:, :2] / r1[:, 2:3], r2[:, :2] / r2[:, 2:3],
+                                                      rec.R, rec.t, cloud.points, left_pose)
         self._count(views, confirmed, dense=True)
         return dataclasses.replace(cloud, points=points[confirmed], colors=cloud.colors[confirmed],
                                    rays=(r1[confirmed], r2[confirmed]))
@@ -174,11 +176,13 @@ class RigViews:
                    t_pair: np.ndarray, points: np.ndarray, left_pose: CameraPose) -> tuple[np.ndarray, ...]:
         """Pair ``index``'s points (world, N x 3) with their normalised coordinates in the leader's
         and its follower's image, looked for in every other settled follower's: the points (each
-        triangulated from every view that found it, where that fits), how many views made each, and
-        which are kept (all, or with ``drop_unconfirmed`` those no chosen view missed)."""
+        triangulated from every view that found it, where that fits), how many views made each,
+        which are kept (all, or with ``drop_unconfirmed`` those no chosen view missed), and per
+        further camera the normalised coordinates each point was triangulated with there (NaN:
+        not with that camera)."""
         n = len(y1)
         projections = [np.hstack([np.eye(3), np.zeros((3, 1))]), np.hstack([R_pair, t_pair.reshape(3, 1)])]
-        observations, seen = [y1, y2], [np.ones(n, bool), np.ones(n, bool)]
+        observations, seen, cameras = [y1, y2], [np.ones(n, bool), np.ones(n, bool)], []
         expected = np.zeros(n, dtype=bool)  # a further camera should have found the point
         cam = left_pose.world_to_camera(points)
         start = self._pixels(y1)
@@ -191,6 +195,7 @@ class RigViews:
             projections.append(np.hstack([R, t.reshape(3, 1)]))
             observations.append(x)
             seen.append(found)
+            cameras.append(c)
             expected |= usable
         views = np.full(n, 2)
         fits = np.zeros(n, dtype=bool)
@@ -210,7 +215,9 @@ class RigViews:
         # A point another camera should see but that is not found there, or found where it does not fit,
         # is occluded there or mismatched in its pair: left out (multi-view consistency).
         confirmed = fits | ~expected if self.drop_unconfirmed else np.ones(n, dtype=bool)
-        return points, views, confirmed
+        others = {c: np.where((fits & mask[2 + k])[:, None], observations[2 + k], np.nan)
+                  for k, c in enumerate(cameras)}
+        return points, views, confirmed, others
 
     def _pixels(self, x: np.ndarray) -> np.ndarray:
         """Normalised coordinates (N, 2) to the image's (distorted) pixels (N, 2)."""

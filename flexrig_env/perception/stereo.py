@@ -61,6 +61,9 @@ class PairReconstruction:
     dense_points: int = 0  # how many block-matched points the pipeline added beside the features'
     dense_reason: str | None = None  # why the pipeline's dense stage added none
     views: np.ndarray | None = None  # how many cameras each point was triangulated from (None: the pair's two)
+    # a rig's further cameras (index: 0 the leader, j follower j) -> each point's normalised coordinates
+    # there, NaN where the point was not triangulated with that camera (the multi-view step's)
+    other_views: dict[int, np.ndarray] | None = None
 
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.ndarray | None,

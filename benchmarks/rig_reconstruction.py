@@ -57,8 +57,8 @@ def fly(scenario, seed: int, multiview: bool = True) -> dict:
     start = time.perf_counter()
 
     def account() -> None:
-        pose = env.camera_pose("leader")
-        leader_at[pipelines[0].frames - 1] = (pose.position, pose.rotation[:, 2])
+        pose = env.camera_pose("leader")  # at the tick that made the frame (not while the gate held it)
+        leader_at.setdefault(pipelines[0].frames - 1, (pose.position, pose.rotation[:, 2]))
         if infos["leader"].get("map", {}).get("keyframes", 0) > len(keyframe_poses):
             keyframe_poses.append(tuple(env.camera_pose(a) for a in env.possible_agents))
         for i, p in enumerate(pipelines):

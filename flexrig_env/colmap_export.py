@@ -118,7 +118,7 @@ class ColmapExport:
         export = (keyframe if self._period is None else tick % self._period == 0) and not (
             self._shots and self._shots[-1].tick == tick)
         frame = pipelines[0].frames - 1 if keyframe and export else None
-        if frame is not None:
+        if frame is not None:  # the leader's pose as a pipeline that made this keyframe was given it
             self._left[frame] = next(p.last_odometry[0] for p, r in zip(pipelines, results) if r.keyframe)
         for pair, result in enumerate(results):
             for rec in result.merged if result is not None else ():  # this keyframe, and refits
@@ -127,17 +127,18 @@ class ColmapExport:
         if not export:
             return
         truth = tuple(env.camera_pose(a) for a in self.agents)
-        odometry = self._odometry(truth) if new_frame else truth
+        odometry = self._odometry(truth, results) if new_frame else truth
         for agent in self.agents:
             save_png(self.folder / "images" / self.image_name(agent, tick), env.camera_image(agent))
         self._shots.append(_Shot(tick, frame, truth, odometry))  # after its images: no entry without them
 
-    def _odometry(self, truth: tuple[CameraPose, ...]) -> tuple[CameraPose, ...]:
-        """Each camera's pose as odometry gave its pair's pipeline this tick (a pipeline that has had
-        none yet: the truth): the follower on its pair's direction at the measured baseline."""
+    def _odometry(self, truth: tuple[CameraPose, ...], results: list) -> tuple[CameraPose, ...]:
+        """Each camera's pose as odometry gave its pair's pipeline this tick (a pipeline that skipped
+        the tick, a lost frame, was given none: the truth): the follower on its pair's direction at
+        the measured baseline."""
         out = [None]
-        for j, pipeline in enumerate(self.env.sfm_pipelines, start=1):
-            if pipeline.last_odometry is None:
+        for j, (pipeline, result) in enumerate(zip(self.env.sfm_pipelines, results), start=1):
+            if pipeline.last_odometry is None or (result.reason or "").startswith("frame skipped"):
                 out.append(truth[j])
                 continue
             left, baseline, right = pipeline.last_odometry
@@ -194,7 +195,7 @@ class ColmapExport:
         """Per exported keyframe tick and camera (0 the leader), from each pair's latest merge of
         that keyframe: the map row each feature point joined (-1: the voxel is gone) and its COLMAP
         pixel in that camera's image (the leader's holds every pair's points, in pair order; a
-        follower's its pair's, then those of other pairs triangulated with it too)."""
+        follower's its pair's and those of other pairs triangulated with it too, in pair order)."""
         env = self.env
         model = env.sim.camera_model
         out: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}

@@ -335,11 +335,12 @@ def test_a_rig_exports_every_camera(tmp_path):
     by_agent = {a: [im for im in sfm.values() if im.name.endswith(f"_{a}.png")] for a in agents}
     assert all(len(ims) >= 3 for ims in by_agent.values())
     leader_at = {im.name[:6]: im.pose for im in by_agent["leader"]}
-    for a in agents[1:]:  # each follower's pose is its own pair's: at its pair's baseline from the leader
+    frame_at = {f"{shot.tick:06d}": shot.frame for shot in export._shots}
+    for pair, a in enumerate(agents[1:]):  # each follower posed by its own pair's fused relative pose
         for im in by_agent[a]:
-            true = poses[int(im.name[:6])]
-            length = np.linalg.norm(im.pose.position - leader_at[im.name[:6]].position)
-            assert length == pytest.approx(np.linalg.norm(true[a].position - true["leader"].position), abs=0.01)
+            left, rec = leader_at[im.name[:6]], recs[pair, frame_at[im.name[:6]]]
+            np.testing.assert_allclose(im.pose.rotation, left.rotation @ rec.R.T, atol=1e-9)
+            np.testing.assert_allclose(im.pose.position, left.position - left.rotation @ rec.R.T @ rec.t, atol=1e-9)
         assert sum(len(im.point3d_ids) for im in by_agent[a]) > 100
     agent_of = {image_id: im.name[7:-4] for image_id, im in sfm.items()}
     tick_of = {image_id: im.name[:6] for image_id, im in sfm.items()}
@@ -391,6 +392,49 @@ def _rig_reprojection(folder, name, scenario, export, recs, agents):
             measured = to_colmap_pixels(model.project(np.column_stack([y[found], np.ones(found.sum())]))[0])
             errors[kind].append(np.linalg.norm(uv[found] - measured, axis=1))
     return [np.concatenate(errors[k]) for k in ("pair", "further")]
+
+
+def test_a_rig_losing_frames_exports_each_camera_as_its_pair_had_it(tmp_path):
+    """The line rig with a quarter of each camera's frames lost: a keyframe some pair skipped (its
+    follower's frame lost) is still exported with every camera's image; in ``sfm`` the leader is
+    posed as the pairs that made the keyframe were given it (odometry exact here: the truth) and a
+    follower whose pair skipped it is left out; in ``odometry`` that follower is at its true pose."""
+    scenario = flexrig_env.Scenario.from_dict({
+        "followers": 2, "duration": 4.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
+        "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}, "sensors": {"frame_drop": 0.25}})
+    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    export = ColmapExport(env, tmp_path / "colmap")
+    poses, skipped = {}, {}
+    steps = episode(env, policies, 0)
+    next(steps)
+    while True:
+        export.observe()
+        if env.step_count % env.camera_period == 0:
+            tick = env.step_count // env.camera_period
+            poses[tick] = {a: env.camera_pose(a) for a in env.possible_agents}
+            skipped[tick] = [p.last_result.reason == "frame skipped: frame dropped" for p in env.sfm_pipelines]
+        if next(steps, None) is None:
+            break
+    export.write()
+    env.close()
+    agents = env.possible_agents
+    _, sfm, _ = read_model(tmp_path / "colmap" / "sparse" / "sfm")
+    _, odometry, _ = read_model(tmp_path / "colmap" / "sparse" / "odometry")
+    in_sfm = {im.name for im in sfm.values()}
+    partial = [shot.tick for shot in export._shots if any(skipped[shot.tick]) and not all(skipped[shot.tick])]
+    assert partial, "no keyframe that one pair skipped: the flight does not test it"
+    for tick in partial:
+        for pair, lost in enumerate(skipped[tick]):
+            assert (ColmapExport.image_name(agents[pair + 1], tick) in in_sfm) is not lost
+    for im in sfm.values():
+        if im.name.endswith("_leader.png"):
+            true = poses[int(im.name[:6])]["leader"]
+            np.testing.assert_allclose(im.pose.position, true.position, atol=1e-9)
+    for im in odometry.values():
+        tick, agent = int(im.name[:6]), im.name[7:-4]
+        if agent != "leader" and skipped[tick][agents.index(agent) - 1]:
+            np.testing.assert_allclose(im.pose.position, poses[tick][agent].position, atol=1e-9)
 
 
 def test_flexrig_fly_exports_a_rig(tmp_path):

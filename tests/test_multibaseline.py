@@ -108,6 +108,63 @@ def test_a_point_two_pairs_matched_is_merged_once():
     np.testing.assert_array_equal(again.points, first.points)
 
 
+def test_two_pairs_sharing_some_keypoints_merge_each_once():
+    """The second pair's cloud holds half of the first pair's leader keypoints and as many of its
+    own: it leaves out the shared ones and keeps its own."""
+    pipelines, views = _rig()
+    _record(views, _images(_texture()))
+    y1, y2, points, truth = _pair_points()
+    views(pipelines[0], _rec(y1[::2], y2[::2], points[::2]), LEADER)
+    y2_far = (truth[:, :2] - [CENTRES[2], 0.0]) / truth[:, 2:3]
+    second = views(pipelines[1], _rec(y1, y2_far, truth, baseline=CENTRES[2]), LEADER)
+    np.testing.assert_array_equal(second.observations[0], y1[1::2])
+
+
+def test_a_point_left_out_unconfirmed_is_not_owned():
+    """The first pair's points behind an occluder in the far follower's image are left out, so the
+    far pair's own matches of those leader keypoints are merged (found in the first follower's)."""
+    images = _images(_texture())
+    images[2][100:300, 100:300] = _images(_texture(seed=7))[2][100:300, 100:300]
+    pipelines, views = _rig()
+    _record(views, images)
+    y1, y2, points, truth = _pair_points()
+    first = views(pipelines[0], _rec(y1, y2, points), LEADER)
+    assert 0 < len(first.points) < len(points)
+    y2_far = (truth[:, :2] - [CENTRES[2], 0.0]) / truth[:, 2:3]
+    second = views(pipelines[1], _rec(y1, y2_far, truth, baseline=CENTRES[2]), LEADER)
+    merged = {r.tobytes() for r in first.observations[0]} | {r.tobytes() for r in second.observations[0]}
+    assert len(second.points) > 0 and len(merged) == len(first.points) + len(second.points)
+    assert not {r.tobytes() for r in first.observations[0]} & {r.tobytes() for r in second.observations[0]}
+
+
+def test_a_point_one_of_two_further_cameras_misses_is_left_out():
+    """Four cameras (0, 0.6, 1.2 and 2 m): the 2 m camera's image occluded in a patch. The points
+    behind it are found by the 1.2 m camera but missed by the 2 m one: left out, as a point any
+    chosen camera should see and does not find is; the rest are triangulated from all four."""
+    global CENTRES
+    saved = CENTRES
+    CENTRES = (0.0, 0.6, 1.2, 2.0)
+    try:
+        images = _images(_texture())
+        images[3][100:300, 100:300] = _images(_texture(seed=7))[3][100:300, 100:300]
+        pipelines = [SfMPipeline(K, rotation_window=0) for _ in CENTRES[1:]]
+        views = RigViews(K, None, pipelines)
+        poses = {c: CameraPose(np.eye(3), np.array([x, 0.0, 0.0])) for c, x in enumerate(CENTRES)}
+        views.record(0, dict(enumerate(images)), poses, {c: x for c, x in enumerate(CENTRES) if c})
+        y1, y2, points, _ = _pair_points()
+        out = views(pipelines[0], _rec(y1, y2, points), LEADER)
+        u_far = y1[:, 0] * F + K[0, 2] - F * 2.0 / DEPTH
+        v = y1[:, 1] * F + K[1, 2]
+        behind = (u_far > 100 + 8) & (u_far < 300 - 8) & (v > 100 + 8) & (v < 300 - 8)  # wholly inside the patch
+        left = {r.tobytes() for r in out.observations[0]}
+        # (following can land on the occluder's texture by chance and fit: 1 of 56 here; keeping the
+        # points any further camera found would keep them all)
+        assert behind.sum() > 50 and sum(r.tobytes() in left for r in y1[behind]) <= 2
+        assert (out.views == 4).sum() > 0.5 * len(points)
+    finally:
+        CENTRES = saved
+
+
 def test_a_point_the_far_camera_should_see_but_does_not_find_is_left_out():
     """A patch of the far follower's image replaced by other texture (an occluder there): the points
     behind it are not found where they should be, and are left out and counted; with
@@ -163,6 +220,21 @@ def test_a_lost_frame_of_the_far_camera_lends_no_view():
     np.testing.assert_array_equal(out.points, points)
 
 
+def test_a_frame_a_provisional_keyframe_may_be_merged_again_from_is_kept():
+    """finish() lets a tick's images go unless a pipeline holds a provisional keyframe of it, to be
+    merged again (and so looked for in the other images again) once every pair has settled."""
+    pipelines, views = _rig()
+    y1, y2, points, _ = _pair_points()
+    _record(views, _images(_texture()), frame=3)
+    _record(views, _images(_texture()), frame=4)
+    pipelines[1]._provisional.append((_rec(y1, y2, points, frame=3),))  # what provisional_frames reads
+    assert pipelines[1].provisional_frames == [3]
+    views.finish(4)
+    assert views(pipelines[0], _rec(y1, y2, points, frame=3), LEADER).views is not None  # frame 3 kept
+    rec4 = _rec(y1, y2, points, frame=4)
+    assert views(pipelines[0], rec4, LEADER) is rec4  # frame 4 let go
+
+
 def test_a_frame_not_recorded_or_forgotten_passes_the_cloud_through():
     pipelines, views = _rig()
     y1, y2, points, _ = _pair_points()
@@ -182,7 +254,9 @@ def test_the_block_matched_points_go_through_the_step_when_asked():
     y1, y2, points, truth = _pair_points()
     rays = (np.column_stack([y1, np.ones(len(y1))]), np.column_stack([y2, np.ones(len(y2))]))
     cloud = DenseCloud(points.copy(), np.full((len(points), 3), 128, np.uint8), None, (0, 16), rays)
-    views(pipelines[0], _rec(y1, y2, points), LEADER)  # the features first, owning these leader pixels
+    y2_far = (truth[:, :2] - [CENTRES[2], 0.0]) / truth[:, 2:3]
+    owned = views(pipelines[1], _rec(y1, y2_far, truth, baseline=CENTRES[2]), LEADER)  # the other pair's features
+    assert len(owned.points) == len(points)  # ... own these leader pixels
     out = views.dense(pipelines[0], _rec(y1, y2, points), cloud, LEADER)
     assert len(out) == len(cloud) and views.dense_points_seen[3] > 0.8 * len(cloud)
     three = np.abs(out.points[:, 2] - truth[:, 2])[np.abs(out.points[:, 2] - points[:, 2]) > 0]

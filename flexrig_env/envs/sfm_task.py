@@ -12,6 +12,7 @@ the ``infos[agent]["map"]`` summary.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -175,10 +176,9 @@ class SfMTask:
                                                                      - true["leader"].position)), baseline))
         if self.views is not None:
             self.views.finish(frame)
-        first = results[0]
-        first.new_voxels = sum(r.new_voxels for r in results)  # the map's growth over every pair
-        first.map_points = len(self.pipeline.map)
-        first.keyframe = any(r.keyframe for r in results)
+        # the rig's tick as one result (a copy: each pipeline's own result stays what it did)
+        first = dataclasses.replace(results[0], new_voxels=sum(r.new_voxels for r in results),
+                                    map_points=len(self.pipeline.map), keyframe=any(r.keyframe for r in results))
         self._summarise(first)
 
     def _summarise(self, res) -> None:

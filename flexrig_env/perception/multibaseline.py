@@ -21,7 +21,9 @@ is left out (multi-view consistency). On the paper's path (20 s, seed 0) those p
 error at 8-10 m was 3.1 cm, the three-view points' 0.9 cm.
 
 The pairs share the leader's keypoints (one detector on one image), so a point two pairs both
-matched is one leader keypoint: the first pair to merge it owns it, and the others leave it out.
+matched is one leader keypoint: the first pair to merge it owns it, and the others leave it out
+(a pair that left the point out, unconfirmed, does not own it: another pair's match of it may be
+the right one).
 
 Views are used only from pipelines whose bias estimate has settled (a young estimate is off by up
 to a tenth of a degree: 7 cm at 9 m over 2 m). Each pipeline's provisional keyframes, merged
@@ -117,12 +119,13 @@ class RigViews:
                baselines: dict[int, float]) -> None:
         """This tick's frame (its index in every pipeline's sequence): RGB ``images`` and odometry's
         camera ``poses`` by camera (0 the leader), the ``baselines`` given to each follower's pair.
-        A camera whose frame was lost is left out."""
+        A camera whose frame was lost is left out; so is one whose pose is unusable."""
         grays = {c: cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) for c, img in images.items()}
         lead = poses[0]
         odometry = {}
         for c, pose in poses.items():
-            if c and c in baselines:  # x_c = R x_leader + t: R = R_c^T R_l, t = R_c^T (c_l - c_c)
+            # x_c = R x_leader + t: R = R_c^T R_l, t = R_c^T (c_l - c_c)
+            if c and c in baselines and pose.reason() is None and lead.reason() is None:
                 odometry[c] = (pose.rotation.T @ lead.rotation, pose.rotation.T @ (lead.position - pose.position),
                                float(baselines[c]))
         self._frames[frame] = _Frame(grays, odometry)
@@ -142,10 +145,12 @@ class RigViews:
         index = self.pipelines.index(pipeline)
         y1, y2 = rec.observations
         keys = [row.tobytes() for row in np.ascontiguousarray(y1, dtype=np.float64)]
-        keep = np.array([data.owner.setdefault(k, index) == index for k in keys], dtype=bool)
+        keep = np.array([data.owner.get(k, index) == index for k in keys], dtype=bool)
         y1, y2 = y1[keep], y2[keep]
         points, views, confirmed, others = self._all_views(data, index, y1, y2, rec.R, rec.t, rec.points[keep],
                                                            left_pose)
+        for k in np.flatnonzero(keep)[confirmed]:  # merged by this pair: another pair's match is left out
+            data.owner[keys[k]] = index
         self._count(views, confirmed)
         return dataclasses.replace(rec, points=points[confirmed], colors=rec.colors[keep][confirmed],
                                    observations=(y1[confirmed], y2[confirmed]), views=views[confirmed],
@@ -184,6 +189,7 @@ class RigViews:
         projections = [np.hstack([np.eye(3), np.zeros((3, 1))]), np.hstack([R_pair, t_pair.reshape(3, 1)])]
         observations, seen, cameras = [y1, y2], [np.ones(n, bool), np.ones(n, bool)], []
         expected = np.zeros(n, dtype=bool)  # a further camera should have found the point
+        missed = np.zeros(n, dtype=bool)  # ... and one of them did not
         cam = left_pose.world_to_camera(points)
         start = self._pixels(y1)
         for c, (R_odo, t_odo, baseline) in sorted(data.odometry.items()):
@@ -191,12 +197,15 @@ class RigViews:
             if c == index + 1 or c not in data.grays or not other.settled:
                 continue
             R, t = other.corrected_odometry((R_odo, t_odo), baseline)
+            if not (np.isfinite(R).all() and np.isfinite(t).all()):
+                continue
             usable, found, x = self._follow(data.grays[0], data.grays[c], start, cam, R, t)
             projections.append(np.hstack([R, t.reshape(3, 1)]))
             observations.append(x)
             seen.append(found)
             cameras.append(c)
             expected |= usable
+            missed |= usable & ~found
         views = np.full(n, 2)
         fits = np.zeros(n, dtype=bool)
         mask = np.array(seen)
@@ -214,7 +223,7 @@ class RigViews:
             fits[rows] = True
         # A point another camera should see but that is not found there, or found where it does not fit,
         # is occluded there or mismatched in its pair: left out (multi-view consistency).
-        confirmed = fits | ~expected if self.drop_unconfirmed else np.ones(n, dtype=bool)
+        confirmed = ~missed & (fits | ~expected) if self.drop_unconfirmed else np.ones(n, dtype=bool)
         others = {c: np.where((fits & mask[2 + k])[:, None], observations[2 + k], np.nan)
                   for k, c in enumerate(cameras)}
         return points, views, confirmed, others

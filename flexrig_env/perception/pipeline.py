@@ -287,8 +287,8 @@ class SfMPipeline:
 
     def corrected_odometry(self, odometry: tuple[np.ndarray, np.ndarray], baseline: float) -> tuple[np.ndarray,
                                                                                                      np.ndarray]:
-        """Odometry's relative pose ``(R, t)`` corrected by the current bias estimate, ``t`` scaled to
-        ``baseline``: the pose :meth:`_fuse` holds a keyframe near (odometry's own while unsettled)."""
+        """Odometry's relative pose ``(R, t)`` corrected by the current bias estimate (none yet:
+        odometry's own), ``t`` scaled to ``baseline``: the pose :meth:`_fuse` holds a keyframe near."""
         R_odo, t_odo = odometry
         correction = np.eye(3) if (bias := self._bias_estimate()) is None else rotation_matrix(bias)
         R, t = correction @ R_odo, correction @ t_odo
@@ -335,16 +335,18 @@ class SfMPipeline:
         pair's earlier dense cloud, triangulated again with ``rec``'s pose instead of matching the
         pair again (a provisional keyframe's refit: its pose changed by the settled bias, a few
         hundredths of a degree)."""
+        depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
+        own_depth = depth  # the pair's own points set where its block matching searches from
         if self.views is not None:
             rec = self.views(self, rec, left_pose)
-        depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
+            depth = (rec.points - left_pose.position) @ left_pose.rotation[:, 2]
         near = depth <= self.max_depth
         points, colors = rec.points[near], rec.colors[near]
         self._last_dense = None
         if self.dense is not None and (rec.fused or not self.rotation_window):
             # the search reaches the nearest features (a low percentile: one bad point must not
             # widen it to the matcher's limit)
-            nearest = float(np.percentile(depth, 2)) if len(depth) else self.dense_min_depth
+            nearest = float(np.percentile(own_depth, 2)) if len(own_depth) else self.dense_min_depth
             depths = (max(0.5, min(self.dense_min_depth, 0.9 * nearest)), self.dense.max_depth or self.max_depth)
             with self.times.stage("block_matching"):
                 if matched is not None and matched.rays is not None:

@@ -294,6 +294,32 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
     assert "not a run folder" in capsys.readouterr().err
 
 
+def _fly_line_rig(tmp_path, duration, extra, on_tick):
+    """Fly the three-drone line rig (0.6 m + 1.4 m) on seed 0 with the COLMAP export into
+    ``tmp_path / "colmap"``, calling ``on_tick(env, tick)`` at each camera tick; returns the
+    scenario, the export, its summary and every tick's true camera poses."""
+    scenario = flexrig_env.Scenario.from_dict({
+        "followers": 2, "duration": duration, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
+        "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}, **extra})
+    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
+    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
+    export = ColmapExport(env, tmp_path / "colmap")
+    poses = {}
+    steps = episode(env, policies, 0)
+    next(steps)
+    while True:
+        export.observe()
+        if env.step_count % env.camera_period == 0:
+            tick = env.step_count // env.camera_period
+            poses[tick] = {a: env.camera_pose(a) for a in env.possible_agents}
+            on_tick(env, tick)
+        if next(steps, None) is None:
+            break
+    summary = export.write()
+    env.close()
+    return scenario, export, summary, poses
+
+
 def test_a_rig_exports_every_camera(tmp_path):
     """The three-drone line rig from formation: every camera's image at each keyframe (leader,
     follower_1, follower_2), the truth model's poses the env's, each follower's sfm pose its own
@@ -301,26 +327,14 @@ def test_a_rig_exports_every_camera(tmp_path):
     followers' (once the pairs have settled, after ten keyframes, points triangulated from all
     three cameras are seen in all three images of their tick), reprojecting within the pipeline's
     tolerance; pycolmap reads it."""
-    scenario = flexrig_env.Scenario.from_dict({
-        "followers": 2, "duration": 12.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
-        "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}})
-    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
-    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
-    export = ColmapExport(env, tmp_path / "colmap")
-    poses, recs = {}, {}
-    steps = episode(env, policies, 0)
-    next(steps)
-    while True:
-        export.observe()
-        if env.step_count % env.camera_period == 0:
-            poses[env.step_count // env.camera_period] = {a: env.camera_pose(a) for a in env.possible_agents}
-            for pair, pipeline in enumerate(env.sfm_pipelines):
-                for rec in pipeline.last_result.merged if pipeline.last_result else []:
-                    recs[pair, rec.frame] = rec
-        if next(steps, None) is None:
-            break
-    summary = export.write()
-    env.close()
+    recs = {}
+
+    def keep(env, tick):
+        for pair, pipeline in enumerate(env.sfm_pipelines):
+            for rec in pipeline.last_result.merged if pipeline.last_result else []:
+                recs[pair, rec.frame] = rec
+
+    scenario, export, summary, poses = _fly_line_rig(tmp_path, 12.0, {}, keep)
     agents = ("leader", "follower_1", "follower_2")
     assert summary["keyframes"] >= 3 and summary["images"] == 3 * summary["keyframes"]
     ticks = sorted({int(p.name[:6]) for p in (tmp_path / "colmap" / "images").iterdir()})
@@ -399,26 +413,13 @@ def test_a_rig_losing_frames_exports_each_camera_as_its_pair_had_it(tmp_path):
     follower's frame lost) is still exported with every camera's image; in ``sfm`` the leader is
     posed as the pairs that made the keyframe were given it (odometry exact here: the truth) and a
     follower whose pair skipped it is left out; in ``odometry`` that follower is at its true pose."""
-    scenario = flexrig_env.Scenario.from_dict({
-        "followers": 2, "duration": 4.0, "formation": {"offsets": [[0.0, -0.6, 0.0], [0.0, -2.0, 0.0]]},
-        "initial": {"follower": {"position": [0.0, -0.6, 2.0], "yaw": 0.0}}, "sensors": {"frame_drop": 0.25}})
-    env = flexrig_env.parallel_env(scenario=scenario, perception="sfm")
-    policies = {a: MPCPolicy(env, a) for a in env.possible_agents}
-    export = ColmapExport(env, tmp_path / "colmap")
-    poses, skipped = {}, {}
-    steps = episode(env, policies, 0)
-    next(steps)
-    while True:
-        export.observe()
-        if env.step_count % env.camera_period == 0:
-            tick = env.step_count // env.camera_period
-            poses[tick] = {a: env.camera_pose(a) for a in env.possible_agents}
-            skipped[tick] = [p.last_result.reason == "frame skipped: frame dropped" for p in env.sfm_pipelines]
-        if next(steps, None) is None:
-            break
-    export.write()
-    env.close()
-    agents = env.possible_agents
+    skipped = {}
+
+    def keep(env, tick):
+        skipped[tick] = [p.last_result.reason == "frame skipped: frame dropped" for p in env.sfm_pipelines]
+
+    _, export, _, poses = _fly_line_rig(tmp_path, 4.0, {"sensors": {"frame_drop": 0.25}}, keep)
+    agents = ("leader", "follower_1", "follower_2")
     _, sfm, _ = read_model(tmp_path / "colmap" / "sparse" / "sfm")
     _, odometry, _ = read_model(tmp_path / "colmap" / "sparse" / "odometry")
     in_sfm = {im.name for im in sfm.values()}

@@ -3,7 +3,7 @@ curve, the steps counted across the stages (a ``stage`` column says which):
 
     python baselines/join_progress.py OUT.csv runs/train/<stage1>/progress.csv runs/train/<stage2>/progress.csv ...
 
-The shipped take-off follower's curve joins its four stages, the robust one's stages 1-3 and its own
+The shipped take-off follower's curve joins its five stages, the robust one's stages 1-3 and its own
 (``baselines/checkpoints/README.md``).
 """
 

@@ -144,7 +144,7 @@ def test_training_script_smoke(tmp_path, config):
 
 @pytest.mark.slow
 def test_the_takeoff_followers_stages_chain_from_one_another(tmp_path):
-    """The take-off follower's four stage configs and the robust one, each a few hundred steps:
+    """The take-off follower's five stage configs and the robust one, each a few hundred steps:
     every stage starts from the one before (``init_from`` under ``runs/train/``, found from the
     working directory), and the last is judged where its ``[evaluation]`` table says."""
     import json
@@ -157,7 +157,7 @@ def test_the_takeoff_followers_stages_chain_from_one_another(tmp_path):
         assert proc.returncode == 0, proc.stderr[-2000:]
 
     for config in ("ppo_follower_takeoff_stage1", "ppo_follower_takeoff_stage2", "ppo_follower_takeoff_stage3",
-                   "ppo_follower_takeoff", "ppo_follower_robust"):
+                   "ppo_follower_takeoff_stage4", "ppo_follower_takeoff", "ppo_follower_robust"):
         train(config)
         assert checkpoint.read(tmp_path / "runs" / "train" / config / f"{config}.zip")["scenario_name"] == \
             "paper_sinusoid"

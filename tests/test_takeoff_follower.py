@@ -21,7 +21,7 @@ def test_takeoff_follower_takes_off_joins_and_holds_on_a_held_out_seed():
     """On a seed neither trained, chosen nor evaluated on: no crash, the formation reached (within
     5 cm and 0.05 rad for 1 s) within twice the NMPC follower's time on the same seed, then the
     paper's figures (baseline RMSE <= 5 cm, attitude MADs <= 0.02 rad), over a 20 s flight. (On the
-    benchmark's seeds 5000-5009 one of ten takes 2.4x; the median 1.9x.)"""
+    benchmark's seeds 5000-5009 it takes 1.9x the NMPC's time at most.)"""
     sc = flexrig_env.builtin_scenario("paper_sinusoid").replace(duration=20.0)
     env = flexrig_env.parallel_env(scenario=sc, action_type="thrust_rates", perception=None)
     description = checkpoint.read(CKPT)

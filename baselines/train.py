@@ -70,15 +70,16 @@ def env_kwargs(cfg: dict) -> dict:
 def config_env(cfg: dict):
     """The env ``cfg`` trains in, as a checkpoint describes it, and the learner's label: the
     parallel env and ``"both"`` for one policy flying every drone, else the Gymnasium view and
-    ``"follower"`` or ``"survey"``."""
+    the follower it flies (``"follower"``; a rig's ``"follower_k"``) or ``"survey"``."""
     import gymnasium
 
     kwargs = env_kwargs(cfg)
     if cfg.get("shared_policy", False):
         return flexrig_env.parallel_env(**kwargs), "both"
     env = gymnasium.make(cfg["env_id"], **kwargs).unwrapped
-    return env, {"FollowerEnv": "follower", "PairEnv": "both", "SurveyEnv": "survey"}.get(type(env).__name__,
-                                                                                         type(env).__name__)
+    if type(env).__name__ == "FollowerEnv":
+        return env, env.agent
+    return env, {"PairEnv": "both", "SurveyEnv": "survey"}.get(type(env).__name__, type(env).__name__)
 
 
 def describe_config(cfg: dict) -> dict:
@@ -100,7 +101,8 @@ def describe_checkpoint(cfg: dict, path: str) -> int:
     try:
         description = checkpoint.describe(env, label, env_id=cfg["env_id"], algorithm=cfg["algorithm"])
         model = getattr(sb3, cfg["algorithm"].upper()).load(path, device="cpu")
-        found = checkpoint.problems(description, model, env, "leader" if label == "both" else "follower")
+        found = checkpoint.problems(description, model, env, "leader" if label == "both" else
+                                    getattr(env, "agent", "follower"))
     finally:
         env.close()
     if found:
@@ -226,12 +228,12 @@ def evaluate(model, cfg: dict, kwargs: dict, episodes: int | None, path: Path, t
 
     evaluation = options.evaluation_setup(cfg, kwargs, episodes)
     shared = cfg.get("shared_policy", False)  # the one policy flies both drones
-    par = (flexrig_env.parallel_env(**evaluation["env"]) if shared
-           else gymnasium.make(cfg["env_id"], **evaluation["env"]).unwrapped.parallel_env)
-    learned = (SB3Policy.load(checkpoint_path, env=par, agent="leader" if shared else "follower")
-               if checkpoint_path else SB3Policy(model))
+    view = None if shared else gymnasium.make(cfg["env_id"], **evaluation["env"]).unwrapped
+    par = flexrig_env.parallel_env(**evaluation["env"]) if shared else view.parallel_env
+    agent = "leader" if shared else getattr(view, "agent", "follower")  # a rig's follower_k
+    learned = SB3Policy.load(checkpoint_path, env=par, agent=agent) if checkpoint_path else SB3Policy(model)
     policies = ({"leader": learned, "follower": learned} if shared
-                else {"leader": evaluation["leader"](par), "follower": learned})
+                else {a: learned if a == agent else evaluation["controller"](par, a) for a in par.possible_agents})
     results = rollout(par, policies, evaluation["seeds"])
     summary = {k: float(np.mean([r[k] for r in results if r.get(k) is not None]))
                if any(r.get(k) is not None for r in results) else None

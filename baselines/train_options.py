@@ -148,8 +148,8 @@ def evaluation_setup(cfg: dict, kwargs: dict, episodes: int | None) -> dict:
     """Where the trained follower is judged: the training env, or the ``[evaluation]`` table's
     ``scenario`` (a built-in name, flown as it is: the training's ``max_cycles``, ``[scenario]``
     changes and ``randomize`` dropped) beside its ``leader`` (``"reference"``, the default, or
-    ``"mpc"``), on ``seeds`` (default :data:`EVAL_SEEDS`; never the training's), the first
-    ``episodes`` of them (all: None)."""
+    ``"mpc"``; a rig's other followers are flown by the same controller), on ``seeds`` (default
+    :data:`EVAL_SEEDS`; never the training's), the first ``episodes`` of them (all: None)."""
     from flexrig_env.policies import MPCPolicy, ReferenceController
 
     table = cfg.get("evaluation", {})
@@ -160,5 +160,5 @@ def evaluation_setup(cfg: dict, kwargs: dict, episodes: int | None) -> dict:
     leaders = {"reference": ReferenceController, "mpc": MPCPolicy}
     name = table.get("leader", "reference")
     seeds = [int(s) for s in table.get("seeds", EVAL_SEEDS)]
-    return {"env": env, "leader": lambda par: leaders[name](par, "leader"), "leader_name": name,
+    return {"env": env, "controller": lambda par, agent: leaders[name](par, agent), "leader_name": name,
             "seeds": seeds[:episodes]}

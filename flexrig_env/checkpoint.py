@@ -124,8 +124,9 @@ def problems(description: dict[str, Any] | None, model: Any, env: Any, agent: st
         here = {"action_type": cfg.action_type, "obs_type": cfg.obs_type, "observation_layout": layout,
                 "baseline_control": cfg.baseline_control, "control_rate": cfg.control_rate}
         trained = description.get("agent")
-        if trained not in ("both", agent) and not hasattr(env, "parallel_env"):
-            out.append(f"checkpoint flies {trained!r}, asked to fly {agent!r}")
+        flown = getattr(env, "agent", None) if hasattr(env, "parallel_env") else agent  # a follower's view names it
+        if flown is not None and trained not in ("both", flown):
+            out.append(f"checkpoint flies {trained!r}, asked to fly {flown!r}")
         for key, value in here.items():
             if key not in description or description[key] == value:
                 continue

@@ -114,7 +114,7 @@ def test_rollout_needs_every_agent():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config", ["ppo_follower.toml", "sac_follower.toml", "ppo_shared.toml", "sac_shared.toml",
-                                    "ppo_follower_rgb.toml"])
+                                    "ppo_follower_rgb.toml", "ppo_rig_follower.toml"])
 def test_training_script_smoke(tmp_path, config):
     out = tmp_path / "train"
     proc = subprocess.run([sys.executable, str(ROOT / "baselines" / "train.py"), "--config",
@@ -128,18 +128,21 @@ def test_training_script_smoke(tmp_path, config):
     from train import env_kwargs, load_config
 
     cfg = load_config(ROOT / "baselines" / "configs" / config)
-    env = flexrig_env.parallel_env(**env_kwargs(cfg))
+    env = flexrig_env.parallel_env(**{k: v for k, v in env_kwargs(cfg).items() if k != "agent"})  # the view's
     obs, infos = env.reset(seed=0)
     # every checkpoint written, the periodic ones too, knows its env
     periodic = sorted((out / "checkpoints").glob("*.zip"))
     assert periodic and all(checkpoint.read(p)["action_type"] == cfg["env"]["action_type"] for p in periodic)
     description = checkpoint.read(out / model)
-    assert description["agent"] == ("both" if cfg.get("shared_policy") else "follower")
+    learner = cfg["env"].get("agent", "follower")  # a rig's config names its follower
+    assert description["agent"] == ("both" if cfg.get("shared_policy") else learner)
     assert description["scenario_name"] == cfg["env"]["scenario"] and description["algorithm"] == cfg["algorithm"]
-    policy = SB3Policy.load(out / model, env=env, agent="follower")  # checked against the env: it fits
-    for agent in env.possible_agents:  # the shared policy flies either drone
+    policy = SB3Policy.load(out / model, env=env, agent=learner)  # checked against the env: it fits
+    for agent in (env.possible_agents if cfg.get("shared_policy") else [learner]):  # the shared one flies either
         action = policy.act(obs[agent], infos[agent])
         assert action.shape == (4,) and np.isfinite(action).all()
+    evaluation = __import__("json").loads((out / "evaluation.json").read_text())
+    assert evaluation["episodes"][0]["steps"] > 1 and set(evaluation["episodes"][0]["return"]) == set(env.agents)
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ checkers, its determinism and layouts, the formation NMPC flying every follower,
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -10,7 +11,7 @@ from pettingzoo.test import api_test, parallel_api_test
 
 import flexrig_env
 from flexrig_env.controllers import MPCPolicy, ReferenceController
-from flexrig_env.envs.gym_views import PairEnv
+from flexrig_env.envs.gym_views import FollowerEnv, PairEnv
 from flexrig_env.envs.layout import INFO_FIELDS, OBS_FIELDS, STATE_SIZE, info_fields, obs_fields
 from flexrig_env.missions import FOUR_DRONE_LINE, THREE_DRONE_LINE
 from flexrig_env.scenario import Scenario, builtin_scenario
@@ -208,9 +209,80 @@ def test_bad_formation_tables_give_named_errors(table, key):
     assert key in str(info.value), str(info.value)
 
 
-def test_what_a_rig_cannot_do_yet_is_refused_by_name():
-    with pytest.raises(ValueError, match="FollowerEnv flies the follower of two drones; this scenario's rig has 3"):
-        flexrig_env.envs.gym_views.FollowerEnv(scenario=rig(THREE_DRONE_LINE))
+@pytest.mark.parametrize("agent", ["follower_1", "follower_2"])
+def test_the_follower_view_of_a_rig_passes_gymnasium_checks(agent):
+    view = FollowerEnv(scenario=rig(THREE_DRONE_LINE, duration=2.0), perception=None, agent=agent)
+    par = view.parallel_env
+    assert view.observation_space == par.observation_space(agent) and view.action_space == par.action_space(agent)
+    assert list(view.follower_policies) == [a for a in ("follower_1", "follower_2") if a != agent]
+    check_env(view, skip_render_check=True)
+    made = gymnasium.make("FlexRig/Follower-v0", scenario=rig(THREE_DRONE_LINE, duration=2.0), perception=None,
+                          agent=agent)
+    _, info = made.reset(seed=0)
+    assert set(info["followers_info"]) == set(view.follower_policies) and "leader_info" in info
+
+
+def test_the_follower_view_flies_the_follower_it_names():
+    """The learner's action reaches its own drone, and the others fly as their controllers would:
+    the view of ``follower_2``, flown by the reference controller on the view's own observations
+    and infos, is the parallel env flown by the reference controllers, bit for bit."""
+    sc = rig(THREE_DRONE_LINE, duration=1.5)
+    view = FollowerEnv(scenario=sc, perception=None, agent="follower_2")
+    mine = ReferenceController(view.parallel_env, "follower_2")
+    par = flexrig_env.parallel_env(scenario=sc, perception=None)
+    policies = {a: ReferenceController(par, a) for a in par.possible_agents}
+    obs, info = view.reset(seed=4)
+    mine.reset(seed=4)
+    all_obs, all_infos = par.reset(seed=4)
+    for policy in policies.values():
+        policy.reset(seed=4)
+    steps = 0
+    while par.agents:
+        assert np.array_equal(obs, all_obs["follower_2"])
+        assert np.array_equal(info["followers_info"]["follower_1"]["position"], all_infos["follower_1"]["position"])
+        obs, reward, terminated, truncated, info = view.step(mine.act(obs, info))
+        all_obs, rewards, terms, truncs, all_infos = par.step(
+            {a: policies[a].act(all_obs[a], all_infos[a]) for a in par.agents})
+        assert reward == rewards["follower_2"] and (terminated, truncated) == (terms["follower_2"],
+                                                                             truncs["follower_2"])
+        steps += 1
+    assert steps == 150 and truncated and np.array_equal(obs, all_obs["follower_2"])
+
+
+def test_the_follower_view_refuses_what_it_cannot_fly_by_name():
+    three = rig(THREE_DRONE_LINE, duration=2.0)
+    with pytest.raises(ValueError, match=r"agent must be one of this rig's followers \['follower_1', "
+                                         r"'follower_2'\], got 'leader'"):
+        FollowerEnv(scenario=three, perception=None, agent="leader")
+    with pytest.raises(ValueError, match="got 'follower'"):
+        FollowerEnv(scenario=three, perception=None, agent="follower")
+    with pytest.raises(ValueError, match="this rig has none besides 'follower'"):
+        FollowerEnv(perception=None, follower_policy=ReferenceController)
+    four = rig(FOUR_DRONE_LINE, duration=2.0)
+    par = flexrig_env.parallel_env(scenario=four, perception=None)
+    with pytest.raises(ValueError, match="one policy object cannot fly the 2 other followers"):
+        FollowerEnv(scenario=four, perception=None, follower_policy=ReferenceController(par, "follower_2"))
+    view = FollowerEnv(scenario=four, perception=None, agent="follower_3", follower_policy=MPCPolicy)
+    assert [type(p).__name__ for p in view.follower_policies.values()] == ["MPCPolicy", "MPCPolicy"]
+
+
+def test_a_rig_followers_checkpoint_flies_only_its_follower():
+    """Described for ``follower_2``, a policy is refused for ``follower_1``, in the view and in the
+    parallel env, naming both; it fits its own."""
+    from types import SimpleNamespace
+
+    from flexrig_env import checkpoint
+
+    sc = rig(THREE_DRONE_LINE, duration=2.0)
+    trained = FollowerEnv(scenario=sc, perception=None, agent="follower_2")
+    description = checkpoint.describe(trained, "follower_2", env_id="FlexRig/Follower-v0", algorithm="ppo")
+    model = SimpleNamespace(observation_space=trained.observation_space, action_space=trained.action_space)
+    assert checkpoint.problems(description, model, trained, "follower_2") == []
+    assert checkpoint.problems(description, model, trained.parallel_env, "follower_2") == []
+    other = FollowerEnv(scenario=sc, perception=None, agent="follower_1")
+    refusal = ["checkpoint flies 'follower_2', asked to fly 'follower_1'"]
+    assert checkpoint.problems(description, model, other, "follower") == refusal
+    assert checkpoint.problems(description, model, other.parallel_env, "follower_1") == refusal
 
 
 @pytest.mark.parametrize("offsets", [THREE_DRONE_LINE, FOUR_DRONE_LINE], ids=["3 drones", "4 drones"])

@@ -1,7 +1,8 @@
 """Single-agent Gymnasium views of the parallel env, for Stable-Baselines3 and friends.
 
-- ``FlexRig/Follower-v0`` (:class:`FollowerEnv`): the learner flies the follower; the leader is
-  flown by a built-in policy (the reference controller unless ``leader_policy`` is given).
+- ``FlexRig/Follower-v0`` (:class:`FollowerEnv`): the learner flies a follower; the leader (and a
+  rig's other followers) are flown by built-in policies (the reference controller unless
+  ``leader_policy`` and ``follower_policy`` are given).
 - ``FlexRig/Pair-v0`` (:class:`PairEnv`): the learner flies both drones with one joint action.
 """
 
@@ -46,55 +47,88 @@ class _View(gymnasium.Env):
         self.parallel_env.close()
 
 
+def _built(policy: Any, par: FlexRigParallelEnv, agent: str) -> Any:
+    """``policy`` itself when it acts, else ``policy(par, agent)`` (a class or factory)."""
+    return policy(par, agent) if isinstance(policy, type) or not hasattr(policy, "act") else policy
+
+
 class FollowerEnv(_View):
-    """The follower's view: observation, action and reward of ``"follower"`` in
+    """One follower's view: observation, action and reward of ``agent`` in
     :class:`~flexrig_env.envs.formation_v0.FlexRigParallelEnv` (whose docstring specifies them),
-    with the leader flown by ``leader_policy``.
+    with every other drone flown by a built-in policy.
 
     ## Arguments
 
     ``leader_policy``: an object with ``reset(seed)`` and ``act(observation, info)``, built as
     ``leader_policy(parallel_env, "leader")`` when a class or factory is passed; default
-    :class:`~flexrig_env.controllers.reference.ReferenceController`. Every other keyword goes to
-    the parallel env.
+    :class:`~flexrig_env.controllers.reference.ReferenceController`.
+
+    ``agent``: the follower the learner flies: ``"follower"`` of two drones (the default), one of
+    ``"follower_1"`` .. ``"follower_k"`` of a rig (default ``"follower_1"``).
+
+    ``follower_policy``: in a rig, what flies the other followers: a class or factory, built as
+    ``follower_policy(parallel_env, name)`` for each (an object that acts when there is only one);
+    default :class:`~flexrig_env.controllers.reference.ReferenceController`. Every other keyword
+    goes to the parallel env.
+
+    ## Observation and Action Spaces
+
+    ``agent``'s, as the parallel env has them (a rig's follower: the 41-float state).
 
     ## Episode End
 
-    As the parallel env: terminated when either drone fails, truncated at ``max_cycles`` (and by
-    the registration's ``max_episode_steps``). ``info`` is the follower's info plus
-    ``"leader_info"``.
+    As the parallel env: terminated when any drone fails, truncated at ``max_cycles`` (and by the
+    registration's ``max_episode_steps``). ``info`` is the learner's info plus ``"leader_info"``
+    and, in a rig, ``"followers_info"`` (the other followers' infos by name).
     """
 
-    def __init__(self, leader_policy: Any = None, **kwargs: Any) -> None:
+    def __init__(self, leader_policy: Any = None, agent: str | None = None, follower_policy: Any = None,
+                 **kwargs: Any) -> None:
         super().__init__(**kwargs)
         par = self.parallel_env
-        if len(par.possible_agents) != 2:
-            raise ValueError(f"FollowerEnv flies the follower of two drones; this scenario's rig has "
-                             f"{len(par.possible_agents)} ({par.possible_agents}): use PairEnv or the parallel env")
-        if leader_policy is None:
-            leader_policy = ReferenceController
-        if isinstance(leader_policy, type) or not hasattr(leader_policy, "act"):
-            leader_policy = leader_policy(par, "leader")  # a class or factory
-        self.leader_policy = leader_policy
-        self.observation_space = par.observation_space("follower")
-        self.action_space = par.action_space("follower")
-        self._leader_obs: Any = None
-        self._leader_info: dict[str, Any] = {}
+        followers = list(par.possible_agents[1:])
+        agent = followers[0] if agent is None else agent
+        if agent not in followers:
+            raise ValueError(f"FollowerEnv: agent must be one of this rig's followers {followers}, got {agent!r}")
+        self.agent = agent
+        others = [a for a in followers if a != agent]
+        if follower_policy is not None and not others:
+            raise ValueError("FollowerEnv: follower_policy flies a rig's other followers; this rig has none "
+                             f"besides {agent!r}")
+        if hasattr(follower_policy, "act") and not isinstance(follower_policy, type) and len(others) > 1:
+            raise ValueError(f"FollowerEnv: one policy object cannot fly the {len(others)} other followers "
+                             f"{others}; pass a class or factory (built once for each)")
+        self.leader_policy = _built(ReferenceController if leader_policy is None else leader_policy, par, "leader")
+        self.follower_policies = {a: _built(follower_policy or ReferenceController, par, a) for a in others}
+        self.observation_space = par.observation_space(agent)
+        self.action_space = par.action_space(agent)
+        self._obs: dict[str, Any] = {}
+        self._infos: dict[str, dict[str, Any]] = {}
+
+    def _own(self, obs: dict[str, Any], infos: dict[str, dict[str, Any]]) -> tuple[Any, dict[str, Any]]:
+        """The learner's observation and info (the others' kept for their policies' next act)."""
+        self._obs, self._infos = obs, infos
+        info = {**infos[self.agent], "leader_info": infos["leader"]}
+        if self.follower_policies:
+            info["followers_info"] = {a: infos[a] for a in self.follower_policies}
+        return obs[self.agent], info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         obs, infos = self.parallel_env.reset(seed=seed, options=options)
-        self.leader_policy.reset(seed=seed)
-        self._leader_obs, self._leader_info = obs["leader"], infos["leader"]
-        return obs["follower"], {**infos["follower"], "leader_info": infos["leader"]}
+        for policy in (self.leader_policy, *self.follower_policies.values()):
+            policy.reset(seed=seed)
+        return self._own(obs, infos)
 
     def step(self, action: Any):
-        self._check_can_step()  # before the leader's policy reads an info that does not exist yet
-        leader_action = self.leader_policy.act(self._leader_obs, self._leader_info)
-        obs, rewards, terms, truncs, infos = self.parallel_env.step({"leader": leader_action, "follower": action})
-        self._leader_obs, self._leader_info = obs["leader"], infos["leader"]
-        return (obs["follower"], float(rewards["follower"]), bool(terms["follower"]), bool(truncs["follower"]),
-                {**infos["follower"], "leader_info": infos["leader"]})
+        self._check_can_step()  # before the others' policies read an info that does not exist yet
+        actions = {"leader": self.leader_policy.act(self._obs["leader"], self._infos["leader"]),
+                   **{a: p.act(self._obs[a], self._infos[a]) for a, p in self.follower_policies.items()},
+                   self.agent: action}
+        obs, rewards, terms, truncs, infos = self.parallel_env.step(actions)
+        a = self.agent
+        own_obs, info = self._own(obs, infos)
+        return own_obs, float(rewards[a]), bool(terms[a]), bool(truncs[a]), info
 
 
 class PairEnv(_View):

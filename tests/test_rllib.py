@@ -193,11 +193,11 @@ def test_learner_batch_flags_the_ends_of_the_episodes_it_holds(tmp_path):
 def test_shipped_pair_holds_the_formation_on_a_held_out_seed():
     """baselines/checkpoints/rllib_ppo_pair/ (both drones learned by RLlib's PPO) flown
     deterministically on seed 1002, which training never reset to: 15 s without a failure, the
-    baseline within 5 cm of its reference after the first second (its evaluation.json: 1.8 cm RMSE
-    over the whole 40 s). Which held-out seeds the pair crashes on depends on the CPU: torch's
-    float32 kernels round differently on an Intel Xeon (seed 1006 crashed, evaluation.json) and an
-    AMD EPYC (seeds 1000 and 1001; docs/decisions.md), and the flights drift apart from there.
-    Seed 1002 flew the whole 40 s on both."""
+    baseline within 5 cm of its reference after the first second (its evaluation.json: 1.4 cm RMSE
+    over the whole 40 s, no crash on the ten held-out seeds on an AMD EPYC). Which seeds a pair
+    crashes on can depend on the CPU: torch's float32 kernels round differently on an Intel Xeon and
+    an AMD EPYC, and the flights drift apart from there (the stage-2 pair crashed on seed 1006 on
+    the one and on 1000 and 1001 on the other; docs/decisions.md). Seed 1002 flew whole on both."""
     ckpt = ROOT / "baselines" / "checkpoints" / "rllib_ppo_pair"
     env = flexrig_env.parallel_env(scenario="paper_in_formation", action_type="thrust_rates", perception=None)
     policies = {a: rllib.RLlibPolicy.load(ckpt, a, env=env) for a in env.possible_agents}

@@ -1,14 +1,16 @@
-"""How a voxel's points become its point: the plain mean (the default) against the information-weighted mean.
+"""How a voxel's points become its point: the plain mean (the default) against two weighted means.
 
 The COLMAP issue's section 3 asks for a map whose median error is at most 0.5 cm; this measures
-what fusing each voxel's points by their stereo information (:func:`flexrig_env.perception.map.
-stereo_information`: a point is uncertain along its viewing ray by ``z / b`` times more than
-across it) buys over the plain mean. The paper's flight (the reconstruction benchmark's recording:
-both drones on the reference controller, 20 Hz in formation, the follower's odometry with its 0.5
-degree attitude bias) on the paper's world and the two other benchmark worlds, replayed through
-the default pipeline with ``map_fusion="mean"`` and ``"information"``: the map's median and p90
-distance to the true surfaces and its precision at 5 cm, over every voxel and the confirmed ones,
-and the time per keyframe. One core, pinned.
+what fusing each voxel's points by their stereo uncertainty buys over the plain mean: weighted by
+each point's scalar ``1 / sigma^2`` (``"inverse_variance"``: ``sigma = z^2 sigma_d / (f b)``, its
+depth's) or by its information matrix (``"information"``, :func:`flexrig_env.perception.map.
+stereo_information`: uncertain along its viewing ray by ``z / b`` times more than across it). The
+paper's flight (the reconstruction benchmark's recording: both drones on the reference controller,
+20 Hz in formation, the follower's odometry with its 0.5 degree attitude bias) on the paper's world
+and the two other benchmark worlds, replayed through the default pipeline with each
+``map_fusion``: the map's median and p90 distance to the true surfaces and its precision at 5 cm,
+over every voxel and the confirmed ones, its completeness of the cells both cameras of a keyframe
+saw, and the time per keyframe. One core, pinned.
 
     python benchmarks/map_fusion.py [--duration 40] [--worlds 7 8 9]
 
@@ -26,7 +28,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import machine, pin_to_one_core, write_json
 from reconstruction import follower_odometry, paper_flight, record_flight
 
-FUSIONS = ("mean", "information")
+FUSIONS = ("mean", "inverse_variance", "information")
 KEYS = ("median", "p90", "precision_5cm", "points")
 
 

@@ -99,8 +99,11 @@ def follower_odometry(frames: list, bias_deg: float, noise_deg: float, seed: int
     return out
 
 
-def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwargs) -> dict:
-    pipe = SfMPipeline(env.intrinsics, env.distortion, **pipeline_kwargs)
+def paper_flight(env, frames: list, odometry: list[CameraPose], intrinsics: np.ndarray | None = None,
+                 **pipeline_kwargs) -> dict:
+    """The recorded ``frames`` through one pipeline (``intrinsics``: the pipeline's K, by default the
+    env's), scored against the truth."""
+    pipe = SfMPipeline(env.intrinsics if intrinsics is None else intrinsics, env.distortion, **pipeline_kwargs)
     frame_s, key_s, failures, latest = [], [], [], {}
     for (left, right, pl, pf), odo in zip(frames, odometry):
         res = pipe.process(left, right, pl, float(np.linalg.norm(pf.position - pl.position)), right_pose=odo)
@@ -158,7 +161,7 @@ def paper_flight(env, frames: list, odometry: list[CameraPose], **pipeline_kwarg
         "ms_per_frame_between_keyframes": {"mean": 1e3 * float(np.mean(frame_s)),
                                            "median": 1e3 * float(np.median(frame_s))},
         "ms_per_keyframe": {"mean": 1e3 * float(np.mean(key_s)), "median": 1e3 * float(np.median(key_s))},
-        "_map": pipe.map,
+        "_map": pipe.map, "_cells": cells, "_stereo_seen": stereo_seen,
     }
 
 
@@ -295,9 +298,10 @@ def main() -> None:
               f"rotation {f['relative_rotation_error_deg']['median']:.3f} deg, "
               f"{f['ms_per_keyframe']['mean']:.0f} ms/keyframe", flush=True)
     results = os.path.dirname(args.out)
-    best = flights["default"].pop("_map")
-    for f in flights.values():
-        f.pop("_map", None)
+    best = flights["default"]["_map"]
+    for f in flights.values():  # the map and its cells stay out of the JSON
+        for key in [k for k in f if k.startswith("_")]:
+            del f[key]
     best.write_ply(os.path.join(results, "reconstruction_map.ply"))
     from flexrig_env.viz import save_reconstruction_figure
 

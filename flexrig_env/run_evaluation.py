@@ -209,10 +209,7 @@ def _is_number(text: str) -> bool:
     return True
 
 
-# What VoxelMap.write_ply writes: the header's properties, in order, and their sizes in bytes.
-PLY_PROPERTIES = (("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"),
-                  ("uchar", "blue"), ("uint", "count"))
-PLY_SIZES = {"float": 4, "uchar": 1, "uint": 4}
+PLY_SIZES = {"float": 4, "uchar": 1, "uint": 4}  # bytes of each PLY type VoxelMap.write_ply writes
 
 
 def check_ply(path: Path) -> int:
@@ -239,9 +236,14 @@ def check_ply(path: Path) -> int:
             props.append(tuple(words[1:]))
     if vertices is None:
         raise ValueError(f"{path}: the header has no 'element vertex' line")
-    if tuple(props) != PLY_PROPERTIES:
-        raise ValueError(f"{path}: vertex properties {props}, expected {[list(p) for p in PLY_PROPERTIES]}")
-    need = vertices * sum(PLY_SIZES[t] for t, _ in PLY_PROPERTIES)
+    from flexrig_env.perception.map import LEGACY_PLY_PROPERTIES, PLY_PROPERTIES
+
+    # this version's layout, or the one before the uncertainty and observations (a run flown earlier)
+    layout = next((lay for lay in (PLY_PROPERTIES, LEGACY_PLY_PROPERTIES) if props == [(k, n) for k, n, _ in lay]),
+                  None)
+    if layout is None:
+        raise ValueError(f"{path}: vertex properties {props}, expected {[[k, n] for k, n, _ in PLY_PROPERTIES]}")
+    need = vertices * sum(PLY_SIZES[kind] for kind, _, _ in layout)
     have = len(data) - end - len(b"end_header\n")
     if have != need:
         raise ValueError(f"{path}: {vertices} vertices need {need} bytes after the header, the file holds {have} "

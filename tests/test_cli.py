@@ -143,6 +143,11 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
         "of_stereo_seen_cells"]
     # map.ply's count property: keyframes that saw each voxel (>= 1), as documented.
     assert vertex["count"].min() >= 1 and vertex["count"].max() <= metrics["map"]["keyframes"]
+    # its uncertainty (the stereo model's standard deviation, m) and the points merged per voxel:
+    # at least one per keyframe that saw it; a point of a 6 m depth over 1 m is off by centimetres
+    assert (vertex["observations"] >= vertex["count"]).all()
+    sigma = np.asarray(vertex["uncertainty"], dtype=float)
+    assert np.isfinite(sigma).all() and 1e-4 < np.median(sigma) < 0.05
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
     # the map two ways (issue 16): with exact odometry, as built is where the truth is
     m = metrics["map"]

@@ -254,31 +254,52 @@ def test_evaluate_keeps_the_recorded_outcome_and_provenance(run, capsys, flown):
     assert m["leader_path_rmse"] == pytest.approx(original["leader_path_rmse"], rel=1e-9)
 
 
-def _write_map(run: Path, n=40, recorded=None):
-    rng = np.random.default_rng(0)
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment test map\nelement vertex {n}\nproperty float x\n"
-              "property float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-              "property uint count\nend_header\n")
-    record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3), ("count", "<u4")])
-    body = np.zeros(n, dtype=record)
-    body["xyz"] = rng.uniform([2, -2, 0], [8, 2, 3], (n, 3))
-    (run / "map.ply").write_bytes(header.encode() + body.tobytes())
+def _write_map(run: Path, n=40, recorded=None, legacy=False):
+    """A map of ``n`` points in ``map.ply``: written by VoxelMap.write_ply, or with ``legacy`` in the
+    layout flexrig_env wrote before the uncertainty and observations (x y z red green blue count)."""
+    from flexrig_env.perception.map import VoxelMap
+
+    points = np.random.default_rng(0).uniform([2, -2, 0], [8, 2, 3], (n, 3))
+    if legacy:
+        header = (f"ply\nformat binary_little_endian 1.0\ncomment test map\nelement vertex {n}\nproperty float x\n"
+                  "property float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+                  "property uint count\nend_header\n")
+        body = np.zeros(n, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3), ("count", "<u4")])
+        body["xyz"] = points
+        (run / "map.ply").write_bytes(header.encode() + body.tobytes())
+    else:
+        vmap = VoxelMap(0.01)
+        vmap.add(points, np.zeros((n, 3)), sigma=np.full(n, 0.02))
+        assert len(vmap) == n
+        vmap.write_ply(run / "map.ply")
     m = json.loads((run / "metrics.json").read_text())
     m["map"] = {"points": n if recorded is None else recorded}
     (run / "metrics.json").write_text(json.dumps(m))
 
 
-def test_evaluate_scores_a_map(run, capsys):
-    _write_map(run)
+@pytest.mark.parametrize("legacy", [False, True])
+def test_evaluate_scores_a_map(run, capsys, legacy):
+    """This version's map.ply, and the earlier layout (a run flown before the uncertainty and
+    observations were written), score alike."""
+    _write_map(run, legacy=legacy)
     code, _ = _evaluate(run, capsys)
     assert code == 0
     m = _strict(run / "metrics.json")
     assert m["map"]["points"] == 40 and m["evaluated_from"] == "trajectory.csv, map.ply, scene.xml"
+    assert 0 < m["map"]["median"] < 5
+
+
+def _drop_property(data: bytes) -> bytes:
+    """map.ply without its observations property (header line and the 4 bytes of each record)."""
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    body = np.frombuffer(data[end:], dtype=np.uint8).reshape(40, 27)[:, :23]
+    return data[:end].replace(b"property uint observations\n", b"") + body.tobytes()
 
 
 @pytest.mark.parametrize("damage, fragments", [
     (lambda run: _rewrite(run / "map.ply", lambda b: b[:-7]), ["map.ply", "cut short"]),
-    (lambda run: _rewrite(run / "map.ply", lambda b: b[:-19]), ["map.ply", "cut short"]),  # a whole record
+    (lambda run: _rewrite(run / "map.ply", lambda b: b[:-27]), ["map.ply", "cut short"]),  # a whole record
+    (lambda run: _rewrite(run / "map.ply", _drop_property), ["map.ply", "vertex properties", "expected"]),
     (lambda run: _rewrite(run / "map.ply", lambda b: b[:60]), ["map.ply", "no end_header"]),
     (lambda run: (run / "map.ply").write_bytes(b""), ["map.ply", "empty"]),
     (lambda run: (run / "map.ply").unlink(), ["map.ply is missing"]),

@@ -68,6 +68,84 @@ def test_voxel_map_merges_and_writes_a_readable_ply(tmp_path):
     assert path.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\n")
 
 
+def test_a_voxel_carries_its_points_uncertainty_and_observations_into_the_ply(tmp_path):
+    """The plain mean of n independent points of standard deviations s_i is uncertain by
+    sqrt(sum s_i^2) / n: measured on 4000 synthetic voxels, its scatter about the truth is what
+    uncertainty() says (within 5%); map.ply holds the uncertainty and the points merged per voxel
+    beside the keyframe count; remove() takes a look's variance back exactly."""
+    from flexrig_env.perception.map import read_ply_vertices, stereo_sigma
+
+    rng = np.random.default_rng(3)
+    centres = (np.arange(4000)[:, None] * np.array([1.0, 0.0, 0.0]) + 0.5)  # one 1 m voxel each
+    sigmas = [rng.uniform(0.02, 0.1, 4000) for _ in range(3)]
+    looks = [centres + rng.normal(size=(4000, 3)) * s[:, None] / np.sqrt(3) for s in sigmas]  # |error| ~ s
+    m = VoxelMap(1.0)
+    for look, s in zip(looks, sigmas):
+        m.add(look, np.zeros((4000, 3)), sigma=s)
+    predicted = np.sqrt(sum(s ** 2 for s in sigmas)) / 3
+    np.testing.assert_allclose(m.uncertainty(), predicted, rtol=1e-12)
+    ratio = np.sqrt(np.mean(np.sum((m.points - centres) ** 2, axis=1) / predicted ** 2))
+    assert abs(ratio - 1.0) < 0.05, ratio
+    np.testing.assert_array_equal(m.observations, 3)
+    m.add(centres[:1] + 0.01, np.zeros((1, 3)), sigma=[0.05])  # a second point in one voxel, one keyframe
+    m.remove(centres[:1] + 0.01, np.zeros((1, 3)), sigma=[0.05])
+    np.testing.assert_allclose(m.uncertainty(), predicted, rtol=1e-9)
+    v = read_ply_vertices(m.write_ply(tmp_path / "map.ply"))
+    assert list(v) == ["x", "y", "z", "red", "green", "blue", "count", "uncertainty", "observations"]
+    np.testing.assert_allclose(v["uncertainty"], predicted, rtol=1e-6)
+    np.testing.assert_array_equal(v["observations"], m.observations)
+    np.testing.assert_array_equal(v["count"], m.counts)
+    # a point merged without a sigma leaves its voxel's uncertainty unknown, not made up
+    m.add(centres[:1], np.zeros((1, 3)))
+    assert np.isnan(m.uncertainty()[0]) and np.isfinite(m.uncertainty()[1:]).all()
+    with pytest.raises(ValueError, match="one value per point"):
+        m.add(centres[:2], np.zeros((2, 3)), sigma=[0.1])
+    with pytest.raises(ValueError, match="finite and > 0"):
+        m.add(centres[:1], np.zeros((1, 3)), sigma=[np.nan])
+    # the stereo model: z^2 sigma_d / (f b), 2.7 cm at 6 m over 1 m at 0.6 px and f = 800 px
+    np.testing.assert_allclose(stereo_sigma(np.array([[0.0, 0.0, 6.0]]), np.zeros(3), np.array([0.0, 0.0, 1.0]),
+                                            800.0, 1.0, 0.6), [36 * 0.6 / 800])
+
+
+def test_an_inverse_variance_voxel_is_the_weighted_mean_and_stays_on_its_plane():
+    """fusion="inverse_variance": a voxel's point is sum(x_i / s_i^2) / sum(1 / s_i^2), uncertain by
+    sum(1 / s_i^2)^-1/2; points spread over a plane (a surface patch) fuse to a point on it, whatever
+    their weights; a remove() takes one back exactly; a point without its sigma is refused."""
+    rng = np.random.default_rng(5)
+    patch = np.column_stack([rng.uniform(0.0, 0.5, 6), rng.uniform(0.0, 0.5, 6), np.full(6, 0.25)])  # z = 0.25
+    sigma = rng.uniform(0.005, 0.05, 6)
+    m = VoxelMap(0.5, fusion="inverse_variance")
+    m.add(patch, np.zeros((6, 3)), sigma=sigma)
+    w = 1.0 / sigma ** 2
+    np.testing.assert_allclose(m.points[0], (w[:, None] * patch).sum(axis=0) / w.sum(), atol=1e-12)
+    np.testing.assert_allclose(m.uncertainty(), [w.sum() ** -0.5], rtol=1e-12)
+    assert abs(m.points[0, 2] - 0.25) < 1e-12  # on the plane
+    assert np.linalg.norm(m.points[0] - patch[np.argmin(sigma)]) < np.linalg.norm(patch.mean(axis=0) -
+                                                                                 patch[np.argmin(sigma)])
+    m.remove(patch[3:], np.zeros((3, 3)), sigma=sigma[3:])
+    np.testing.assert_allclose(m.points[0], (w[:3, None] * patch[:3]).sum(axis=0) / w[:3].sum(), atol=1e-9)
+    with pytest.raises(ValueError, match="needs each point's sigma"):
+        m.add(patch, np.zeros((6, 3)))
+
+
+def test_an_information_fused_voxel_is_uncertain_by_its_summed_information():
+    """With fusion="information" the uncertainty is the square root of the largest eigenvalue of
+    (sum L_i)^-1: one look is uncertain by its depth's sigma, z^2 sigma_d / (f b); two looks from
+    directions 30 degrees apart less than either, since each pins the other's depth."""
+    from flexrig_env.perception.map import stereo_information, stereo_sigma
+
+    true = np.array([5.24, 0.26, 1.23])
+    origins = [np.array([0.0, 0.0, 1.0]), np.array([0.5, 2.9, 1.0])]
+    rays = [(true - o) / np.linalg.norm(true - o) for o in origins]
+    infos = [stereo_information(true[None], o, r, 500.0, 1.0, 0.6)[0] for o, r in zip(origins, rays)]
+    sig = [stereo_sigma(true[None], o, r, 500.0, 1.0, 0.6)[0] for o, r in zip(origins, rays)]
+    one, two = VoxelMap(0.5, fusion="information"), VoxelMap(0.5, fusion="information")
+    one.add(true[None], np.zeros((1, 3)), information=infos[:1])
+    np.testing.assert_allclose(one.uncertainty(), [sig[0]], rtol=1e-9)
+    two.add(np.array([true, true]), np.zeros((2, 3)), information=np.array(infos))
+    assert two.uncertainty()[0] < 0.5 * min(sig)
+
+
 def test_voxel_map_remove_takes_back_exactly_one_add():
     rng = np.random.default_rng(0)
     a, b = rng.uniform(0, 1, (200, 3)), rng.uniform(0.5, 1.5, (200, 3))

@@ -16,7 +16,14 @@ With ``fusion="information"`` a voxel's point is the information-weighted mean o
 instead of their plain mean: each point comes with its 3x3 information matrix (the inverse of its
 covariance: :func:`stereo_information`, uncertain along the viewing ray by the depth's error, ``z /
 b`` times more than across it), and the voxel holds ``(sum L_i)^-1 sum L_i x_i``, so that a close
-look outweighs a far one and looks from two directions meet where their rays cross.
+look outweighs a far one and looks from two directions meet where their rays cross. With
+``fusion="inverse_variance"`` it is the mean weighted by each point's scalar ``1 / sigma^2`` (its
+depth's variance): a close look still outweighs a far one, and since every weight is a scalar the
+weighted centroid of points on a plane stays on it.
+
+Each voxel carries its point's uncertainty (metres, one standard deviation along its worst
+direction, predicted by the stereo model: :meth:`VoxelMap.uncertainty`) and how many points made
+it (:attr:`VoxelMap.observations`); ``map.ply`` holds both beside the keyframe count.
 """
 
 from __future__ import annotations
@@ -31,21 +38,42 @@ from flexrig_env.runs import atomic_write_bytes
 ICP_STAGES = ((0.5, 1.0), (0.2, 0.4), (0.08, 0.16))  # (voxel size, max correspondence distance), m
 ICP_GATE = 0.2  # m: points this close to the map count as its overlap when judging an ICP correction
 KEY_OFFSET = 1 << 20  # voxel indices within +-2^20 of the origin pack into 21 bits each
-FUSIONS = ("mean", "information")
+FUSIONS = ("mean", "inverse_variance", "information")
+# What write_ply writes per vertex, in order: (PLY type, name, numpy type). The uncertainty is NaN
+# where some point of the voxel came without one (VoxelMap.add without sigma).
+PLY_PROPERTIES = (("float", "x", "<f4"), ("float", "y", "<f4"), ("float", "z", "<f4"), ("uchar", "red", "u1"),
+                  ("uchar", "green", "u1"), ("uchar", "blue", "u1"), ("uint", "count", "<u4"),
+                  ("float", "uncertainty", "<f4"), ("uint", "observations", "<u4"))
+LEGACY_PLY_PROPERTIES = PLY_PROPERTIES[:7]  # what flexrig_env wrote before the last two (still read)
+
+
+def stereo_depths(points: np.ndarray, origin: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's depth along the optical ``axis`` of the camera centred at ``origin``, and its
+    unit viewing ray."""
+    rays = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(origin, dtype=float).reshape(1, 3)
+    depth = np.maximum(rays @ np.asarray(axis, dtype=float).reshape(3), 1e-6)
+    return depth, rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+
+
+def stereo_sigma(points: np.ndarray, origin: np.ndarray, axis: np.ndarray, focal: float, baseline: float,
+                 noise_px: float) -> np.ndarray:
+    """Each stereo point's standard deviation along its viewing ray (m), its depth's:
+    ``z^2 sigma_d / (f b)`` for a matching noise of ``noise_px`` (sigma_d), a camera of ``focal`` px
+    and a ``baseline`` of metres (the standard stereo model, e.g. Hartley and Zisserman, 2003)."""
+    depth, _ = stereo_depths(points, origin, axis)
+    return depth ** 2 * noise_px / (focal * baseline)
 
 
 def stereo_information(points: np.ndarray, origin: np.ndarray, axis: np.ndarray, focal: float,
-                       baseline: float) -> np.ndarray:
+                       baseline: float, noise_px: float = 1.0) -> np.ndarray:
     """The information matrices (N, 3, 3) of stereo points seen from the camera centre ``origin``
-    along the optical ``axis``, by a camera of ``focal`` px on a ``baseline`` of metres, up to
-    one common factor (the matching noise in px, the same for every point, cancels in the weighted
-    mean): ``sigma_z = z^2 / (f b)`` along the viewing ray, ``sigma_perp = z / f`` across it, with z
-    the depth along the axis (the standard stereo model, e.g. Hartley and Zisserman, 2003)."""
-    rays = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(origin, dtype=float).reshape(1, 3)
-    depth = np.maximum(rays @ np.asarray(axis, dtype=float).reshape(3), 1e-6)
-    unit = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-    along = (focal * baseline / depth ** 2) ** 2  # 1 / sigma_z^2
-    across = (focal / depth) ** 2  # 1 / sigma_perp^2
+    along the optical ``axis``, by a camera of ``focal`` px on a ``baseline`` of metres, for a
+    matching noise of ``noise_px`` (a common factor, which cancels in the weighted mean and sets
+    the fused uncertainty's scale): ``sigma_z = z^2 sigma_d / (f b)`` along the viewing ray,
+    ``sigma_perp = z sigma_d / f`` across it, with z the depth along the axis."""
+    depth, unit = stereo_depths(points, origin, axis)
+    along = (focal * baseline / (depth ** 2 * noise_px)) ** 2  # 1 / sigma_z^2
+    across = (focal / (depth * noise_px)) ** 2  # 1 / sigma_perp^2
     outer = unit[:, :, None] * unit[:, None, :]
     return across[:, None, None] * np.eye(3) + (along - across)[:, None, None] * outer
 
@@ -59,11 +87,16 @@ class MapStats:
     merged: np.ndarray | None = None  # the points as merged (after any ICP correction), for remove()
     codes: np.ndarray | None = None  # the voxel each merged point joined, for remove()
     information: np.ndarray | None = None  # their information matrices as merged, for remove()
+    sigma: np.ndarray | None = None  # their standard deviations as merged, for remove()
 
 
 class VoxelMap:
-    """Points merged per voxel of ``voxel_size`` metres: their mean, or with ``fusion="information"``
-    their information-weighted mean (each :meth:`add` then takes the points' information matrices)."""
+    """Points merged per voxel of ``voxel_size`` metres: their mean; with ``fusion="inverse_variance"``
+    their mean weighted by ``1 / sigma^2`` (each :meth:`add` then takes the points' ``sigma``); or
+    with ``fusion="information"`` their information-weighted mean (each :meth:`add` then takes the
+    points' information matrices).
+    Given each point's standard deviation (``sigma``) a voxel also carries its point's
+    (:meth:`uncertainty`)."""
 
     def __init__(self, voxel_size: float = 0.05, fusion: str = "mean") -> None:
         if not voxel_size > 0:
@@ -80,6 +113,10 @@ class VoxelMap:
         self._color_sum = np.zeros((0, 3))
         self._count = np.zeros(0, dtype=np.int64)  # points merged into each voxel
         self._seen = np.zeros(0, dtype=np.int64)  # keyframes (add calls) that put a point in it
+        self._var_sum = np.zeros(0)  # sum of the points' variances (m^2), of those given a sigma
+        self._unknown = np.zeros(0, dtype=np.int64)  # points merged without a sigma
+        self._weight = np.zeros(0)  # sum of 1 / sigma^2 (fusion="inverse_variance")
+        self._weight_x = np.zeros((0, 3))  # sum of point / sigma^2
 
     def __len__(self) -> int:
         return len(self._count)
@@ -90,6 +127,8 @@ class VoxelMap:
             return np.zeros((0, 3))
         if self.fusion == "information":
             return np.linalg.solve(self._info, self._info_x[:, :, None])[:, :, 0]
+        if self.fusion == "inverse_variance":
+            return self._weight_x / self._weight[:, None]
         return self._sum / self._count[:, None]
 
     @property
@@ -100,6 +139,30 @@ class VoxelMap:
     def counts(self) -> np.ndarray:
         """How many keyframes saw each voxel (independent estimates of its point)."""
         return self._seen.copy()
+
+    @property
+    def observations(self) -> np.ndarray:
+        """How many points were merged into each voxel (a keyframe may put several in one)."""
+        return self._count.copy()
+
+    def uncertainty(self) -> np.ndarray:
+        """Each voxel's point's standard deviation (m) along its worst direction, for independent
+        points: with the plain mean ``sqrt(sum sigma_i^2) / n`` (each point's ``sigma`` along its
+        viewing ray, where a stereo point is least certain); with ``fusion="inverse_variance"``
+        ``(sum sigma_i^-2)^-1/2``; with ``fusion="information"`` the
+        square root of the largest eigenvalue of ``(sum L_i)^-1``, in the information matrices'
+        units (metres when they are metric, as the pipeline's). NaN (unknown) for a voxel with a
+        point merged without a sigma (mean fusion). Errors that points share (a keyframe's pose)
+        are not in it: ``benchmarks/map_uncertainty.py`` measures how it compares with the truth."""
+        if not len(self):
+            return np.zeros(0)
+        if self.fusion == "information":
+            return np.sqrt(1.0 / np.linalg.eigvalsh(self._info)[:, 0])
+        if self.fusion == "inverse_variance":
+            return np.sqrt(1.0 / self._weight)
+        out = np.sqrt(np.maximum(self._var_sum, 0.0)) / self._count
+        out[self._unknown > 0] = np.nan
+        return out
 
     def confirmed(self, min_seen: int = 2) -> np.ndarray:
         """Mask of voxels seen by at least ``min_seen`` keyframes: a mismatch along an epipolar line
@@ -115,12 +178,21 @@ class VoxelMap:
         return (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
 
     def _accumulate(self, slots: np.ndarray, points: np.ndarray, colors: np.ndarray, sign: int,
-                    information: np.ndarray | None = None) -> None:
+                    information: np.ndarray | None = None, sigma: np.ndarray | None = None) -> None:
         n = len(self)
         for k in range(3):
             self._sum[:, k] += sign * np.bincount(slots, weights=points[:, k], minlength=n)
             self._color_sum[:, k] += sign * np.bincount(slots, weights=colors[:, k], minlength=n)
         self._count += sign * np.bincount(slots, minlength=n)
+        if sigma is None:
+            self._unknown += sign * np.bincount(slots, minlength=n)
+        else:
+            self._var_sum += sign * np.bincount(slots, weights=sigma ** 2, minlength=n)
+        if self.fusion == "inverse_variance":
+            weight = 1.0 / sigma ** 2
+            self._weight += sign * np.bincount(slots, weights=weight, minlength=n)
+            for k in range(3):
+                self._weight_x[:, k] += sign * np.bincount(slots, weights=weight * points[:, k], minlength=n)
         if self.fusion == "information":
             weighted = np.einsum("nij,nj->ni", information, points)
             for i in range(3):
@@ -137,6 +209,18 @@ class VoxelMap:
         if information.shape != (n, 3, 3):
             raise ValueError(f"information must have shape ({n}, 3, 3), got {information.shape}")
         return information
+
+    def _sigma(self, sigma: np.ndarray | None, n: int) -> np.ndarray | None:
+        if sigma is None:
+            if self.fusion == "inverse_variance":
+                raise ValueError("a map with fusion='inverse_variance' needs each point's sigma (N,)")
+            return None
+        sigma = np.asarray(sigma, dtype=float).reshape(-1)
+        if sigma.shape != (n,):
+            raise ValueError(f"sigma must have one value per point ({n}), got shape {sigma.shape}")
+        if not (np.isfinite(sigma).all() and (sigma > 0).all()):
+            raise ValueError("sigma must be finite and > 0 for every point (m)")
+        return sigma
 
     def _find(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of sorted ``codes`` among the map's keys and whether each is there."""
@@ -187,13 +271,15 @@ class VoxelMap:
         return codes
 
     def add(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None,
-            information: np.ndarray | None = None) -> int:
+            information: np.ndarray | None = None, sigma: np.ndarray | None = None) -> int:
         """Merge points (N, 3) with colours (N, 3), each into its own voxel or into ``codes``
         (from :meth:`assign`), with their ``information`` matrices (N, 3, 3) when the map fuses by
-        them; returns how many voxels were new."""
+        them and their standard deviations ``sigma`` (N,: m, for :meth:`uncertainty`); returns how
+        many voxels were new."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
         information = self._information(information, len(points))
+        sigma = self._sigma(sigma, len(points))
         codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
         pos, found = self._find(codes)
         slot = np.empty(len(codes), dtype=np.int64)
@@ -209,24 +295,29 @@ class VoxelMap:
             self._seen = np.concatenate([self._seen, np.zeros(new, dtype=np.int64)])
             self._info = np.concatenate([self._info, np.zeros((new, 3, 3))])
             self._info_x = np.vstack([self._info_x, np.zeros((new, 3))])
-        self._accumulate(slot[inverse.ravel()], points, colors, 1, information)
+            self._var_sum = np.concatenate([self._var_sum, np.zeros(new)])
+            self._unknown = np.concatenate([self._unknown, np.zeros(new, dtype=np.int64)])
+            self._weight = np.concatenate([self._weight, np.zeros(new)])
+            self._weight_x = np.vstack([self._weight_x, np.zeros((new, 3))])
+        self._accumulate(slot[inverse.ravel()], points, colors, 1, information, sigma)
         self._seen[slot] += 1
         return new
 
     def remove(self, points: np.ndarray, colors: np.ndarray, codes: np.ndarray | None = None,
-               information: np.ndarray | None = None) -> int:
-        """Take back one earlier :meth:`add` of exactly these points and colours (with the ``codes``
-        and ``information`` it was given, if any): a keyframe being re-estimated. Voxels left empty
-        are dropped. Returns how many voxels were dropped."""
+               information: np.ndarray | None = None, sigma: np.ndarray | None = None) -> int:
+        """Take back one earlier :meth:`add` of exactly these points and colours (with the ``codes``,
+        ``information`` and ``sigma`` it was given, if any): a keyframe being re-estimated. Voxels
+        left empty are dropped. Returns how many voxels were dropped."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         colors = np.asarray(colors, dtype=float).reshape(-1, 3)
         information = self._information(information, len(points))
+        sigma = self._sigma(sigma, len(points))
         codes, inverse = np.unique(self._codes(points) if codes is None else codes, return_inverse=True)
         pos = np.minimum(np.searchsorted(self._keys, codes), max(len(self._keys) - 1, 0))
         if len(codes) and (not len(self._keys) or (self._keys[pos] != codes).any()):
             raise ValueError("remove(): a voxel holds none of these points; only a cloud that was added can be removed")
         slot = self._slots[pos]
-        self._accumulate(slot[inverse.ravel()], points, colors, -1, information)
+        self._accumulate(slot[inverse.ravel()], points, colors, -1, information, sigma)
         self._seen[slot] -= 1
         keep = self._count > 0
         dropped = int((~keep).sum())
@@ -237,6 +328,8 @@ class VoxelMap:
             self._sum, self._color_sum = self._sum[keep], self._color_sum[keep]
             self._count, self._seen = self._count[keep], self._seen[keep]
             self._info, self._info_x = self._info[keep], self._info_x[keep]
+            self._var_sum, self._unknown = self._var_sum[keep], self._unknown[keep]
+            self._weight, self._weight_x = self._weight[keep], self._weight_x[keep]
         return dropped
 
     def align(self, points: np.ndarray) -> np.ndarray:
@@ -260,10 +353,10 @@ class VoxelMap:
 
     def integrate(self, points: np.ndarray, colors: np.ndarray, icp: bool = True,
                   icp_min_gain: float = 0.3, origin: np.ndarray | None = None, reach: float = 0.0,
-                  information: np.ndarray | None = None) -> MapStats:
+                  information: np.ndarray | None = None, sigma: np.ndarray | None = None) -> MapStats:
         """Align (optionally) and merge one keyframe's cloud seen from ``origin`` (``reach``: see
         :meth:`assign`; ``information``: the points' information matrices, for a map that fuses by
-        them, turned with the cloud when ICP moves it).
+        them, turned with the cloud when ICP moves it; ``sigma``: see :meth:`add`).
 
         ICP's correction is kept only when it brings the cloud's overlap with the map at least
         ``icp_min_gain`` closer (median distance of the points within ``ICP_GATE`` m of the map).
@@ -279,14 +372,15 @@ class VoxelMap:
             before, after = self.overlap_distance(points), self.overlap_distance(moved)
             accepted = before is not None and after is not None and after <= (1.0 - icp_min_gain) * before
         information = self._information(information, len(points))
+        sigma = self._sigma(sigma, len(points))
         if not accepted:
             moved = points
         elif information is not None:
             information = pose[:3, :3] @ information @ pose[:3, :3].T
         correction = float(np.linalg.norm(moved - points, axis=1).mean()) if len(points) else 0.0
         codes = self.assign(moved, origin, reach)
-        return MapStats(len(self), self.add(moved, colors, codes, information), correction, accepted, moved, codes,
-                        information)
+        return MapStats(len(self), self.add(moved, colors, codes, information, sigma), correction, accepted, moved,
+                        codes, information, sigma)
 
     def overlap_distance(self, points: np.ndarray) -> float | None:
         """Median distance from ``points`` to the nearest map point, over those within ``ICP_GATE``
@@ -300,23 +394,40 @@ class VoxelMap:
         return float(np.median(d)) if len(d) >= 20 else None
 
     def write_ply(self, path: str | Path) -> Path:
-        """Binary little-endian PLY: x, y, z (float32, metres, world frame), red, green, blue (uint8),
-        count (uint32: keyframes that saw the voxel)."""
-        pts, col, cnt = self.points.astype("<f4"), self.colors, self._seen.astype("<u4")
+        """Binary little-endian PLY of :data:`PLY_PROPERTIES`: x, y, z (float32, metres, world frame),
+        red, green, blue (uint8), count (uint32: keyframes that saw the voxel), uncertainty (float32:
+        :meth:`uncertainty`, metres), observations (uint32: points merged into it)."""
+        names = [name for _, name, _ in PLY_PROPERTIES]
         header = ("ply\nformat binary_little_endian 1.0\ncomment flexrig_env sparse map, world frame, metres\n"
-                  f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
-                  "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uint count\nend_header\n")
-        record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3), ("count", "<u4")])
-        body = np.empty(len(pts), dtype=record)
-        body["xyz"], body["rgb"], body["count"] = pts, col, cnt
+                  f"element vertex {len(self)}\n"
+                  + "".join(f"property {kind} {name}\n" for kind, name, _ in PLY_PROPERTIES) + "end_header\n")
+        body = np.empty(len(self), dtype=[(name, dtype) for _, name, dtype in PLY_PROPERTIES])
+        values = (*self.points.T, *self.colors.T, self._seen, self.uncertainty(), self._count)
+        for name, value in zip(names, values):
+            body[name] = value
         return atomic_write_bytes(path, header.encode("ascii") + body.tobytes())
 
 
-def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Points and colours of a PLY written by :meth:`VoxelMap.write_ply` (a minimal reader for tests/tools)."""
+def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
+    """Every vertex property of a PLY written by :meth:`VoxelMap.write_ply`, by name (this
+    version's :data:`PLY_PROPERTIES`, or the earlier :data:`LEGACY_PLY_PROPERTIES`); ``ValueError``
+    for any other layout (a minimal reader for tests and tools; ``flexrig evaluate`` checks a run's
+    file strictly first)."""
     data = Path(path).read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
-    n = int(next(line.split()[2] for line in data[:end].decode().splitlines() if line.startswith("element vertex")))
-    record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3), ("count", "<u4")])
+    lines = data[:end].decode("ascii").splitlines()
+    n = int(next(line.split()[2] for line in lines if line.startswith("element vertex")))
+    props = [tuple(line.split()[1:]) for line in lines if line.startswith("property ")]
+    layout = next((lay for lay in (PLY_PROPERTIES, LEGACY_PLY_PROPERTIES) if props == [(k, m) for k, m, _ in lay]),
+                  None)
+    if layout is None:
+        raise ValueError(f"{path}: vertex properties {props} are not a flexrig_env map's")
+    record = np.dtype([(name, dtype) for _, name, dtype in layout])
     body = np.frombuffer(data[end:end + n * record.itemsize], dtype=record)
-    return body["xyz"].astype(float), body["rgb"].copy()
+    return {name: body[name].copy() for name in record.names}
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) and colours (N, 3) of a PLY written by :meth:`VoxelMap.write_ply`."""
+    v = read_ply_vertices(path)
+    return np.column_stack([v["x"], v["y"], v["z"]]).astype(float), np.column_stack([v["red"], v["green"], v["blue"]])

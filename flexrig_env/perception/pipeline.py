@@ -25,7 +25,7 @@ from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.dense import DenseCloud, DenseConfig, dense_points, retriangulate
 from flexrig_env.perception.features import check_image, track
-from flexrig_env.perception.map import VoxelMap, stereo_information
+from flexrig_env.perception.map import VoxelMap, stereo_information, stereo_sigma
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
 from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
 from flexrig_env.perception.timing import StageTimes
@@ -107,10 +107,15 @@ class SfMPipeline:
             0: every point into its own voxel. Each keyframe's points lie 97-99% within 5 cm of the
             true surfaces, but each one off by more than half a voxel opened a voxel of its own,
             so that over every voxel the map's precision was 0.82 (paper world).
-        map_fusion: how a voxel's points make its point (:class:`~.map.VoxelMap`): ``"mean"``, or
+        map_fusion: how a voxel's points make its point (:class:`~.map.VoxelMap`): ``"mean"``;
+            ``"inverse_variance"``, weighted by ``1 / sigma^2`` of each point's depth (below); or
             ``"information"``, weighted by each point's stereo information matrix
             (:func:`~.map.stereo_information`: its depth along the ray from the keyframe's
             left camera, and the pair's baseline).
+        matching_noise_px: the matching noise (px) of the stereo model that gives each merged
+            point its standard deviation along its ray, ``z^2 sigma_d / (f b)``, and the map's
+            voxels their uncertainty (``map.ply``'s): 0.6 px is what ``benchmarks/reconstruction.py``
+            fits to the depth errors of its 1 m hovering pairs.
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
@@ -118,14 +123,19 @@ class SfMPipeline:
                  icp: bool = False, rotation_window: int = 40, rotation_weight: float = 100.0,
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
                  bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
-                 dense_min_depth: float = 3.0, merge_reach: float = 0.2, map_fusion: str = "mean") -> None:
+                 dense_min_depth: float = 3.0, merge_reach: float = 0.2, map_fusion: str = "mean",
+                 matching_noise_px: float = 0.6) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
             raise ValueError(f"rotation_settle must be an int >= 1, got {rotation_settle!r}")
         self.K = np.asarray(K, dtype=float)
         self.dist = None if dist is None else np.asarray(dist, dtype=float)
+        if not (isinstance(matching_noise_px, (int, float)) and np.isfinite(matching_noise_px)
+                and matching_noise_px > 0):
+            raise ValueError(f"matching_noise_px must be a finite number > 0, got {matching_noise_px!r}")
         self.map = VoxelMap(voxel_size, fusion=map_fusion)
+        self.matching_noise_px = float(matching_noise_px)
         self.keyframe_ratio = keyframe_ratio
         self.max_interval = max_interval
         self.max_depth = max_depth
@@ -324,7 +334,7 @@ class SfMPipeline:
         for rec, odometry, baseline, left_pose, merged, images, dense in self._provisional:
             if merged.merged_points is not None:
                 self.map.remove(merged.merged_points, merged.merged_colors, merged.merged_codes,
-                                merged.merged_information)
+                                merged.merged_information, merged.merged_sigma)
             refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images, dense))
         self._provisional.clear()
         return refits
@@ -359,15 +369,15 @@ class SfMPipeline:
             rec.dense_points, rec.dense_reason = len(cloud), cloud.reason
             points, colors = np.vstack([points, cloud.points]), np.vstack([colors, cloud.colors])
         with self.times.stage("map_merge"):
-            information = None
-            if self.map.fusion == "information":
-                information = stereo_information(points, left_pose.position, left_pose.rotation[:, 2],
-                                                 float(self.K[0, 0]), max(float(np.linalg.norm(rec.t)), 1e-3))
+            camera = (left_pose.position, left_pose.rotation[:, 2], float(self.K[0, 0]),
+                      max(float(np.linalg.norm(rec.t)), 1e-3), self.matching_noise_px)
+            information = stereo_information(points, *camera) if self.map.fusion == "information" else None
             stats = self.map.integrate(points, colors, icp=self.icp, origin=left_pose.position,
-                                       reach=self.merge_reach, information=information)
+                                       reach=self.merge_reach, information=information,
+                                       sigma=stereo_sigma(points, *camera))
         rec.voxels_added, rec.icp_accepted = stats.voxels_added, stats.icp_accepted
         rec.merged_points, rec.merged_colors, rec.merged_codes = stats.merged, colors, stats.codes
-        rec.merged_information = stats.information
+        rec.merged_information, rec.merged_sigma = stats.information, stats.sigma
         return rec
 
     def _result(self, start: float, tracked: int, rec: PairReconstruction, merged: list[PairReconstruction],

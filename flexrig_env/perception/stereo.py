@@ -58,6 +58,7 @@ class PairReconstruction:
     merged_colors: np.ndarray | None = None
     merged_codes: np.ndarray | None = None  # the map voxel each merged point joined
     merged_information: np.ndarray | None = None  # their information matrices (a map fusing by them)
+    merged_sigma: np.ndarray | None = None  # their standard deviations (m), the map's uncertainty
     dense_points: int = 0  # how many block-matched points the pipeline added beside the features'
     dense_reason: str | None = None  # why the pipeline's dense stage added none
     views: np.ndarray | None = None  # how many cameras each point was triangulated from (None: the pair's two)

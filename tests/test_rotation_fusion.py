@@ -28,11 +28,11 @@ def flight():
     return env, frames
 
 
-def run(env, frames, **kwargs):
+def run(env, frames, bias=BIAS, **kwargs):
     pipe = SfMPipeline(env.intrinsics, env.distortion, **kwargs)
     latest = {}  # frame -> its reconstruction as last merged (provisional ones are merged again)
     for left, right, pl, pf in frames:
-        odometry = CameraPose(pf.rotation @ BIAS, pf.position)
+        odometry = CameraPose(pf.rotation @ bias, pf.position)
         res = pipe.process(left, right, pl, float(np.linalg.norm(pf.position - pl.position)), odometry)
         latest.update({rec.frame: rec for rec in res.merged})
     merged = [latest[k] for k in sorted(latest)]
@@ -41,7 +41,7 @@ def run(env, frames, **kwargs):
         _, _, pl, pf = frames[rec.frame]
         true_R, true_t = pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
         two_view = rec.two_view_R if rec.two_view_R is not None else rec.R
-        errors.append((relative_pose_error(rec.R, rec.t, true_R, true_t)[0],
+        errors.append((*relative_pose_error(rec.R, rec.t, true_R, true_t),
                        relative_pose_error(two_view, rec.t, true_R, true_t)[0]))
     return pipe, merged, np.array(errors)
 
@@ -51,7 +51,7 @@ def test_fusion_beats_two_view_rotation_despite_biased_odometry(flight):
     env, frames = flight
     pipe, merged, errors = run(env, frames)
     assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes  # every keyframe is in the map
-    fused, two_view = np.median(errors, axis=0)
+    fused, _, two_view = np.median(errors, axis=0)
     # The images alone: ~0.1 degrees; odometry alone: 0.44; their fusion: well under both.
     assert fused < 0.1 and fused < 0.7 * two_view
     alone, _, _ = run(env, frames, rotation_window=0)
@@ -104,3 +104,37 @@ def test_block_matching_fills_the_cells_the_features_leave_empty(flight):
     assert filled > 1.5 * completeness(confirmed(sparse), env.world, cells, seen), filled
     acc = map_accuracy(confirmed(dense), env.world)
     assert acc["median"] < 0.02 and acc["precision_5cm"] > 0.85, acc
+
+
+@pytest.mark.slow
+def test_odometry_relative_pose_triangulates_with_odometry_as_given(flight):
+    """relative_pose="odometry": every keyframe pair is triangulated with odometry's pose as given.
+    Exact odometry then gives every keyframe the true relative pose and a closer map than the
+    estimated pose (benchmarks/map_error_budget.py: 40% closer at the median on 40 s flights);
+    a biased odometry is not corrected, and its map is worse than the estimate's."""
+    env, frames = flight
+    exact = np.eye(3)
+    pipe, merged, errors = run(env, frames, bias=exact, relative_pose="odometry")
+    assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes
+    assert errors[:, 0].max() < 1e-4 and errors[:, 1].max() < 1e-4  # degrees: the truth, to arccos' rounding
+    estimated, _, est_errors = run(env, frames, bias=exact)
+    assert np.median(est_errors[:, 0]) > 1e-3  # the estimate is not the truth...
+    accuracy = map_accuracy(pipe.map.points, env.world)["median"]
+    assert accuracy < 0.85 * map_accuracy(estimated.map.points, env.world)["median"]  # ...and maps further off
+    biased, _, biased_errors = run(env, frames, relative_pose="odometry")  # BIAS: 0.44 degrees
+    assert np.median(biased_errors[:, 0]) == pytest.approx(np.degrees(np.linalg.norm(
+        np.radians([0.3, -0.25, 0.2]))), rel=0.05)
+    assert map_accuracy(biased.map.points, env.world)["median"] > 2 * accuracy
+
+
+def test_relative_pose_is_checked():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    with pytest.raises(ValueError, match="relative_pose must be one of"):
+        SfMPipeline(K, relative_pose="truth")
+    with pytest.raises(ValueError, match="needs rotation_window > 0"):
+        SfMPipeline(K, relative_pose="odometry", rotation_window=0)
+    pipe = SfMPipeline(K, relative_pose="odometry")
+    image = np.zeros((480, 640, 3), np.uint8)
+    with pytest.raises(ValueError, match="needs right_pose"):
+        pipe.process(image, image, CameraPose(np.eye(3), np.zeros(3)), 1.0)
+    assert pipe.frames == 0  # refused before anything changed

@@ -59,6 +59,9 @@ def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0
     return vectors[keep].mean(axis=0)
 
 
+RELATIVE_POSES = ("estimated", "odometry")
+
+
 class SfMPipeline:
     """Holds the map and the keyframe state; :meth:`process` takes one synchronised pair.
 
@@ -112,6 +115,13 @@ class SfMPipeline:
             ``"information"``, weighted by each point's stereo information matrix
             (:func:`~.map.stereo_information`: its depth along the ray from the keyframe's
             left camera, and the pair's baseline).
+        relative_pose: ``"estimated"`` (the default: each keyframe pair's relative pose from its
+            images, the rotation held near odometry's corrected by the bias estimate, above) or
+            ``"odometry"``: triangulate with odometry's relative pose as given (rotation and
+            translation direction, no adjustment, no bias correction), for odometry as precise as
+            motion capture (the paper's laboratory; the env's default exact sensors). Needs
+            ``right_pose`` at every frame and ``rotation_window > 0``. With exact odometry it
+            measures what the pose estimate costs the map (``benchmarks/map_error_budget.py``).
         matching_noise_px: the matching noise (px) of the stereo model that gives each merged
             point its standard deviation along its ray, ``z^2 sigma_d / (f b)``, and the map's
             voxels their uncertainty (``map.ply``'s): 0.6 px is what ``benchmarks/reconstruction.py``
@@ -124,7 +134,7 @@ class SfMPipeline:
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
                  bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
                  dense_min_depth: float = 3.0, merge_reach: float = 0.2, map_fusion: str = "mean",
-                 matching_noise_px: float = 0.6) -> None:
+                 matching_noise_px: float = 0.6, relative_pose: str = "estimated") -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -134,6 +144,11 @@ class SfMPipeline:
         if not (isinstance(matching_noise_px, (int, float)) and np.isfinite(matching_noise_px)
                 and matching_noise_px > 0):
             raise ValueError(f"matching_noise_px must be a finite number > 0, got {matching_noise_px!r}")
+        if relative_pose not in RELATIVE_POSES:
+            raise ValueError(f"relative_pose must be one of {list(RELATIVE_POSES)}, got {relative_pose!r}")
+        if relative_pose == "odometry" and not rotation_window:
+            raise ValueError("relative_pose='odometry' needs rotation_window > 0 (the odometry-fused path)")
+        self.relative_pose = relative_pose
         self.map = VoxelMap(voxel_size, fusion=map_fusion)
         self.matching_noise_px = float(matching_noise_px)
         self.keyframe_ratio = keyframe_ratio
@@ -183,6 +198,9 @@ class SfMPipeline:
         optionally the right camera's pose from odometry (then the start for the images' refinement
         when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`).
         The odometry and the result stay in ``last_odometry`` and ``last_result`` (for exports)."""
+        if right_pose is None and self.relative_pose == "odometry":
+            raise ValueError("relative_pose='odometry' needs right_pose (the follower camera's odometry) "
+                             "at every frame")
         self.last_odometry = (left_pose, baseline, right_pose)
         self.last_result = self._process(left, right, left_pose, baseline, right_pose)
         self.times.end_frame(self.frames if self.last_result.keyframe else None)
@@ -310,12 +328,19 @@ class SfMPipeline:
         mean of the window's measurements, as rotation vectors: the angles are small), starting from
         the images' translation or, when that fails (the images' solution can sit degrees off and
         then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
-        on the result when neither fits and the images' own adjustment is kept."""
-        R_fused, t_fused = self.corrected_odometry(odometry, baseline)
+        on the result when neither fits and the images' own adjustment is kept. With
+        ``relative_pose="odometry"`` the points are triangulated with odometry's pose as given."""
         y1, y2 = rec.observations
-        for t_start in (rec.t, t_fused):
-            fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
-                              rotation_prior=(R_fused, self.rotation_weight))
+        R_fused, t_fused = self.corrected_odometry(odometry, baseline)
+        if self.relative_pose == "odometry":  # odometry's pose as given: nothing estimated, nothing corrected
+            R_odo, t_odo = odometry
+            t_odo = t_odo * (baseline / max(float(np.linalg.norm(t_odo)), 1e-12))
+            attempts = [(R_odo, t_odo, {"adjust": False})]
+        else:  # from the images' translation, else from odometry's
+            attempts = [(R_fused, t_start, {"rotation_prior": (R_fused, self.rotation_weight)})
+                        for t_start in (rec.t, t_fused)]
+        for R, t, options in attempts:
+            fused = structure(y1, y2, rec.colors, R, t, baseline, self.K, left_pose, **options)
             if fused.ok:
                 fused.two_view_R, fused.fused = rec.R, True
                 break

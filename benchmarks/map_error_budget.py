@@ -1,0 +1,91 @@
+"""What limits the online map: its known error sources taken out one at a time (issue 21, section 3).
+
+The COLMAP issue asks for a map within 0.5 cm of the true surfaces at the median (every voxel) and
+0.95 precision at 5 cm. This replays one recording of the paper's flight per world (the
+reconstruction benchmark's: both drones on the reference controller, 20 Hz in formation) through
+the pipeline, with exact odometry (the env's default sensors, the COLMAP comparison's setting;
+``--odometry-bias-deg``/``--odometry-noise-deg`` bias the follower's attitude as the
+reconstruction benchmark does), row by row:
+
+- ``default``: the pipeline as the env runs it;
+- ``rendered_principal_point``: the pipeline given the renderer's true principal point, half a
+  pixel from ``CameraParams.intrinsics``' (docs/decisions.md);
+- ``inverse_variance``: each voxel's points weighted by ``1 / sigma^2`` (``map_fusion``);
+- ``both``: the two above;
+- ``odometry_pose``: both, and each keyframe pair triangulated with odometry's relative pose as
+  given (``relative_pose="odometry"``: with exact odometry, the true pose; what the pose estimate
+  costs);
+
+each with the map's median, p90 and precision at 5 cm over every voxel and the confirmed ones, the
+completeness of the cells both cameras of a keyframe saw, and the median relative rotation and
+translation-direction errors of the keyframe pairs.
+
+    python benchmarks/map_error_budget.py [--duration 40] [--worlds 7 8 9]
+
+Writes ``benchmarks/results/map_error_budget.json``. One core, pinned.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import machine, pin_to_one_core, write_json
+from reconstruction import follower_odometry, paper_flight, record_flight
+
+from flexrig_env.perception.camera import rendered_intrinsics
+
+KEYS = ("median", "p90", "precision_5cm", "points")
+
+
+def rows(camera) -> dict[str, dict]:
+    """The pipeline options of each row (``intrinsics`` goes to paper_flight, the rest to SfMPipeline)."""
+    K = rendered_intrinsics(camera)
+    both = {"intrinsics": K, "map_fusion": "inverse_variance"}
+    return {"default": {}, "rendered_principal_point": {"intrinsics": K},
+            "inverse_variance": {"map_fusion": "inverse_variance"}, "both": both,
+            "odometry_pose": {**both, "relative_pose": "odometry"}}
+
+
+def figures(flight: dict) -> dict:
+    return {"every_voxel": {k: flight["map_all"][k] for k in KEYS},
+            "confirmed": {k: flight["map_confirmed"][k] for k in KEYS},
+            "completeness_stereo_seen": flight["completeness_of_stereo_seen_cells"],
+            "relative_rotation_error_deg": flight["relative_rotation_error_deg"]["median"],
+            "translation_direction_error_deg": flight["translation_direction_error_deg"]["median"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--duration", type=float, default=40.0)
+    parser.add_argument("--worlds", type=int, nargs="+", default=[7, 8, 9], help="world seeds (7: the paper's)")
+    parser.add_argument("--odometry-bias-deg", type=float, default=0.0)
+    parser.add_argument("--odometry-noise-deg", type=float, default=0.0)
+    parser.add_argument("--out", default="benchmarks/results/map_error_budget.json")
+    args = parser.parse_args()
+    core = pin_to_one_core()
+    worlds = {}
+    for seed in args.worlds:
+        env, frames = record_flight(args.duration, seed)
+        odometry = follower_odometry(frames, args.odometry_bias_deg, args.odometry_noise_deg)
+        worlds[str(seed)] = {}
+        for name, options in rows(env.scenario.camera).items():
+            worlds[str(seed)][name] = row = figures(paper_flight(env, frames, odometry, **options))
+            print(f"world {seed} {name:26s} median {100 * row['every_voxel']['median']:.2f} cm (confirmed "
+                  f"{100 * row['confirmed']['median']:.2f}), precision {row['every_voxel']['precision_5cm']:.3f}, "
+                  f"rotation {row['relative_rotation_error_deg']:.4f} deg, translation "
+                  f"{row['translation_direction_error_deg']:.3f} deg", flush=True)
+        env.close()
+    payload = {"benchmark": "map_error_budget", "machine": machine(), "pinned_core": core,
+               "duration_s": args.duration,
+               "odometry": {"follower_attitude_bias_deg": args.odometry_bias_deg,
+                            "follower_attitude_noise_deg": args.odometry_noise_deg},
+               "worlds": worlds}
+    print("wrote", write_json(args.out, payload))
+
+
+if __name__ == "__main__":
+    main()

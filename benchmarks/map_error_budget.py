@@ -27,14 +27,13 @@ Writes ``benchmarks/results/map_error_budget.json``. One core, pinned.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import machine, pin_to_one_core, write_json
-from reconstruction import follower_odometry, paper_flight, record_flight
+from reconstruction import follower_odometry, paper_flight, recordings, recordings_parser
 
 from flexrig_env.perception.camera import rendered_intrinsics
 
@@ -59,17 +58,13 @@ def figures(flight: dict) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--duration", type=float, default=40.0)
-    parser.add_argument("--worlds", type=int, nargs="+", default=[7, 8, 9], help="world seeds (7: the paper's)")
+    parser = recordings_parser(__doc__, "map_error_budget")
     parser.add_argument("--odometry-bias-deg", type=float, default=0.0)
     parser.add_argument("--odometry-noise-deg", type=float, default=0.0)
-    parser.add_argument("--out", default="benchmarks/results/map_error_budget.json")
     args = parser.parse_args()
     core = pin_to_one_core()
     worlds = {}
-    for seed in args.worlds:
-        env, frames = record_flight(args.duration, seed)
+    for seed, env, frames in recordings(args.duration, args.worlds):
         odometry = follower_odometry(frames, args.odometry_bias_deg, args.odometry_noise_deg)
         worlds[str(seed)] = {}
         for name, options in rows(env.scenario.camera).items():
@@ -78,7 +73,6 @@ def main() -> None:
                   f"{100 * row['confirmed']['median']:.2f}), precision {row['every_voxel']['precision_5cm']:.3f}, "
                   f"rotation {row['relative_rotation_error_deg']:.4f} deg, translation "
                   f"{row['translation_direction_error_deg']:.3f} deg", flush=True)
-        env.close()
     payload = {"benchmark": "map_error_budget", "machine": machine(), "pinned_core": core,
                "duration_s": args.duration,
                "odometry": {"follower_attitude_bias_deg": args.odometry_bias_deg,

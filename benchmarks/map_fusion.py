@@ -19,14 +19,13 @@ Writes ``benchmarks/results/map_fusion.json``.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import machine, pin_to_one_core, write_json
-from reconstruction import follower_odometry, paper_flight, record_flight
+from reconstruction import follower_odometry, paper_flight, recordings, recordings_parser
 
 FUSIONS = ("mean", "inverse_variance", "information")
 KEYS = ("median", "p90", "precision_5cm", "points")
@@ -40,18 +39,13 @@ def figures(flight: dict) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--duration", type=float, default=40.0)
-    parser.add_argument("--worlds", type=int, nargs="+", default=[7, 8, 9], help="world seeds (7: the paper's)")
-    parser.add_argument("--out", default="benchmarks/results/map_fusion.json")
+    parser = recordings_parser(__doc__, "map_fusion")
     args = parser.parse_args()
     core = pin_to_one_core()
     worlds = {}
-    for seed in args.worlds:
-        env, frames = record_flight(args.duration, seed)
+    for seed, env, frames in recordings(args.duration, args.worlds):
         odometry = follower_odometry(frames, 0.5, 0.02)
         worlds[str(seed)] = {f: figures(paper_flight(env, frames, odometry, map_fusion=f)) for f in FUSIONS}
-        env.close()
         row = worlds[str(seed)]
         print(f"world {seed}: median every voxel " + ", ".join(
             f"{f} {100 * row[f]['every_voxel']['median']:.2f} cm" for f in FUSIONS) + "; confirmed " + ", ".join(

@@ -23,7 +23,6 @@ Writes ``benchmarks/results/map_uncertainty.json``. One core, pinned.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -32,7 +31,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import machine, pin_to_one_core, write_json
-from reconstruction import follower_odometry, paper_flight, record_flight
+from reconstruction import follower_odometry, paper_flight, recordings, recordings_parser
 
 from flexrig_env.perception.evaluation import completeness, map_accuracy
 
@@ -69,18 +68,13 @@ def calibration(flight: dict, world) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--duration", type=float, default=40.0)
-    parser.add_argument("--worlds", type=int, nargs="+", default=[7, 8, 9], help="world seeds (7: the paper's)")
-    parser.add_argument("--out", default="benchmarks/results/map_uncertainty.json")
+    parser = recordings_parser(__doc__, "map_uncertainty")
     args = parser.parse_args()
     core = pin_to_one_core()
     worlds = {}
-    for seed in args.worlds:
-        env, frames = record_flight(args.duration, seed)
+    for seed, env, frames in recordings(args.duration, args.worlds):
         flight = paper_flight(env, frames, follower_odometry(frames, 0.5, 0.02))
         worlds[str(seed)] = row = calibration(flight, env.world)
-        env.close()
         print(f"world {seed}: Spearman {row['spearman_distance_uncertainty']:.2f}, distance / uncertainty "
               f"{row['distance_over_uncertainty_median']:.2f} (median), within 2 sigma {row['within_2_sigma']:.2f}; "
               "fifths: " + ", ".join(f"{100 * b['uncertainty_median_m']:.2f} -> {100 * b['distance_median_m']:.2f} cm"

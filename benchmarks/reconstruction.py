@@ -85,6 +85,25 @@ def record_flight(duration: float, world_seed: int | None = None) -> tuple:
     return env, frames
 
 
+def recordings_parser(doc: str, name: str) -> argparse.ArgumentParser:
+    """The command line of the benchmarks that replay :func:`record_flight`'s recordings (world
+    seeds, duration) into ``benchmarks/results/<name>.json``."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
+    parser.add_argument("--duration", type=float, default=40.0)
+    parser.add_argument("--worlds", type=int, nargs="+", default=[7, 8, 9], help="world seeds (7: the paper's)")
+    parser.add_argument("--out", default=f"benchmarks/results/{name}.json")
+    return parser
+
+
+def recordings(duration: float, worlds: list[int]):
+    """``(seed, env, frames)`` of :func:`record_flight` for each world seed in turn, each env closed
+    once the next is asked for (one recording in memory at a time)."""
+    for seed in worlds:
+        env, frames = record_flight(duration, seed)
+        yield seed, env, frames
+        env.close()
+
+
 def follower_odometry(frames: list, bias_deg: float, noise_deg: float, seed: int = 0) -> list[CameraPose]:
     """The follower's camera pose as its odometry reports it: the true pose with a constant attitude
     bias of ``bias_deg`` (a random axis) and white attitude noise of ``noise_deg`` per frame. The

@@ -11,7 +11,8 @@ Fills the blocks between ``<!-- sfm-table -->`` / ``<!-- /sfm-table -->`` and
 from ``benchmarks/results/colmap_compare.json``, ``<!-- disturbance-table -->`` from
 ``benchmarks/results/disturbance_targets.json``, ``<!-- rl-benchmark -->`` from
 ``baselines/results/benchmark.md`` (``python baselines/benchmark.py``), ``<!-- scaling-table -->``
-from ``benchmarks/results/scaling.md`` (``python benchmarks/scaling.py``).
+from ``benchmarks/results/scaling.md`` (``python benchmarks/scaling.py``), ``<!-- error-budget -->`` from
+``benchmarks/results/map_error_budget.json``.
 """
 
 from __future__ import annotations
@@ -417,6 +418,31 @@ def rig_reconstruction_table(d: dict) -> str:
     return "\n".join(lines)
 
 
+def error_budget_table(d: dict) -> str:
+    """What each known error source costs the map (``map_error_budget.py``), world by world."""
+    names = {"default": "the default",
+             "rendered_principal_point":
+                 "the renderer's principal point (half a pixel from `CameraParams.intrinsics`')",
+             "inverse_variance": "voxels fused by inverse variance (`map_fusion=\"inverse_variance\"`)",
+             "both": "both",
+             "odometry_pose": "both, with odometry's (here the true) relative pose (`relative_pose=\"odometry\"`)"}
+    worlds = list(d["worlds"])
+    lines = [f"| pipeline | median, worlds {' / '.join(worlds)} | precision at 5 cm | completeness |",
+             "|---|---|---|---|"]
+    for key, label in names.items():
+        rows = [d["worlds"][w][key] for w in worlds]
+        median = " / ".join(f"{100 * r['every_voxel']['median']:.2f}" for r in rows)
+        precision = " / ".join(f"{r['every_voxel']['precision_5cm']:.3f}" for r in rows)
+        complete = " / ".join(f"{r['completeness_stereo_seen']:.2f}" for r in rows)
+        lines.append(f"| {label} | {median} cm | {precision} | {complete} |")
+    bias, noise = d["odometry"]["follower_attitude_bias_deg"], d["odometry"]["follower_attitude_noise_deg"]
+    odometry = ("exact odometry" if not (bias or noise) else
+                f"the follower's odometry biased by {bias:g} degrees ({noise:g} per frame)")
+    lines += ["", f"One recording per world ({d['duration_s']:g} s of the paper's flight, the reference "
+              f"controllers), {odometry}, one core of the {d['machine']['cores']}; median over every voxel."]
+    return "\n".join(lines)
+
+
 def fill(text: str, tag: str, body: str) -> str:
     pattern = re.compile(rf"(<!-- {tag} -->\n).*?(<!-- /{tag} -->)", re.S)
     if not pattern.search(text):
@@ -447,6 +473,9 @@ def main() -> None:
         path = ROOT / "benchmarks/results" / name
         if path.exists():
             text = fill(text, tag, fn(json.loads(path.read_text())))
+    budget = ROOT / "benchmarks/results/map_error_budget.json"
+    if budget.exists():
+        text = fill(text, "error-budget", error_budget_table(json.loads(budget.read_text())))
     rig_maps = ROOT / "benchmarks/results/rig_reconstruction.json"
     if rig_maps.exists():
         text = fill(text, "rig-reconstruction", rig_reconstruction_table(json.loads(rig_maps.read_text())))

@@ -70,8 +70,7 @@ def export_run(run: Path, fmt: str = "colmap", rate: float | None = None, quiet:
             raise KeyboardInterrupt  # nothing of the export is kept
         why = _differs(run / "trajectory.csv", tmp / "trajectory.csv") if (tmp / "trajectory.csv").is_file() \
             else "the flight flew no step"
-        if why is None and (run / "map.ply").is_file() and (run / "map.ply").read_bytes() != (
-                tmp / "map.ply").read_bytes():
+        if why is None and (run / "map.ply").is_file() and not _same_map(run / "map.ply", tmp / "map.ply"):
             why = "the same trajectory but another map.ply: the SfM pipeline changed"
         if why is not None:
             raise ValueError(f"flying {str(run / 'config.toml')!r} again did not reproduce the run "
@@ -86,3 +85,19 @@ def export_run(run: Path, fmt: str = "colmap", rate: float | None = None, quiet:
         return summary
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _same_map(old: Path, new: Path) -> bool:
+    """Whether the run's ``map.ply`` is the map flown again: byte for byte, or, for a map written
+    in the layout before the voxels' uncertainty and observations, equal in every property it has."""
+    if old.read_bytes() == new.read_bytes():
+        return True
+    import numpy as np
+
+    from flexrig_env.perception.map import read_ply_vertices
+
+    try:
+        before, after = read_ply_vertices(old), read_ply_vertices(new)
+    except (ValueError, StopIteration):
+        return False
+    return len(before) < len(after) and all(np.array_equal(before[k], after[k]) for k in before)

@@ -143,11 +143,16 @@ def test_fly_with_sfm_writes_a_map_near_the_true_surfaces(tmp_path):
         "of_stereo_seen_cells"]
     # map.ply's count property: keyframes that saw each voxel (>= 1), as documented.
     assert vertex["count"].min() >= 1 and vertex["count"].max() <= metrics["map"]["keyframes"]
-    # its uncertainty (the stereo model's standard deviation, m) and the points merged per voxel:
-    # at least one per keyframe that saw it; a point of a 6 m depth over 1 m is off by centimetres
-    assert (vertex["observations"] >= vertex["count"]).all()
+    # its uncertainty (the stereo model's standard deviation, m): a point at 6 m over 1 m is
+    # uncertain by centimetres (36 * 0.89 / 579 px: 5.5 cm), none more than one point at the
+    # pipeline's 12 m limit (0.22 m), and a voxel that more points made is less uncertain
+    from flexrig_env.params import CameraParams
+
     sigma = np.asarray(vertex["uncertainty"], dtype=float)
-    assert np.isfinite(sigma).all() and 1e-4 < np.median(sigma) < 0.05
+    one_at_12m = 12.0 ** 2 * 0.89 / (CameraParams().focal_length * 0.95)  # the baseline within 5% of 1 m
+    assert np.isfinite(sigma).all() and 0.01 < np.median(sigma) < 0.15 and sigma.max() <= one_at_12m
+    many = vertex["observations"] >= np.percentile(vertex["observations"], 75)
+    assert np.median(sigma[many]) < np.median(sigma[~many])
     assert (out / "figures" / "reconstruction.png").stat().st_size > 0
     # the map two ways (issue 16): with exact odometry, as built is where the truth is
     m = metrics["map"]

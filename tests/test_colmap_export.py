@@ -284,6 +284,9 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
     assert main(["export", str(run), "--quiet"]) == 2
     assert "the same trajectory but another map.ply" in capsys.readouterr().err
     (run / "map.ply").write_bytes(original)
+    (run / "map.ply").write_bytes(_legacy_ply(run / "map.ply"))  # a run flown before the uncertainty column
+    assert main(["export", str(run), "--quiet"]) == 0  # its map is the same in every property it has
+    (run / "map.ply").write_bytes(original)
     metrics = json.loads((run / "metrics.json").read_text())
     (run / "metrics.json").write_text(json.dumps({**metrics, "complete": False}))
     assert main(["export", str(run), "--quiet"]) == 2
@@ -292,6 +295,22 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
     assert main(["fly", "--out", str(tmp_path / "p"), "--perception", "predicted", "--export", "colmap"]) == 2
     assert main(["fly", "--out", str(tmp_path / "p"), "--export-rate", "2"]) == 2
     assert "not a run folder" in capsys.readouterr().err
+
+
+def _legacy_ply(path):
+    """``map.ply`` rewritten in the layout flexrig_env wrote before the voxels' uncertainty and
+    observations (x, y, z, red, green, blue, count)."""
+    from flexrig_env.perception.map import LEGACY_PLY_PROPERTIES, read_ply_vertices
+
+    v = read_ply_vertices(path)
+    n = len(v["x"])
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment flexrig_env sparse map, world frame, metres\n"
+              f"element vertex {n}\n" + "".join(f"property {k} {name}\n" for k, name, _ in LEGACY_PLY_PROPERTIES)
+              + "end_header\n")
+    body = np.empty(n, dtype=[(name, dtype) for _, name, dtype in LEGACY_PLY_PROPERTIES])
+    for _, name, _ in LEGACY_PLY_PROPERTIES:
+        body[name] = v[name]
+    return header.encode("ascii") + body.tobytes()
 
 
 def _fly_line_rig(tmp_path, duration, extra, on_tick):

@@ -111,17 +111,19 @@ def test_odometry_relative_pose_triangulates_with_odometry_as_given(flight):
     """relative_pose="odometry": every keyframe pair is triangulated with odometry's pose as given.
     Exact odometry then gives every keyframe the true relative pose and a closer map than the
     estimated pose (benchmarks/map_error_budget.py: 40% closer at the median on 40 s flights);
-    a biased odometry is not corrected, and its map is worse than the estimate's."""
+    a biased odometry is not corrected: every keyframe carries its bias, and the map is more than
+    twice as far off."""
     env, frames = flight
     exact = np.eye(3)
     pipe, merged, errors = run(env, frames, bias=exact, relative_pose="odometry")
-    assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes
+    assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes and all(rec.fused for rec in merged)
     assert errors[:, 0].max() < 1e-4 and errors[:, 1].max() < 1e-4  # degrees: the truth, to arccos' rounding
     estimated, _, est_errors = run(env, frames, bias=exact)
     assert np.median(est_errors[:, 0]) > 1e-3  # the estimate is not the truth...
     accuracy = map_accuracy(pipe.map.points, env.world)["median"]
     assert accuracy < 0.85 * map_accuracy(estimated.map.points, env.world)["median"]  # ...and maps further off
-    biased, _, biased_errors = run(env, frames, relative_pose="odometry")  # BIAS: 0.44 degrees
+    biased, biased_merged, biased_errors = run(env, frames, relative_pose="odometry")  # BIAS: 0.44 degrees
+    assert all(rec.fused for rec in biased_merged)  # odometry's pose or none: no keyframe of the images' own
     assert np.median(biased_errors[:, 0]) == pytest.approx(np.degrees(np.linalg.norm(
         np.radians([0.3, -0.25, 0.2]))), rel=0.05)
     assert map_accuracy(biased.map.points, env.world)["median"] > 2 * accuracy
@@ -131,8 +133,10 @@ def test_relative_pose_is_checked():
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     with pytest.raises(ValueError, match="relative_pose must be one of"):
         SfMPipeline(K, relative_pose="truth")
-    with pytest.raises(ValueError, match="needs rotation_window > 0"):
-        SfMPipeline(K, relative_pose="odometry", rotation_window=0)
+    for bad in (0.0, -1.0, float("nan"), True, "0.9"):
+        with pytest.raises(ValueError, match="matching_noise_px must be a finite number > 0"):
+            SfMPipeline(K, matching_noise_px=bad)
+    assert SfMPipeline(K, matching_noise_px=np.float32(0.5)).matching_noise_px == 0.5
     pipe = SfMPipeline(K, relative_pose="odometry")
     image = np.zeros((480, 640, 3), np.uint8)
     with pytest.raises(ValueError, match="needs right_pose"):

@@ -25,14 +25,14 @@ FIGURES = ("duration", "samples", "leader_path_rmse", "time_to_formation")
 
 
 def _write_map(folder: Path, n: int = 30) -> None:
-    """A small map in VoxelMap.write_ply's format, recorded in metrics.json as the flight's."""
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment test map\nelement vertex {n}\nproperty float x\n"
-              "property float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-              "property uint count\nend_header\n")
-    body = np.zeros(n, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3), ("count", "<u4")])
-    body["xyz"] = np.random.default_rng(1).uniform([2, -2, 0], [8, 2, 3], (n, 3))
-    body["count"] = 1
-    (folder / "map.ply").write_bytes(header.encode() + body.tobytes())
+    """A small map written by VoxelMap.write_ply, recorded in metrics.json as the flight's."""
+    from flexrig_env.perception.map import VoxelMap
+
+    vmap = VoxelMap(0.01)
+    vmap.add(np.random.default_rng(1).uniform([2, -2, 0], [8, 2, 3], (n, 3)), np.zeros((n, 3)),
+             sigma=np.full(n, 0.02))
+    assert len(vmap) == n
+    vmap.write_ply(folder / "map.ply")
     metrics = json.loads((folder / "metrics.json").read_text())
     metrics["map"] = {"points": n}
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

@@ -146,22 +146,27 @@ def test_an_information_fused_voxel_is_uncertain_by_its_summed_information():
     assert two.uncertainty()[0] < 0.5 * min(sig)
 
 
-def test_voxel_map_remove_takes_back_exactly_one_add():
+@pytest.mark.parametrize("fusion", ["mean", "inverse_variance"])
+def test_voxel_map_remove_takes_back_exactly_one_add(fusion):
+    """Also the voxels' uncertainty and observations, when the removal drops and renumbers voxels."""
     rng = np.random.default_rng(0)
     a, b = rng.uniform(0, 1, (200, 3)), rng.uniform(0.5, 1.5, (200, 3))
     ca, cb = rng.integers(0, 255, (200, 3)), rng.integers(0, 255, (200, 3))
-    both, only_b = VoxelMap(0.1), VoxelMap(0.1)
-    both.add(a, ca)
-    both.add(b, cb)
-    only_b.add(b, cb)
-    assert both.remove(a, ca) > 0  # voxels only a filled are gone
+    sa, sb = rng.uniform(0.01, 0.1, 200), rng.uniform(0.01, 0.1, 200)
+    both, only_b = VoxelMap(0.1, fusion=fusion), VoxelMap(0.1, fusion=fusion)
+    both.add(a, ca, sigma=sa)
+    both.add(b, cb, sigma=sb)
+    only_b.add(b, cb, sigma=sb)
+    assert both.remove(a, ca, sigma=sa) > 0  # voxels only a filled are gone
     order = np.lexsort(both.points.T), np.lexsort(only_b.points.T)
     np.testing.assert_allclose(both.points[order[0]], only_b.points[order[1]], atol=1e-12)
     np.testing.assert_array_equal(both.colors[order[0]], only_b.colors[order[1]])
     np.testing.assert_array_equal(both.counts[order[0]], only_b.counts[order[1]])
+    np.testing.assert_array_equal(both.observations[order[0]], only_b.observations[order[1]])
+    np.testing.assert_allclose(both.uncertainty()[order[0]], only_b.uncertainty()[order[1]], rtol=1e-9)
     before = both.points.copy()
     with pytest.raises(ValueError, match="only a cloud that was added"):
-        both.remove(a + 10.0, ca)  # never added: refused, the map untouched
+        both.remove(a + 10.0, ca, sigma=sa)  # never added: refused, the map untouched
     np.testing.assert_array_equal(both.points, before)
 
 

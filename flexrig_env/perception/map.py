@@ -48,20 +48,22 @@ LEGACY_PLY_PROPERTIES = PLY_PROPERTIES[:7]  # what flexrig_env wrote before the 
 
 
 def stereo_depths(points: np.ndarray, origin: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each point's depth along the optical ``axis`` of the camera centred at ``origin``, and its
-    unit viewing ray."""
+    """Each point's depth along the optical ``axis`` of the camera centred at ``origin`` (<= 0 for a
+    point behind it), and its unit viewing ray."""
     rays = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(origin, dtype=float).reshape(1, 3)
-    depth = np.maximum(rays @ np.asarray(axis, dtype=float).reshape(3), 1e-6)
+    depth = rays @ np.asarray(axis, dtype=float).reshape(3)
     return depth, rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
 
 
 def stereo_sigma(points: np.ndarray, origin: np.ndarray, axis: np.ndarray, focal: float, baseline: float,
                  noise_px: float) -> np.ndarray:
-    """Each stereo point's standard deviation along its viewing ray (m), its depth's:
-    ``z^2 sigma_d / (f b)`` for a matching noise of ``noise_px`` (sigma_d), a camera of ``focal`` px
-    and a ``baseline`` of metres (the standard stereo model, e.g. Hartley and Zisserman, 2003)."""
+    """Each stereo point's standard deviation (m) of its depth z (along the optical axis; the error
+    lies along the point's viewing ray): ``z^2 sigma_d / (f b)`` for a matching noise of standard
+    deviation ``noise_px`` (sigma_d), a camera of ``focal`` px and a ``baseline`` of metres (the
+    standard stereo model, e.g. Hartley and Zisserman, 2003). NaN for a point not in front of the
+    camera (which :meth:`VoxelMap.add` refuses)."""
     depth, _ = stereo_depths(points, origin, axis)
-    return depth ** 2 * noise_px / (focal * baseline)
+    return np.where(depth > 0, depth ** 2 * noise_px / (focal * baseline), np.nan)
 
 
 def stereo_information(points: np.ndarray, origin: np.ndarray, axis: np.ndarray, focal: float,
@@ -72,6 +74,7 @@ def stereo_information(points: np.ndarray, origin: np.ndarray, axis: np.ndarray,
     the fused uncertainty's scale): ``sigma_z = z^2 sigma_d / (f b)`` along the viewing ray,
     ``sigma_perp = z sigma_d / f`` across it, with z the depth along the axis."""
     depth, unit = stereo_depths(points, origin, axis)
+    depth = np.maximum(depth, 1e-6)
     along = (focal * baseline / (depth ** 2 * noise_px)) ** 2  # 1 / sigma_z^2
     across = (focal / (depth * noise_px)) ** 2  # 1 / sigma_perp^2
     outer = unit[:, :, None] * unit[:, None, :]
@@ -147,8 +150,8 @@ class VoxelMap:
 
     def uncertainty(self) -> np.ndarray:
         """Each voxel's point's standard deviation (m) along its worst direction, for independent
-        points: with the plain mean ``sqrt(sum sigma_i^2) / n`` (each point's ``sigma`` along its
-        viewing ray, where a stereo point is least certain); with ``fusion="inverse_variance"``
+        points: with the plain mean ``sqrt(sum sigma_i^2) / n`` (each point's ``sigma``: its
+        depth's, where a stereo point is least certain); with ``fusion="inverse_variance"``
         ``(sum sigma_i^-2)^-1/2``; with ``fusion="information"`` the
         square root of the largest eigenvalue of ``(sum L_i)^-1``, in the information matrices'
         units (metres when they are metric, as the pipeline's). NaN (unknown) for a voxel with a

@@ -14,6 +14,7 @@ odometry only, so it runs on recorded images as well as inside the env.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -119,13 +120,17 @@ class SfMPipeline:
             images, the rotation held near odometry's corrected by the bias estimate, above) or
             ``"odometry"``: triangulate with odometry's relative pose as given (rotation and
             translation direction, no adjustment, no bias correction), for odometry as precise as
-            motion capture (the paper's laboratory; the env's default exact sensors). Needs
-            ``right_pose`` at every frame and ``rotation_window > 0``. With exact odometry it
-            measures what the pose estimate costs the map (``benchmarks/map_error_budget.py``).
-        matching_noise_px: the matching noise (px) of the stereo model that gives each merged
-            point its standard deviation along its ray, ``z^2 sigma_d / (f b)``, and the map's
-            voxels their uncertainty (``map.ply``'s): 0.6 px is what ``benchmarks/reconstruction.py``
-            fits to the depth errors of its 1 m hovering pairs.
+            motion capture (the paper's laboratory; the env's default exact sensors); no bias is
+            estimated and no keyframe is provisional, and a keyframe whose matches odometry's pose
+            does not explain is not mapped (its reason says so). Needs ``right_pose`` at every
+            frame. With exact odometry it measures what the pose estimate costs the map
+            (``benchmarks/map_error_budget.py``).
+        matching_noise_px: the standard deviation (px) of the stereo model's matching noise
+            sigma_d, which gives each merged point the standard deviation of its depth,
+            ``z^2 sigma_d / (f b)`` (z along the optical axis), and the map's voxels their
+            uncertainty (``map.ply``'s): 0.89 px is the Gaussian whose median absolute error is
+            the 0.60 px that ``benchmarks/reconstruction.py`` fits to the median depth errors of
+            its 1 m hovering pairs (0.60 / 0.6745).
     """
 
     def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, voxel_size: float = 0.05,
@@ -134,20 +139,18 @@ class SfMPipeline:
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
                  bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
                  dense_min_depth: float = 3.0, merge_reach: float = 0.2, map_fusion: str = "mean",
-                 matching_noise_px: float = 0.6, relative_pose: str = "estimated") -> None:
+                 matching_noise_px: float = 0.89, relative_pose: str = "estimated") -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
             raise ValueError(f"rotation_settle must be an int >= 1, got {rotation_settle!r}")
         self.K = np.asarray(K, dtype=float)
         self.dist = None if dist is None else np.asarray(dist, dtype=float)
-        if not (isinstance(matching_noise_px, (int, float)) and np.isfinite(matching_noise_px)
-                and matching_noise_px > 0):
+        if not (isinstance(matching_noise_px, numbers.Real) and not isinstance(matching_noise_px, bool)
+                and np.isfinite(matching_noise_px) and matching_noise_px > 0):
             raise ValueError(f"matching_noise_px must be a finite number > 0, got {matching_noise_px!r}")
         if relative_pose not in RELATIVE_POSES:
             raise ValueError(f"relative_pose must be one of {list(RELATIVE_POSES)}, got {relative_pose!r}")
-        if relative_pose == "odometry" and not rotation_window:
-            raise ValueError("relative_pose='odometry' needs rotation_window > 0 (the odometry-fused path)")
         self.relative_pose = relative_pose
         self.map = VoxelMap(voxel_size, fusion=map_fusion)
         self.matching_noise_px = float(matching_noise_px)
@@ -241,14 +244,17 @@ class SfMPipeline:
         with self.times.stage("tracking"):
             self._start_tracking(gray)
         self._since = 0
+        rec.frame = self.frames - 1
+        if rec.ok and self.relative_pose == "odometry":  # nothing estimated: no bias, no provisional keyframes
+            with self.times.stage("adjustment"):
+                rec = self._fuse(rec, odometry, baseline, left_pose)
         if not rec.ok:
             return FrameResult(False, rec.reason, tracked, map_points=len(self.map), matches=rec.matches,
                                inliers=rec.inliers, seconds=time.perf_counter() - start, reconstruction=rec)
-        rec.frame = self.frames - 1
         self.keyframes += 1
         before = len(self.map)
         images = (left, right)
-        if not fusing:
+        if not fusing or self.relative_pose == "odometry":
             return self._result(start, tracked, rec, [self._integrate(rec, left_pose, images)], before)
         if not rec.from_odometry:  # an ambiguous two-view solution measures nothing
             self._bias.append(rotation_vector(rec.R @ odometry[0].T))
@@ -329,25 +335,28 @@ class SfMPipeline:
         the images' translation or, when that fails (the images' solution can sit degrees off and
         then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
         on the result when neither fits and the images' own adjustment is kept. With
-        ``relative_pose="odometry"`` the points are triangulated with odometry's pose as given."""
+        ``relative_pose="odometry"`` the points are triangulated with odometry's pose as given (a
+        failed result, ``ok`` False, when too few fit it)."""
         y1, y2 = rec.observations
-        R_fused, t_fused = self.corrected_odometry(odometry, baseline)
         if self.relative_pose == "odometry":  # odometry's pose as given: nothing estimated, nothing corrected
             R_odo, t_odo = odometry
-            t_odo = t_odo * (baseline / max(float(np.linalg.norm(t_odo)), 1e-12))
-            attempts = [(R_odo, t_odo, {"adjust": False})]
-        else:  # from the images' translation, else from odometry's
-            attempts = [(R_fused, t_start, {"rotation_prior": (R_fused, self.rotation_weight)})
-                        for t_start in (rec.t, t_fused)]
-        for R, t, options in attempts:
-            fused = structure(y1, y2, rec.colors, R, t, baseline, self.K, left_pose, **options)
-            if fused.ok:
-                fused.two_view_R, fused.fused = rec.R, True
-                break
-        else:  # keep the images' own adjustment
-            fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
-            if not fused.ok:
-                return rec
+            fused = structure(y1, y2, rec.colors, R_odo, t_odo * (baseline / max(float(np.linalg.norm(t_odo)), 1e-12)),
+                              baseline, self.K, left_pose, adjust=False)
+            if not fused.ok:  # no fallback to the images' pose: the map holds odometry's poses only
+                fused.reason = f"odometry's relative pose: {fused.reason}"
+            fused.two_view_R, fused.fused = rec.R, fused.ok
+        else:
+            R_fused, t_fused = self.corrected_odometry(odometry, baseline)
+            for t_start in (rec.t, t_fused):  # from the images' translation, else from odometry's
+                fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
+                                  rotation_prior=(R_fused, self.rotation_weight))
+                if fused.ok:
+                    fused.two_view_R, fused.fused = rec.R, True
+                    break
+            else:  # keep the images' own adjustment
+                fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
+                if not fused.ok:
+                    return rec
         fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
                                                                           rec.from_odometry, rec.frame)
         return fused

@@ -146,7 +146,7 @@ def _evaluate_map(folder: Path, old: dict[str, Any], run: dict[str, Any], metric
 
     from flexrig_env.assets.world import world_geometry
     from flexrig_env.perception.evaluation import map_accuracy
-    from flexrig_env.perception.map import read_ply
+    from flexrig_env.perception.ply import read_ply
 
     try:
         world = world_geometry(mujoco.MjModel.from_xml_path(str(scene)))
@@ -236,7 +236,7 @@ def check_ply(path: Path) -> int:
             props.append(tuple(words[1:]))
     if vertices is None:
         raise ValueError(f"{path}: the header has no 'element vertex' line")
-    from flexrig_env.perception.map import LEGACY_PLY_PROPERTIES, PLY_PROPERTIES
+    from flexrig_env.perception.ply import LEGACY_PLY_PROPERTIES, PLY_PROPERTIES
 
     # this version's layout, or the one before the uncertainty and observations (a run flown earlier)
     layout = next((lay for lay in (PLY_PROPERTIES, LEGACY_PLY_PROPERTIES) if props == [(k, n) for k, n, _ in lay]),

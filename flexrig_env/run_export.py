@@ -94,7 +94,7 @@ def _same_map(old: Path, new: Path) -> bool:
         return True
     import numpy as np
 
-    from flexrig_env.perception.map import read_ply_vertices
+    from flexrig_env.perception.ply import read_ply_vertices
 
     try:
         before, after = read_ply_vertices(old), read_ply_vertices(new)

@@ -300,17 +300,9 @@ def test_flexrig_export_flies_a_run_again_and_refuses_another_flight(tmp_path, c
 def _legacy_ply(path):
     """``map.ply`` rewritten in the layout flexrig_env wrote before the voxels' uncertainty and
     observations (x, y, z, red, green, blue, count)."""
-    from flexrig_env.perception.map import LEGACY_PLY_PROPERTIES, read_ply_vertices
+    from flexrig_env.perception.ply import LEGACY_PLY_PROPERTIES, encode_ply, read_ply_vertices
 
-    v = read_ply_vertices(path)
-    n = len(v["x"])
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment flexrig_env sparse map, world frame, metres\n"
-              f"element vertex {n}\n" + "".join(f"property {k} {name}\n" for k, name, _ in LEGACY_PLY_PROPERTIES)
-              + "end_header\n")
-    body = np.empty(n, dtype=[(name, dtype) for _, name, dtype in LEGACY_PLY_PROPERTIES])
-    for _, name, _ in LEGACY_PLY_PROPERTIES:
-        body[name] = v[name]
-    return header.encode("ascii") + body.tobytes()
+    return encode_ply(read_ply_vertices(path), LEGACY_PLY_PROPERTIES)
 
 
 def _fly_line_rig(tmp_path, duration, extra, on_tick):

@@ -6,7 +6,8 @@ import pytest
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
 from flexrig_env.perception.evaluation import map_accuracy
-from flexrig_env.perception.map import VoxelMap, read_ply
+from flexrig_env.perception.map import VoxelMap
+from flexrig_env.perception.ply import read_ply
 from helpers import fly
 
 
@@ -73,7 +74,8 @@ def test_a_voxel_carries_its_points_uncertainty_and_observations_into_the_ply(tm
     sqrt(sum s_i^2) / n: measured on 4000 synthetic voxels, its scatter about the truth is what
     uncertainty() says (within 5%); map.ply holds the uncertainty and the points merged per voxel
     beside the keyframe count; remove() takes a look's variance back exactly."""
-    from flexrig_env.perception.map import read_ply_vertices, stereo_sigma
+    from flexrig_env.perception.map import stereo_sigma
+    from flexrig_env.perception.ply import read_ply_vertices
 
     rng = np.random.default_rng(3)
     centres = (np.arange(4000)[:, None] * np.array([1.0, 0.0, 0.0]) + 0.5)  # one 1 m voxel each

@@ -23,7 +23,8 @@ weighted centroid of points on a plane stays on it.
 
 Each voxel carries its point's uncertainty (metres, one standard deviation along its worst
 direction, predicted by the stereo model: :meth:`VoxelMap.uncertainty`) and how many points made
-it (:attr:`VoxelMap.observations`); ``map.ply`` holds both beside the keyframe count.
+it (:attr:`VoxelMap.observations`); ``map.ply`` holds both beside the keyframe count
+(:mod:`.ply`).
 """
 
 from __future__ import annotations
@@ -33,18 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
+from flexrig_env.perception.ply import PLY_PROPERTIES, encode_ply
 from flexrig_env.runs import atomic_write_bytes
 
 ICP_STAGES = ((0.5, 1.0), (0.2, 0.4), (0.08, 0.16))  # (voxel size, max correspondence distance), m
 ICP_GATE = 0.2  # m: points this close to the map count as its overlap when judging an ICP correction
 KEY_OFFSET = 1 << 20  # voxel indices within +-2^20 of the origin pack into 21 bits each
 FUSIONS = ("mean", "inverse_variance", "information")
-# What write_ply writes per vertex, in order: (PLY type, name, numpy type). The uncertainty is NaN
-# where some point of the voxel came without one (VoxelMap.add without sigma).
-PLY_PROPERTIES = (("float", "x", "<f4"), ("float", "y", "<f4"), ("float", "z", "<f4"), ("uchar", "red", "u1"),
-                  ("uchar", "green", "u1"), ("uchar", "blue", "u1"), ("uint", "count", "<u4"),
-                  ("float", "uncertainty", "<f4"), ("uint", "observations", "<u4"))
-LEGACY_PLY_PROPERTIES = PLY_PROPERTIES[:7]  # what flexrig_env wrote before the last two (still read)
 
 
 def stereo_depths(points: np.ndarray, origin: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -397,40 +393,8 @@ class VoxelMap:
         return float(np.median(d)) if len(d) >= 20 else None
 
     def write_ply(self, path: str | Path) -> Path:
-        """Binary little-endian PLY of :data:`PLY_PROPERTIES`: x, y, z (float32, metres, world frame),
-        red, green, blue (uint8), count (uint32: keyframes that saw the voxel), uncertainty (float32:
-        :meth:`uncertainty`, metres), observations (uint32: points merged into it)."""
-        names = [name for _, name, _ in PLY_PROPERTIES]
-        header = ("ply\nformat binary_little_endian 1.0\ncomment flexrig_env sparse map, world frame, metres\n"
-                  f"element vertex {len(self)}\n"
-                  + "".join(f"property {kind} {name}\n" for kind, name, _ in PLY_PROPERTIES) + "end_header\n")
-        body = np.empty(len(self), dtype=[(name, dtype) for _, name, dtype in PLY_PROPERTIES])
+        """Binary little-endian PLY of :data:`~.ply.PLY_PROPERTIES`: x, y, z (float32, metres, world
+        frame), red, green, blue (uint8), count (uint32: keyframes that saw the voxel), uncertainty
+        (float32: :meth:`uncertainty`, metres), observations (uint32: points merged into it)."""
         values = (*self.points.T, *self.colors.T, self._seen, self.uncertainty(), self._count)
-        for name, value in zip(names, values):
-            body[name] = value
-        return atomic_write_bytes(path, header.encode("ascii") + body.tobytes())
-
-
-def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
-    """Every vertex property of a PLY written by :meth:`VoxelMap.write_ply`, by name (this
-    version's :data:`PLY_PROPERTIES`, or the earlier :data:`LEGACY_PLY_PROPERTIES`); ``ValueError``
-    for any other layout (a minimal reader for tests and tools; ``flexrig evaluate`` checks a run's
-    file strictly first)."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    lines = data[:end].decode("ascii").splitlines()
-    n = int(next(line.split()[2] for line in lines if line.startswith("element vertex")))
-    props = [tuple(line.split()[1:]) for line in lines if line.startswith("property ")]
-    layout = next((lay for lay in (PLY_PROPERTIES, LEGACY_PLY_PROPERTIES) if props == [(k, m) for k, m, _ in lay]),
-                  None)
-    if layout is None:
-        raise ValueError(f"{path}: vertex properties {props} are not a flexrig_env map's")
-    record = np.dtype([(name, dtype) for _, name, dtype in layout])
-    body = np.frombuffer(data[end:end + n * record.itemsize], dtype=record)
-    return {name: body[name].copy() for name in record.names}
-
-
-def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 3) and colours (N, 3) of a PLY written by :meth:`VoxelMap.write_ply`."""
-    v = read_ply_vertices(path)
-    return np.column_stack([v["x"], v["y"], v["z"]]).astype(float), np.column_stack([v["red"], v["green"], v["blue"]])
+        return atomic_write_bytes(path, encode_ply(dict(zip((name for _, name, _ in PLY_PROPERTIES), values))))

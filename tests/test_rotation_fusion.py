@@ -129,6 +129,26 @@ def test_odometry_relative_pose_triangulates_with_odometry_as_given(flight):
     assert map_accuracy(biased.map.points, env.world)["median"] > 2 * accuracy
 
 
+@pytest.mark.slow
+def test_odometry_position_gives_the_translation_direction_the_images_leave_loose(flight):
+    """relative_pose="odometry_position": the translation's direction from odometry's relative
+    position, which the follower's attitude bias does not enter; the rotation still estimated
+    (the bias measured by the leader's motion, as with "estimated")."""
+    env, frames = flight
+    estimated, _, est_errors = run(env, frames)  # BIAS: 0.44 degrees on the follower's attitude
+    pipe, merged, errors = run(env, frames, relative_pose="odometry_position")
+    assert pipe.keyframes >= 10 and len(merged) == pipe.keyframes and all(rec.fused for rec in merged)
+    # The images' direction: 0.33 degrees off at the median here; odometry's positions give it (0.017:
+    # t = -R c, so what is left is the rotation's error), scaled to the baseline.
+    assert np.median(errors[:, 1]) < 0.1 * np.median(est_errors[:, 1])
+    assert all(abs(np.linalg.norm(rec.t) - np.linalg.norm(frames[rec.frame][3].position
+                                                          - frames[rec.frame][2].position)) < 1e-6 for rec in merged)
+    # The bias still corrected as well as before (0.017 degrees; odometry's rotation is 0.44 off).
+    assert np.median(errors[:, 0]) < 1.1 * np.median(est_errors[:, 0])
+    assert (map_accuracy(pipe.map.points, env.world)["median"]
+            < map_accuracy(estimated.map.points, env.world)["median"])
+
+
 def test_relative_pose_is_checked():
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     with pytest.raises(ValueError, match="relative_pose must be one of"):
@@ -137,8 +157,11 @@ def test_relative_pose_is_checked():
         with pytest.raises(ValueError, match="matching_noise_px must be a finite number > 0"):
             SfMPipeline(K, matching_noise_px=bad)
     assert SfMPipeline(K, matching_noise_px=np.float32(0.5)).matching_noise_px == 0.5
-    pipe = SfMPipeline(K, relative_pose="odometry")
+    with pytest.raises(ValueError, match="rotation_window=0 has no fused adjustment"):
+        SfMPipeline(K, relative_pose="odometry_position", rotation_window=0)
     image = np.zeros((480, 640, 3), np.uint8)
-    with pytest.raises(ValueError, match="needs right_pose"):
-        pipe.process(image, image, CameraPose(np.eye(3), np.zeros(3)), 1.0)
-    assert pipe.frames == 0  # refused before anything changed
+    for mode in ("odometry", "odometry_position"):
+        pipe = SfMPipeline(K, relative_pose=mode)
+        with pytest.raises(ValueError, match=f"relative_pose='{mode}' needs right_pose"):
+            pipe.process(image, image, CameraPose(np.eye(3), np.zeros(3)), 1.0)
+        assert pipe.frames == 0  # refused before anything changed

@@ -152,9 +152,41 @@ def test_bundle_adjustment_jacobian_is_the_derivative_of_its_residuals():
     ts = [np.zeros(3), np.array([-1.0, 0.1, 0.05]), np.array([0.3, -0.2, 0.5])]
     problem = bundle_problem(Rs, ts, X, np.repeat([0, 1, 2], 30), np.tile(np.arange(30), 3),
                              rng.normal(0, 0.01, (90, 2)), baseline_prior=[(0, 1, 1.0, 0.1), (1, 2, 0.8, 0.1)],
-                             rotation_prior=(1, np.eye(3), 10.0))
+                             rotation_prior=(1, np.eye(3), 10.0), centre_prior=(2, np.array([0.1, 0.2, -0.4]), 3.0))
     numeric = approx_derivative(problem.residuals, problem.z0, method="3-point")
     np.testing.assert_allclose(problem.jacobian(problem.z0).toarray(), numeric, atol=1e-6)
+
+
+def test_a_centre_prior_holds_the_translation_direction_the_views_leave_loose():
+    # Two views over a narrow depth range: the forward part of the translation trades with every
+    # depth, so an adjustment started 1 degree off stays there. A prior on the second camera's
+    # centre (a positioning system's relative position, at the pipeline's POSITION_WEIGHT)
+    # brings it to the prior's direction, and the residuals down with it.
+    from flexrig_env.perception.bundle import bundle_adjust, rotation_matrix
+    from flexrig_env.perception.pipeline import POSITION_WEIGHT
+
+    rng = np.random.default_rng(1)
+    n = 300
+    X = rng.uniform([-3, -2, 5.5], [3, 2, 6.5], (n, 3))
+    R, c = rotation_matrix([0.0, 0.02, 0.0]), np.array([1.0, 0.0, 0.0])
+    x1 = X[:, :2] / X[:, 2:] + rng.normal(0, 0.5 / 577, (n, 2))
+    X2 = X @ R.T - R @ c
+    x2 = X2[:, :2] / X2[:, 2:] + rng.normal(0, 0.5 / 577, (n, 2))
+    wrong_c = rotation_matrix([0.0, np.radians(1.0), 0.0]) @ c  # 1 degree off, towards the scene
+    start = dict(rotations=[np.eye(3), R], translations=[np.zeros(3), -R @ wrong_c], points=X,
+                 cam_index=np.r_[np.zeros(n, int), np.ones(n, int)], point_index=np.r_[np.arange(n), np.arange(n)],
+                 observed=np.vstack([x1, x2]), baseline_prior=(0, 1, 1.0, 0.1), rotation_prior=(1, R, 100.0),
+                 max_nfev=200)
+
+    def direction_error_deg(res):
+        centre = -res.rotations[1].T @ res.translations[1]
+        return np.degrees(np.arccos(np.clip(centre @ c / np.linalg.norm(centre), -1, 1)))
+
+    free = bundle_adjust(**start)
+    held = bundle_adjust(**start, centre_prior=(1, c, POSITION_WEIGHT))
+    assert direction_error_deg(free) > 0.9  # the images alone do not bring it back...
+    assert direction_error_deg(held) < 0.01  # ...the prior does
+    assert held.final_rms < free.final_rms
 
 
 def _true_relative_pose(pl, pf):

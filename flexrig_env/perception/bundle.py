@@ -55,7 +55,8 @@ def bundle_adjust(rotations: list[np.ndarray], translations: list[np.ndarray], p
                   fixed: tuple[int, ...] = (0,),
                   baseline_prior: tuple[int, int, float, float] | list[tuple[int, int, float, float]] | None = None,
                   f_scale: float = 2e-3, max_nfev: int = 100, loss: str = "huber",
-                  rotation_prior: tuple[int, np.ndarray, float] | None = None) -> BundleResult:
+                  rotation_prior: tuple[int, np.ndarray, float] | None = None,
+                  centre_prior: tuple[int, np.ndarray, float] | None = None) -> BundleResult:
     """Adjust poses (except ``fixed``) and points to the observations.
 
     Args:
@@ -72,9 +73,13 @@ def bundle_adjust(rotations: list[np.ndarray], translations: list[np.ndarray], p
         loss: ``scipy.optimize.least_squares``'s robust loss ("huber", "soft_l1", "cauchy", ...).
         rotation_prior: ``(i, R, weight)``: keep camera i's rotation near R; the residual is
             ``weight * rotvec(R_i R^T)`` (radians), three rows beside the reprojection errors.
+        centre_prior: ``(i, c, weight)``: keep camera i's centre ``-R_i^T t_i`` near c (the
+            reference frame, metres); the residual is ``weight * (c_i - c)``, three rows: a
+            positioning system's relative position, which fixes the translation's direction that
+            images over a narrow depth range leave loose.
     """
     problem = bundle_problem(rotations, translations, points, cam_index, point_index, observed, fixed,
-                             baseline_prior, rotation_prior)
+                             baseline_prior, rotation_prior, centre_prior)
     residuals, m = problem.residuals, len(observed)
     z0 = problem.z0
     r0 = residuals(z0)[: 2 * m]
@@ -105,7 +110,8 @@ def bundle_problem(rotations: list[np.ndarray], translations: list[np.ndarray], 
                    cam_index: np.ndarray, point_index: np.ndarray, observed: np.ndarray,
                    fixed: tuple[int, ...] = (0,),
                    baseline_prior: tuple[int, int, float, float] | list[tuple[int, int, float, float]] | None = None,
-                   rotation_prior: tuple[int, np.ndarray, float] | None = None) -> BundleProblem:
+                   rotation_prior: tuple[int, np.ndarray, float] | None = None,
+                   centre_prior: tuple[int, np.ndarray, float] | None = None) -> BundleProblem:
     """Build :func:`bundle_adjust`'s problem (same arguments) without solving it."""
     n_cam, n_pt = len(rotations), len(points)
     priors = [] if baseline_prior is None else (
@@ -139,14 +145,17 @@ def bundle_problem(rotations: list[np.ndarray], translations: list[np.ndarray], 
         if rotation_prior is not None:
             i, R_p, weight = rotation_prior
             extra.extend(weight * rotation_vector(rotation_matrix(rv[i]) @ np.asarray(R_p).T))
+        if centre_prior is not None:
+            i, c_p, weight = centre_prior
+            extra.extend(weight * (-rotation_matrix(rv[i]).T @ tv[i] - np.asarray(c_p, dtype=float)))
         return np.array(extra)
 
     m = len(observed)
-    n_res = 2 * m + len(priors) + 3 * (rotation_prior is not None)
+    n_res = 2 * m + len(priors) + 3 * (rotation_prior is not None) + 3 * (centre_prior is not None)
     n_var = 6 * len(free) + 3 * n_pt
     cam_slot = np.array([slot.get(c, -1) for c in range(n_cam)])[cam_index]
     on_free = cam_slot >= 0
-    extra_rows = _prior_rows(priors, rotation_prior, slot)
+    extra_rows = _prior_rows(priors, rotation_prior, centre_prior, slot)
 
     def jacobian(z):
         """Analytic for the reprojection rows (the bulk); central differences for the few prior rows."""
@@ -206,13 +215,15 @@ def _right_jacobian(w: np.ndarray) -> np.ndarray:
             + (theta - np.sin(theta)) / theta**3 * W @ W)
 
 
-def _prior_rows(priors: list, rotation_prior, slot: dict[int, int]) -> list[tuple[int, list[int]]]:
-    """The prior residual rows and the pose columns each depends on."""
+def _prior_rows(priors: list, rotation_prior, centre_prior, slot: dict[int, int]) -> list[tuple[int, list[int]]]:
+    """The prior residual rows (the first of each prior) and the pose columns each depends on."""
     rows = []
     for k, prior in enumerate(priors):
         rows.append((k, [6 * slot[c] + d for c in prior[:2] if c in slot for d in range(6)]))
     if rotation_prior is not None and rotation_prior[0] in slot:
         rows.append((len(priors), [6 * slot[rotation_prior[0]] + d for d in range(3)]))
+    if centre_prior is not None and centre_prior[0] in slot:  # the centre depends on R and t
+        rows.append((len(priors) + 3 * (rotation_prior is not None), [6 * slot[centre_prior[0]] + d for d in range(6)]))
     return [r for r in rows if r[1]]
 
 

@@ -60,7 +60,8 @@ def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0
     return vectors[keep].mean(axis=0)
 
 
-RELATIVE_POSES = ("estimated", "odometry")
+RELATIVE_POSES = ("estimated", "odometry_position", "odometry")
+POSITION_WEIGHT = 100.0  # per metre, as rotation_weight per radian: odometry's relative position held
 
 
 class SfMPipeline:
@@ -117,7 +118,15 @@ class SfMPipeline:
             (:func:`~.map.stereo_information`: its depth along the ray from the keyframe's
             left camera, and the pair's baseline).
         relative_pose: ``"estimated"`` (the default: each keyframe pair's relative pose from its
-            images, the rotation held near odometry's corrected by the bias estimate, above) or
+            images, the rotation held near odometry's corrected by the bias estimate, above);
+            ``"odometry_position"``: the rotation estimated so, the translation's direction from
+            odometry's relative position (the right camera's centre held there, ``POSITION_WEIGHT``
+            per metre), for a rig whose positions a motion-capture or RTK system gives to a few
+            millimetres (the follower's attitude, and so its bias, does not enter that
+            direction). Over the cubes' narrow depth range the images leave the forward part of
+            the translation loose (it trades with every depth of the pair): 0.05-0.2 degrees
+            even with the true rotation, about 1 mm of depth per 0.1 degree at 6 m for a point 200
+            px off centre. Needs ``right_pose`` and ``rotation_window`` > 0. Or
             ``"odometry"``: triangulate with odometry's relative pose as given (rotation and
             translation direction, no adjustment, no bias correction), for odometry as precise as
             motion capture (the paper's laboratory; the env's default exact sensors); no bias is
@@ -161,6 +170,9 @@ class SfMPipeline:
         self.feature_grid = feature_grid
         self.icp = icp
         self.rotation_window = rotation_window
+        if relative_pose == "odometry_position" and not rotation_window:
+            raise ValueError("relative_pose='odometry_position' holds the fused adjustment's translation; "
+                             "rotation_window=0 has no fused adjustment")
         self.rotation_weight = float(rotation_weight)
         self.rotation_settle = rotation_settle
         self.bias_from_motion = bias_from_motion
@@ -201,9 +213,9 @@ class SfMPipeline:
         optionally the right camera's pose from odometry (then the start for the images' refinement
         when the two-view solution is an ambiguous one: see :func:`.stereo.reconstruct_pair`).
         The odometry and the result stay in ``last_odometry`` and ``last_result`` (for exports)."""
-        if right_pose is None and self.relative_pose == "odometry":
-            raise ValueError("relative_pose='odometry' needs right_pose (the follower camera's odometry) "
-                             "at every frame")
+        if right_pose is None and self.relative_pose != "estimated":
+            raise ValueError(f"relative_pose={self.relative_pose!r} needs right_pose (the follower camera's "
+                             "odometry) at every frame")
         self.last_odometry = (left_pose, baseline, right_pose)
         self.last_result = self._process(left, right, left_pose, baseline, right_pose)
         self.times.end_frame(self.frames if self.last_result.keyframe else None)
@@ -347,9 +359,12 @@ class SfMPipeline:
             fused.two_view_R, fused.fused = rec.R, fused.ok
         else:
             R_fused, t_fused = self.corrected_odometry(odometry, baseline)
-            for t_start in (rec.t, t_fused):  # from the images' translation, else from odometry's
+            centre = self._centre_prior(odometry, baseline)
+            # From the images' translation, else from odometry's; with "odometry_position", from
+            # and held at odometry's relative position (the images' direction is not tried).
+            for t_start in ((rec.t, t_fused) if centre is None else (-R_fused @ centre[0],)):
                 fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
-                                  rotation_prior=(R_fused, self.rotation_weight))
+                                  rotation_prior=(R_fused, self.rotation_weight), centre_prior=centre)
                 if fused.ok:
                     fused.two_view_R, fused.fused = rec.R, True
                     break
@@ -360,6 +375,15 @@ class SfMPipeline:
         fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
                                                                           rec.from_odometry, rec.frame)
         return fused
+
+    def _centre_prior(self, odometry: tuple[np.ndarray, np.ndarray], baseline: float) -> tuple | None:
+        """With ``relative_pose="odometry_position"``: the right camera's centre in left-camera
+        coordinates by odometry, ``R_l^T (c_r - c_l)`` (the follower's attitude, and so its bias,
+        cancels out), scaled to ``baseline``, and its weight; else None."""
+        if self.relative_pose != "odometry_position":
+            return None
+        c = -odometry[0].T @ odometry[1]
+        return c * (baseline / max(float(np.linalg.norm(c)), 1e-12)), POSITION_WEIGHT
 
     def _refit_provisional(self) -> list[PairReconstruction]:
         """The keyframes merged while the bias estimate was young, taken out of the map and merged

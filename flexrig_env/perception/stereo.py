@@ -159,10 +159,12 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 def structure(x1: np.ndarray, x2: np.ndarray, colors: np.ndarray, R: np.ndarray, t: np.ndarray, baseline: float,
               K: np.ndarray, left_pose: CameraPose, adjust: bool = True, loss: str = "huber",
               loss_scale_px: float = 1.0, max_error_px: float = 2.0,
-              rotation_prior: tuple[np.ndarray, float] | None = None) -> PairReconstruction:
+              rotation_prior: tuple[np.ndarray, float] | None = None,
+              centre_prior: tuple[np.ndarray, float] | None = None) -> PairReconstruction:
     """The structure step of Algorithm 2 for one pair: DLT triangulation of the verified normalised
     matches (N, 2) from the metric pose ``x_right = R x_left + t``, filtering, and bundle adjustment
-    (scale held by the odometry baseline; optionally the rotation held near ``rotation_prior = (R, weight)``)."""
+    (scale held by the odometry baseline; optionally the rotation held near ``rotation_prior = (R, weight)``
+    and the right camera's centre, in left-camera coordinates, near ``centre_prior = (c, weight)``)."""
     P1, P2 = projection_matrices(R, t)
     X = triangulate(P1, P2, x1, x2)
     keep = filter_points(X, P1, P2, x1, x2, max_error=max_error_px / K[0, 0])
@@ -172,12 +174,13 @@ def structure(x1: np.ndarray, x2: np.ndarray, colors: np.ndarray, R: np.ndarray,
     rms = float("nan")
     if adjust:
         n = len(X)
-        prior = None if rotation_prior is None else (1, rotation_prior[0], rotation_prior[1])
+        prior = None if rotation_prior is None else (1, *rotation_prior)
+        held = rotation_prior is not None or centre_prior is not None
         res = bundle_adjust([np.eye(3), R], [np.zeros(3), t], X, np.r_[np.zeros(n, int), np.ones(n, int)],
                             np.r_[np.arange(n), np.arange(n)], np.vstack([y1, y2]),
                             baseline_prior=(0, 1, baseline, 0.1), f_scale=loss_scale_px / K[0, 0],
-                            max_nfev=BA_EVALUATIONS_HELD if rotation_prior is not None else BA_EVALUATIONS,
-                            loss=loss, rotation_prior=prior)
+                            max_nfev=BA_EVALUATIONS_HELD if held else BA_EVALUATIONS, loss=loss,
+                            rotation_prior=prior, centre_prior=None if centre_prior is None else (1, *centre_prior))
         R, t, X = res.rotations[1], res.translations[1], res.points
         rms = res.final_rms * K[0, 0]
         P1, P2 = projection_matrices(R, t)

@@ -12,9 +12,12 @@ reconstruction benchmark does), row by row:
   pixel from ``CameraParams.intrinsics``' (docs/decisions.md);
 - ``inverse_variance``: each voxel's points weighted by ``1 / sigma^2`` (``map_fusion``);
 - ``both``: the two above;
+- ``trimmed_bias``: both, and each leader-motion measurement of the bias solved again without
+  its outlying points (``bias_trim=2.5``);
 - ``odometry_position``: both, and each keyframe pair's translation direction from odometry's
   relative position (``relative_pose="odometry_position"``: the rotation still estimated; what
   the images' loose translation direction costs);
+- ``trimmed_bias_odometry_position``: both, the trimmed bias and odometry's translation direction;
 - ``odometry_pose``: both, and each keyframe pair triangulated with odometry's relative pose as
   given (``relative_pose="odometry"``: with exact odometry, the true pose; what the pose estimate
   costs);
@@ -49,7 +52,9 @@ def rows(camera) -> dict[str, dict]:
     both = {"intrinsics": K, "map_fusion": "inverse_variance"}
     return {"default": {}, "rendered_principal_point": {"intrinsics": K},
             "inverse_variance": {"map_fusion": "inverse_variance"}, "both": both,
+            "trimmed_bias": {**both, "bias_trim": 2.5},
             "odometry_position": {**both, "relative_pose": "odometry_position"},
+            "trimmed_bias_odometry_position": {**both, "bias_trim": 2.5, "relative_pose": "odometry_position"},
             "odometry_pose": {**both, "relative_pose": "odometry"}}
 
 

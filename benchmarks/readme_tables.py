@@ -425,8 +425,10 @@ def error_budget_table(d: dict) -> str:
                  "the renderer's principal point (half a pixel from `CameraParams.intrinsics`')",
              "inverse_variance": "voxels fused by inverse variance (`map_fusion=\"inverse_variance\"`)",
              "both": "both",
+             "trimmed_bias": "both, with the bias's motion measurements trimmed of outliers (`bias_trim=2.5`)",
              "odometry_position": "both, with the translation's direction from odometry's relative position "
                                   "(`relative_pose=\"odometry_position\"`)",
+             "trimmed_bias_odometry_position": "both, the trimmed bias and odometry's translation direction",
              "odometry_pose": "both, with odometry's (here the true) relative pose (`relative_pose=\"odometry\"`)"}
     worlds = list(d["worlds"])
     lines = [f"| pipeline | median, worlds {' / '.join(worlds)} | precision at 5 cm | completeness |",

@@ -55,3 +55,28 @@ def test_a_leader_that_did_not_move_measures_nothing():
     x1, x2, seen, R_rel, t_rel, R_odometry, b_left, _, _ = _scene(motion=(0.0, 0.0, 0.0))
     m = estimate_bias(x1, x2, seen, R_rel, t_rel, R_odometry, b_left, np.zeros(3), F)
     assert not m.ok and ("parallax" in m.reason or "singular" in m.reason)
+
+
+def test_trimming_leaves_out_the_outliers_that_pull_a_huber_estimate():
+    # One track in eight lost onto a neighbouring texture 2-6 px to the right: under Huber weights
+    # each still pulls with a constant force and the bias comes out off; trimmed at 2.5 times the
+    # median error they are left out and the estimate is back within its noise.
+    x1, x2, seen, R_rel, t_rel, R_odometry, b_left, bias, _ = _scene(seed=3)
+    rng = np.random.default_rng(7)
+    lost = rng.random(len(seen)) < 0.125
+    seen = seen.copy()
+    seen[lost, 0] += rng.uniform(2, 6, lost.sum()) / F
+
+    def error_deg(m):
+        return np.abs(np.degrees(rotation_vector(rotation_matrix(m.bias) @ rotation_matrix(bias).T)))
+
+    huber = estimate_bias(x1, x2, seen, R_rel, t_rel, R_odometry, b_left, np.zeros(3), F)
+    trimmed = estimate_bias(x1, x2, seen, R_rel, t_rel, R_odometry, b_left, np.zeros(3), F, trim=2.5)
+    assert huber.ok and trimmed.ok
+    assert trimmed.points < len(x1) - 0.9 * lost.sum()  # the lost tracks (and a few good ones) left out
+    # About the vertical axis, the one that scales the pair's depths: 0.022 degrees off, then 0.006.
+    assert error_deg(trimmed)[1] < 0.5 * error_deg(huber)[1]
+    assert np.all(trimmed.sigma_deg < huber.sigma_deg)
+    assert np.all(error_deg(trimmed) < 3 * trimmed.sigma_deg)
+    clean = estimate_bias(*_scene(seed=3)[:7], np.zeros(3), F, trim=2.5)  # no outliers: trimming costs little
+    assert np.all(error_deg(clean) < 3 * clean.sigma_deg)

@@ -85,6 +85,23 @@ def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
 
 
 @pytest.mark.slow
+def test_trimmed_motion_measurements_estimate_the_bias_closer(flight):
+    """bias_trim=2.5: each motion measurement solved again without its outlying points. On this
+    flight the bias estimate ends 0.004 degrees off about the vertical axis instead of 0.012, the
+    median keyframe's rotation 0.006 instead of 0.017, and the map is closer."""
+    from flexrig_env.perception.bundle import rotation_vector
+
+    env, frames = flight
+    huber, _, errors = run(env, frames)
+    trimmed, _, trimmed_errors = run(env, frames, bias_trim=2.5)
+    true_bias = rotation_vector(BIAS)
+    assert np.all(np.degrees(np.abs(trimmed._bias_estimate() - true_bias)) < 0.008)
+    assert np.median(trimmed_errors[:, 0]) < 0.6 * np.median(errors[:, 0])
+    assert (map_accuracy(trimmed.map.points, env.world)["median"]
+            < 0.9 * map_accuracy(huber.map.points, env.world)["median"])
+
+
+@pytest.mark.slow
 def test_block_matching_fills_the_cells_the_features_leave_empty(flight):
     from flexrig_env.perception.evaluation import completeness, stereo_seen_cells, surface_cells
 
@@ -157,6 +174,10 @@ def test_relative_pose_is_checked():
         with pytest.raises(ValueError, match="matching_noise_px must be a finite number > 0"):
             SfMPipeline(K, matching_noise_px=bad)
     assert SfMPipeline(K, matching_noise_px=np.float32(0.5)).matching_noise_px == 0.5
+    for bad in (1.0, 0.5, float("inf"), True, "2.5"):
+        with pytest.raises(ValueError, match="bias_trim must be None or a finite number > 1"):
+            SfMPipeline(K, bias_trim=bad)
+    assert SfMPipeline(K, bias_trim=2.5).bias_trim == 2.5
     with pytest.raises(ValueError, match="rotation_window=0 has no fused adjustment"):
         SfMPipeline(K, relative_pose="odometry_position", rotation_window=0)
     image = np.zeros((480, 640, 3), np.uint8)

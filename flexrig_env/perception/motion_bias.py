@@ -72,7 +72,7 @@ def triangulate_known_baseline(R: np.ndarray, b_left: np.ndarray, x1: np.ndarray
 def measure_bias(gray0: np.ndarray, gray1: np.ndarray, left0: CameraPose, left1: CameraPose, K: np.ndarray,
                  dist: np.ndarray | None, x1: np.ndarray, x2: np.ndarray, R_odometry: np.ndarray,
                  b_left: np.ndarray, start: np.ndarray, iterations: int = 3, min_points: int = 30,
-                 max_points: int = 150, max_sigma_deg: float = 0.05) -> BiasMeasurement:
+                 max_points: int = 150, max_sigma_deg: float = 0.05, trim: float | None = None) -> BiasMeasurement:
     """Odometry's relative-attitude bias from one keyframe pair and the leader's next keyframe.
 
     Args:
@@ -87,6 +87,7 @@ def measure_bias(gray0: np.ndarray, gray1: np.ndarray, left0: CameraPose, left1:
             list): the tracking is most of the cost, and 150 measured the bias as well as 300.
         max_sigma_deg: a measurement whose standard deviation exceeds this on any axis is refused
             (a leader that barely moved gives no parallax to measure with).
+        trim: see :func:`estimate_bias`.
     """
     if len(x1) < min_points:
         return BiasMeasurement(False, f"{len(x1)} pair points, at least {min_points} needed")
@@ -105,45 +106,53 @@ def measure_bias(gray0: np.ndarray, gray1: np.ndarray, left0: CameraPose, left1:
     R_rel = left1.rotation.T @ left0.rotation
     t_rel = left1.rotation.T @ (left0.position - left1.position)
     return estimate_bias(x1[ok], x2[ok], seen, R_rel, t_rel, R_odometry, b_left, start, K[0, 0], iterations,
-                         max_sigma_deg)
+                         max_sigma_deg, trim)
 
 
 def estimate_bias(x1: np.ndarray, x2: np.ndarray, seen: np.ndarray, R_rel: np.ndarray, t_rel: np.ndarray,
                   R_odometry: np.ndarray, b_left: np.ndarray, start: np.ndarray, focal: float,
-                  iterations: int = 3, max_sigma_deg: float = 0.05) -> BiasMeasurement:
+                  iterations: int = 3, max_sigma_deg: float = 0.05, trim: float | None = None) -> BiasMeasurement:
     """The geometric core of :func:`measure_bias`: the bias ``B`` (rotation vector; the right
     camera's rotation is ``B R_odometry``) that makes the pair's points, triangulated from the
     normalised matches ``x1, x2`` (N, 2), project onto ``seen`` (N, 2, normalised) in the left
     camera's next view, ``x_next = R_rel x_left + t_rel``. Gauss-Newton with Huber weights (1 px at
-    ``focal``) from ``start``; the standard deviation from the weighted residuals."""
+    ``focal``) from ``start``; the standard deviation from the weighted residuals. ``trim``: then
+    leave out the points whose reprojection error exceeds ``trim`` times the median one and solve
+    again from there (Huber still lets each outlier pull with a constant force)."""
 
-    def residuals(B: np.ndarray) -> np.ndarray:
-        X = triangulate_known_baseline(B @ R_odometry, b_left, x1, x2)
+    def residuals(B: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        X = triangulate_known_baseline(B @ R_odometry, b_left, x1[keep], x2[keep])
         Xc = X @ R_rel.T + t_rel
         with np.errstate(divide="ignore", invalid="ignore"):
-            return (Xc[:, :2] / Xc[:, 2:3] - seen).ravel()
+            return (Xc[:, :2] / Xc[:, 2:3] - seen[keep]).ravel()
 
     scale = ROBUST_SCALE_PX / focal
     B = rotation_matrix(np.asarray(start, dtype=float))
-    for iteration in range(iterations + 1):
-        r = residuals(B)
-        if not np.isfinite(r).all():
-            return BiasMeasurement(False, "points behind a camera under the current estimate", points=len(x1))
-        J = np.column_stack([(residuals(rotation_matrix(e) @ B) - r) / STEP for e in np.eye(3) * STEP])
-        w = np.sqrt(np.minimum(1.0, scale / np.maximum(np.abs(r), 1e-15)))  # Huber as reweighting
-        Jw = J * w[:, None]
-        if iteration == iterations:  # the last pass only weighs the final residuals
-            break
-        B = rotation_matrix(np.linalg.lstsq(Jw, -r * w, rcond=None)[0]) @ B
+    keep = np.ones(len(x1), dtype=bool)
+    r = np.zeros(2 * len(x1))
+    for solve in range(1 if trim is None else 2):
+        if solve:  # the trimmed pass, from the first pass's estimate
+            errors = np.linalg.norm(r.reshape(-1, 2), axis=1)
+            keep[np.flatnonzero(keep)] = errors <= trim * np.median(errors)
+        for iteration in range(iterations + 1):
+            r = residuals(B, keep)
+            if not np.isfinite(r).all():
+                return BiasMeasurement(False, "points behind a camera under the current estimate", points=len(x1))
+            J = np.column_stack([(residuals(rotation_matrix(e) @ B, keep) - r) / STEP for e in np.eye(3) * STEP])
+            w = np.sqrt(np.minimum(1.0, scale / np.maximum(np.abs(r), 1e-15)))  # Huber as reweighting
+            Jw = J * w[:, None]
+            if iteration == iterations:  # the last pass only weighs the final residuals
+                break
+            B = rotation_matrix(np.linalg.lstsq(Jw, -r * w, rcond=None)[0]) @ B
     bias = rotation_vector(B)
+    used = int(keep.sum())
     try:
         cov = np.linalg.inv(Jw.T @ Jw) * float(((r * w) ** 2).sum() / max(len(r) - 3, 1))
     except np.linalg.LinAlgError:
-        return BiasMeasurement(False, "the motion does not observe the bias (singular)", points=len(x1))
+        return BiasMeasurement(False, "the motion does not observe the bias (singular)", points=used)
     sigma = np.degrees(np.sqrt(np.clip(np.diag(cov), 0.0, None)))
     rms = float(np.sqrt(np.mean(r**2)) * focal)
     if not np.all(sigma <= max_sigma_deg):
         return BiasMeasurement(False, f"too little parallax: sigma {np.round(sigma, 3).tolist()} deg", bias, sigma,
-                               len(x1), rms)
-    return BiasMeasurement(True, None, bias, sigma, len(x1), rms)
-
+                               used, rms)
+    return BiasMeasurement(True, None, bias, sigma, used, rms)

@@ -101,6 +101,11 @@ class SfMPipeline:
             measures the bias to about 0.01 degrees, where the images' two-view rotation gives
             0.1-0.15; the images' window is the fallback until the first motion measurement and
             whenever the leader does not move enough to measure with.
+        bias_trim: each motion measurement of the bias solved again without the points whose
+            reprojection error exceeds this many times the median one (None: Huber weights only,
+            which let every outlier pull with a constant force). At 2.5 the per-keyframe
+            measurements scatter less, and the window's estimate with them
+            (``benchmarks/map_error_budget.py``).
         feature_grid: ``(columns, rows)`` over which each image's ORB keypoints are spread.
         dense: a :class:`~.dense.DenseConfig` (or True for the default one) to add the block
             matcher's points of each keyframe pair, rectified with its fused relative pose
@@ -148,7 +153,8 @@ class SfMPipeline:
                  rotation_settle: int = 10, feature_grid: tuple[int, int] | None = (16, 12),
                  bias_from_motion: bool = True, dense: DenseConfig | bool | None = True,
                  dense_min_depth: float = 3.0, merge_reach: float = 0.2, map_fusion: str = "mean",
-                 matching_noise_px: float = 0.89, relative_pose: str = "estimated") -> None:
+                 matching_noise_px: float = 0.89, relative_pose: str = "estimated",
+                 bias_trim: float | None = None) -> None:
         if not (isinstance(rotation_window, int) and rotation_window >= 0):
             raise ValueError(f"rotation_window must be an int >= 0, got {rotation_window!r}")
         if not (isinstance(rotation_settle, int) and rotation_settle >= 1):
@@ -161,6 +167,11 @@ class SfMPipeline:
         if relative_pose not in RELATIVE_POSES:
             raise ValueError(f"relative_pose must be one of {list(RELATIVE_POSES)}, got {relative_pose!r}")
         self.relative_pose = relative_pose
+        if not (bias_trim is None or (isinstance(bias_trim, numbers.Real) and not isinstance(bias_trim, bool)
+                                      and np.isfinite(bias_trim) and bias_trim > 1)):
+            raise ValueError(f"bias_trim must be None or a finite number > 1 (times the median error), "
+                             f"got {bias_trim!r}")
+        self.bias_trim = None if bias_trim is None else float(bias_trim)
         self.map = VoxelMap(voxel_size, fusion=map_fusion)
         self.matching_noise_px = float(matching_noise_px)
         self.keyframe_ratio = keyframe_ratio
@@ -277,7 +288,8 @@ class SfMPipeline:
                 g0, pose0, (x1, x2), R0, b0 = self._previous
                 start_bias = self._bias_estimate()
                 bias_measurement = measure_bias(g0, gray, pose0, left_pose, self.K, self.dist, x1, x2, R0, b0,
-                                                np.zeros(3) if start_bias is None else start_bias)
+                                                np.zeros(3) if start_bias is None else start_bias,
+                                                trim=self.bias_trim)
                 if bias_measurement.ok:
                     self._motion_bias.append(bias_measurement.bias)
             self._previous = (gray, left_pose, rec.observations, odometry[0], b_left)

@@ -27,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 
 from flexrig_env.disturbances.table import Disturbances
+from flexrig_env.perception.options import SfMOptions
 from flexrig_env.sensors.table import Sensors
 from flexrig_env.formation import piecewise, value_at
 from flexrig_env.params import MAX_SPEED, CameraParams, QuadrotorParams
@@ -262,7 +263,9 @@ class Scenario:
     lossy plan link; all off by default. ``sensors`` (:class:`~flexrig_env.sensors.Sensors`, the
     ``[sensors]`` table): the odometry the structure-from-motion pipeline takes its poses and scale
     from (the paper's external source: exact, or a drifting VIO), lost frames, image noise and
-    blur; off by default. ``followers`` (default 1) and ``formation``
+    blur; off by default. ``sfm`` (:class:`~flexrig_env.perception.options.SfMOptions`, the
+    ``[sfm]`` table): how the structure-from-motion pipeline maps (the voxels' fusion, where the
+    keyframe pairs' relative pose comes from). ``followers`` (default 1) and ``formation``
     (:class:`~flexrig_env.rig.FormationSpec`, the ``[formation]`` table of slot offsets in the path's
     frame) make a rig of more than two drones, ``baseline`` then being its longest baseline
     (:mod:`flexrig_env.rig`). The old top-level ``odometry_noise`` key is read as
@@ -290,6 +293,7 @@ class Scenario:
     camera: CameraParams = field(default_factory=CameraParams)
     disturbances: Disturbances = field(default_factory=Disturbances)
     sensors: Sensors = field(default_factory=Sensors)
+    sfm: SfMOptions = field(default_factory=SfMOptions)
 
     _RULES: typing.ClassVar[dict[str, Rule]] = {
         "name": (lambda v: 0 < len(v) <= 200 and v.isprintable(), "a non-empty printable string"),

@@ -32,6 +32,10 @@ def test_toml_round_trip(tmp_path):
         ("duration = -3.0\n", r"duration = -3.0: expected a finite duration in \(0, 86400\] seconds"),
         ("baseline_schedule = [[5.0, 1.0], [2.0, 2.0]]\n", r"strictly increasing times"),
         ("duration = \n", r"not valid TOML"),
+        ("[sfm]\nmap_fusion = 'median'\n",
+         r"sfm.map_fusion = 'median': expected 'mean' or 'inverse_variance' or 'information'"),
+        ("[sfm]\nbias_trim = 0.5\n", r"sfm.bias_trim = 0.5: expected 0 \(off\) or a factor > 1"),
+        ("[sfm]\nrelative_pose = 'truth'\n", r"sfm.relative_pose = 'truth': expected 'estimated' or"),
     ],
 )
 def test_bad_file_names_key_value_and_expectation(tmp_path, text, match):
@@ -40,6 +44,27 @@ def test_bad_file_names_key_value_and_expectation(tmp_path, text, match):
     with pytest.raises(ValueError, match=match) as err:
         Scenario.from_toml(path)
     assert "bad.toml" in str(err.value)
+
+
+def test_the_sfm_table_reaches_the_pipeline(tmp_path):
+    from flexrig_env.perception.options import SfMOptions
+
+    assert Scenario().sfm == SfMOptions()  # the pipeline's own defaults: every README figure's
+    path = tmp_path / "sfm.toml"
+    path.write_text("duration = 2.0\n[sfm]\nmap_fusion = 'inverse_variance'\nrelative_pose = 'odometry_position'\n"
+                    "bias_trim = 2.5\n")
+    sc = Scenario.from_toml(path)
+    assert Scenario.from_toml(path) == Scenario.from_dict(tomllib.loads(sc.to_toml()))  # round trip
+    env = flexrig_env.parallel_env(scenario=sc, perception="sfm")
+    env.reset(seed=0)
+    pipe = env.sfm  # the pipeline
+    assert (pipe.map.fusion, pipe.relative_pose, pipe.bias_trim) == ("inverse_variance", "odometry_position", 2.5)
+    env.close()
+    default = flexrig_env.parallel_env(scenario=Scenario().replace(duration=2.0), perception="sfm")
+    default.reset(seed=0)
+    pipe = default.sfm
+    assert (pipe.map.fusion, pipe.relative_pose, pipe.bias_trim) == ("mean", "estimated", None)
+    default.close()
 
 
 def test_missing_file():

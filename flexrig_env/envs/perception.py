@@ -33,7 +33,8 @@ class Perception:
     def __init__(self, sim, mode: str | None, overlap_grid: tuple[int, int], scene_depth: bool = False) -> None:
         camera = sim.camera_model
         self.overlap = GeometricOverlap(sim.model, camera, overlap_grid) if mode in ("geometric", "sfm") else None
-        self.sfm = SfMTask(camera.K, camera.dist, sim.scenario.sensors, sim.agents) if mode == "sfm" else None
+        self.sfm = (SfMTask(camera.K, camera.dist, sim.scenario.sensors, sim.agents, options=sim.scenario.sfm)
+                    if mode == "sfm" else None)
         # (a rig's SfM and predicted map: every leader-follower pair at each keyframe, into one map)
         self.predicted = PredictedTask(sim) if mode in ("sfm", "predicted") else None
         # 24 rays a tick, a fifth of the predicted map's cost: only where a baseline is decided on it

@@ -24,6 +24,7 @@ from flexrig_env.perception.bundle import rotation_vector
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.multibaseline import RigViews
 from flexrig_env.perception.pipeline import SfMPipeline
+from flexrig_env.perception.options import SfMOptions
 from flexrig_env.sensors import CameraSensor, Sensors, VioOdometry
 
 WORLD_ONLY = np.array([int(g == WORLD_GROUP) for g in range(6)], dtype=np.uint8)  # mj_ray's geom groups
@@ -58,8 +59,9 @@ class SfMTask:
     ``views``)."""
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, sensors: Sensors | None = None,
-                 agents: tuple[str, ...] = AGENTS, multiview: bool = True) -> None:
+                 agents: tuple[str, ...] = AGENTS, multiview: bool = True, options: SfMOptions | None = None) -> None:
         self.K, self.dist = K, dist
+        self.options = options or SfMOptions()  # the scenario's [sfm] table
         self.agents = tuple(agents)
         self.multiview = bool(multiview)
         self.views: RigViews | None = None
@@ -81,10 +83,11 @@ class SfMTask:
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """A new map. With sensors that draw (a drift, lost frames, noise), one draw from ``rng`` (the
         env's generator) seeds their own generator; exact sensors leave ``rng`` untouched."""
-        self.pipeline = SfMPipeline(self.K, self.dist)
+        options = self.options.pipeline_kwargs()
+        self.pipeline = SfMPipeline(self.K, self.dist, **options)
         self.pipelines = [self.pipeline]
         for _ in self.agents[2:]:  # a rig: a pipeline per further follower, merging into the first one's map
-            other = SfMPipeline(self.K, self.dist)
+            other = SfMPipeline(self.K, self.dist, **options)
             other.map = self.pipeline.map
             self.pipelines.append(other)
         self.views = RigViews(self.K, self.dist, self.pipelines) if self.multiview and len(self.agents) > 2 else None

@@ -28,6 +28,7 @@ from flexrig_env.perception.dense import DenseCloud, DenseConfig, dense_points, 
 from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap, stereo_information, stereo_sigma
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
+from flexrig_env.perception.options import RELATIVE_POSES
 from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
 from flexrig_env.perception.timing import StageTimes
 
@@ -60,7 +61,6 @@ def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0
     return vectors[keep].mean(axis=0)
 
 
-RELATIVE_POSES = ("estimated", "odometry_position", "odometry")
 POSITION_WEIGHT = 100.0  # per metre, as rotation_weight per radian: odometry's relative position held
 
 

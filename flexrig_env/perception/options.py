@@ -1,0 +1,52 @@
+"""The scenario's ``[sfm]`` table: how the structure-from-motion pipeline (``perception="sfm"``) maps.
+
+The defaults are the pipeline as every figure in the README was measured with. The other choices
+are measured by ``benchmarks/map_error_budget.py`` (README, "What limits the map") and become the
+defaults with one rerun of the benchmarks behind those figures (docs/decisions.md).
+"""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass
+from typing import Literal
+
+from flexrig_env.perception.map import FUSIONS
+from flexrig_env.validation import Rule, validate
+
+RELATIVE_POSES = ("estimated", "odometry_position", "odometry")  # SfMPipeline's relative_pose
+
+
+@dataclass(frozen=True)
+class SfMOptions:
+    """The pipeline's choices (the scenario's ``[sfm]`` table; :class:`~.pipeline.SfMPipeline`'s
+    arguments of the same names).
+
+    Attributes:
+        map_fusion: how a voxel's points make its point: ``"mean"``, ``"inverse_variance"`` (each
+            weighted by ``1 / sigma^2`` of its depth) or ``"information"``.
+        relative_pose: ``"estimated"`` (each keyframe pair's pose from its images, the rotation
+            held near odometry's corrected by the bias estimate), ``"odometry_position"`` (the
+            translation's direction from odometry's relative position, for positions as good as
+            motion capture) or ``"odometry"`` (odometry's pose as given).
+        bias_trim: 0 (off) or a factor > 1: each leader-motion measurement of odometry's attitude
+            bias solved again without the points whose error exceeds this many times the median.
+    """
+
+    map_fusion: Literal[FUSIONS] = "mean"
+    relative_pose: Literal[RELATIVE_POSES] = "estimated"
+    bias_trim: float = 0.0
+
+    _RULES: typing.ClassVar[dict[str, Rule]] = {
+        "map_fusion": (None, " or ".join(repr(f) for f in FUSIONS)),
+        "relative_pose": (None, " or ".join(repr(p) for p in RELATIVE_POSES)),
+        "bias_trim": (lambda v: v == 0 or v > 1, "0 (off) or a factor > 1 of the median error"),
+    }
+
+    def __post_init__(self) -> None:
+        validate(self, self._RULES, "sfm")
+
+    def pipeline_kwargs(self) -> dict:
+        """:class:`~.pipeline.SfMPipeline`'s keyword arguments for these choices."""
+        return {"map_fusion": self.map_fusion, "relative_pose": self.relative_pose,
+                "bias_trim": self.bias_trim or None}

@@ -434,6 +434,8 @@ def error_budget_table(d: dict) -> str:
     lines = [f"| pipeline | median, worlds {' / '.join(worlds)} | precision at 5 cm | completeness |",
              "|---|---|---|---|"]
     for key, label in names.items():
+        if not all(key in d["worlds"][w] for w in worlds):  # a row the results were measured without
+            continue
         rows = [d["worlds"][w][key] for w in worlds]
         median = " / ".join(f"{100 * r['every_voxel']['median']:.2f}" for r in rows)
         precision = " / ".join(f"{r['every_voxel']['precision_5cm']:.3f}" for r in rows)

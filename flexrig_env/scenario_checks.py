@@ -143,18 +143,24 @@ _WARNED: set[str] = set()
 def warn_of_hazards(sc: Scenario) -> None:
     """Warn (once per message and process: a scenario is rebuilt by every ``replace``) when the
     reference path or the formation slot passes through a cube: legal, but the drone that follows
-    it crashes."""
+    it crashes; and when the SfM holds its translation at a drifting VIO's positions."""
+    if sc.sfm.relative_pose == "odometry_position" and sc.sensors.odometry == "vio":
+        _warn_once(f"scenario {sc.name!r}: sfm.relative_pose = 'odometry_position' holds each keyframe pair's "
+                   "translation at the VIO's relative position, which drifts; 'estimated' takes it from the images")
     if rig_problems(sc):  # a table being refused (its problems are reported together): no slots to sample
         return
     t, leader, slots = _sampled(sc)
     radius = sc.quadrotor.footprint_radius
     for agent, pts in zip(sc.agents, (leader, *slots)):
         for k, box in _cube_hits(sc, pts, radius)[:1]:
-            message = (f"scenario {sc.name!r}: the {agent}'s reference passes through {box} at t = {t[k]:.2f} s; "
+            _warn_once(f"scenario {sc.name!r}: the {agent}'s reference passes through {box} at t = {t[k]:.2f} s; "
                        "a drone that follows it crashes")
-            if message not in _WARNED:
-                _WARNED.add(message)
-                warnings.warn(message, UserWarning, stacklevel=4)
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, UserWarning, stacklevel=5)
 
 
 def _sampled(sc: Scenario) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:

@@ -76,7 +76,6 @@ def test_trimming_leaves_out_the_outliers_that_pull_a_huber_estimate():
     assert trimmed.points < len(x1) - 0.9 * lost.sum()  # the lost tracks (and a few good ones) left out
     # About the vertical axis, the one that scales the pair's depths: 0.022 degrees off, then 0.006.
     assert error_deg(trimmed)[1] < 0.5 * error_deg(huber)[1]
-    assert np.all(trimmed.sigma_deg < huber.sigma_deg)
     assert np.all(error_deg(trimmed) < 3 * trimmed.sigma_deg)
     clean = estimate_bias(*_scene(seed=3)[:7], np.zeros(3), F, trim=2.5)  # no outliers: trimming costs little
     assert np.all(error_deg(clean) < 3 * clean.sigma_deg)

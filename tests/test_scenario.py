@@ -197,3 +197,11 @@ def test_the_documented_default_scenario_is_the_default():
     block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
     assert block == Scenario().to_toml()
     assert Scenario.from_dict(tomllib.loads(block)) == Scenario()
+
+
+def test_a_held_translation_under_a_drifting_vio_warns():
+    from flexrig_env.perception.options import SfMOptions
+    from flexrig_env.sensors import Sensors
+
+    with pytest.warns(UserWarning, match="holds each keyframe pair's translation at the VIO's relative position"):
+        Scenario(name="held_under_vio", sfm=SfMOptions(relative_pose="odometry_position"), sensors=Sensors.typical())

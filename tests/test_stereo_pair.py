@@ -159,9 +159,10 @@ def test_bundle_adjustment_jacobian_is_the_derivative_of_its_residuals():
 
 def test_a_centre_prior_holds_the_translation_direction_the_views_leave_loose():
     # Two views over a narrow depth range: the forward part of the translation trades with every
-    # depth, so an adjustment started 1 degree off stays there. A prior on the second camera's
-    # centre (a positioning system's relative position, at the pipeline's POSITION_WEIGHT)
-    # brings it to the prior's direction, and the residuals down with it.
+    # depth, a long flat valley of the cost in which an adjustment started 1 degree off stalls
+    # (the images do prefer the true direction: started there, it stays). A prior on the second
+    # camera's centre (a positioning system's relative position, at the pipeline's
+    # POSITION_WEIGHT) brings it to the prior's direction, and the residuals down with it.
     from flexrig_env.perception.bundle import bundle_adjust, rotation_matrix
     from flexrig_env.perception.pipeline import POSITION_WEIGHT
 
@@ -311,3 +312,26 @@ def test_dense_configuration_is_checked():
         SfMPipeline(K, dense="yes")
     with pytest.raises(ValueError, match="dense_min_depth"):
         SfMPipeline(K, dense_min_depth=20.0)
+
+
+def test_odometry_position_maps_its_held_pose_or_nothing(pair):
+    # relative_pose="odometry_position" holds the translation at odometry's relative position:
+    # with the true one the pair is mapped there; with a follower placed 0.15 m too
+    # high (8.5 degrees of direction) the matches fit no held pose and the keyframe is left
+    # out with its reason, not mapped with the images' own direction.
+    from flexrig_env.perception.camera import CameraPose
+
+    env, left, right, pl, pf = pair
+    b = float(np.linalg.norm(pf.position - pl.position))
+    good = SfMPipeline(env.intrinsics, env.distortion, relative_pose="odometry_position", dense=False)
+    res = good.process(left, right, pl, b, right_pose=pf)
+    assert res.keyframe and res.reason is None and good.keyframes == 1
+    fused = res.merged[0]  # the keyframe as merged (res.reconstruction: the images' own two-view pose)
+    centre, true_centre = -fused.R.T @ fused.t, pl.rotation.T @ (pf.position - pl.position)
+    np.testing.assert_allclose(centre, true_centre, atol=1e-3)  # m: the follower's centre as odometry has it
+    assert map_accuracy(good.map.points, env.world)["median"] < 0.05  # one pair's features, out to 12 m
+    wrong = CameraPose(pf.rotation, pf.position - 0.15 * pl.rotation[:, 1])  # camera y is down: 0.15 m up
+    bad = SfMPipeline(env.intrinsics, env.distortion, relative_pose="odometry_position", dense=False)
+    res = bad.process(left, right, pl, b, right_pose=wrong)
+    assert not res.keyframe and res.reason.startswith("odometry's relative position:")
+    assert bad.keyframes == 0 and len(bad.map) == 0

@@ -137,7 +137,8 @@ def estimate_bias(x1: np.ndarray, x2: np.ndarray, seen: np.ndarray, R_rel: np.nd
         for iteration in range(iterations + 1):
             r = residuals(B, keep)
             if not np.isfinite(r).all():
-                return BiasMeasurement(False, "points behind a camera under the current estimate", points=len(x1))
+                return BiasMeasurement(False, "points behind a camera under the current estimate",
+                                       points=int(keep.sum()))
             J = np.column_stack([(residuals(rotation_matrix(e) @ B, keep) - r) / STEP for e in np.eye(3) * STEP])
             w = np.sqrt(np.minimum(1.0, scale / np.maximum(np.abs(r), 1e-15)))  # Huber as reweighting
             Jw = J * w[:, None]

@@ -300,6 +300,12 @@ class SfMPipeline:
             settling = not self.views.settled and len(self._provisional) < self.rotation_window
         with self.times.stage("adjustment"):
             fused_rec = self._fuse(rec, odometry, baseline, left_pose)
+        if not fused_rec.ok:  # "odometry_position" whose held pose the matches do not fit: not mapped
+            self.keyframes -= 1
+            result = FrameResult(False, fused_rec.reason, tracked, map_points=len(self.map), matches=rec.matches,
+                                 inliers=rec.inliers, seconds=time.perf_counter() - start, reconstruction=fused_rec)
+            result.bias = bias_measurement
+            return result
         merged = [self._integrate(fused_rec, left_pose, images)]
         if settling:  # merged now, re-estimated once the bias estimate has settled
             self._provisional.append((rec, odometry, baseline, left_pose, merged[0], images, self._last_dense))
@@ -358,7 +364,9 @@ class SfMPipeline:
         mean of the window's measurements, as rotation vectors: the angles are small), starting from
         the images' translation or, when that fails (the images' solution can sit degrees off and
         then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
-        on the result when neither fits and the images' own adjustment is kept. With
+        on the result when neither fits and the images' own adjustment is kept; with
+        ``"odometry_position"`` only odometry's translation is tried, and a failed result (``ok``
+        False, its reason) comes back when it does not fit. With
         ``relative_pose="odometry"`` the points are triangulated with odometry's pose as given (a
         failed result, ``ok`` False, when too few fit it)."""
         y1, y2 = rec.observations
@@ -371,31 +379,28 @@ class SfMPipeline:
             fused.two_view_R, fused.fused = rec.R, fused.ok
         else:
             R_fused, t_fused = self.corrected_odometry(odometry, baseline)
-            centre = self._centre_prior(odometry, baseline)
             # From the images' translation, else from odometry's; with "odometry_position", from
-            # and held at odometry's relative position (the images' direction is not tried).
-            for t_start in ((rec.t, t_fused) if centre is None else (-R_fused @ centre[0],)):
+            # odometry's and held at its relative position (the correction turns R and t together:
+            # -R_fused^T t_fused is odometry's centre), the images' direction not tried.
+            held = self.relative_pose == "odometry_position"
+            centre = (-R_fused.T @ t_fused, POSITION_WEIGHT) if held else None
+            for t_start in (t_fused,) if held else (rec.t, t_fused):
                 fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
                                   rotation_prior=(R_fused, self.rotation_weight), centre_prior=centre)
                 if fused.ok:
                     fused.two_view_R, fused.fused = rec.R, True
                     break
-            else:  # keep the images' own adjustment
+            else:
+                if held:  # no fallback to the images' direction: the map holds odometry's only
+                    fused.reason = f"odometry's relative position: {fused.reason}"
+                    return fused
+                # keep the images' own adjustment
                 fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
                 if not fused.ok:
                     return rec
         fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
                                                                           rec.from_odometry, rec.frame)
         return fused
-
-    def _centre_prior(self, odometry: tuple[np.ndarray, np.ndarray], baseline: float) -> tuple | None:
-        """With ``relative_pose="odometry_position"``: the right camera's centre in left-camera
-        coordinates by odometry, ``R_l^T (c_r - c_l)`` (the follower's attitude, and so its bias,
-        cancels out), scaled to ``baseline``, and its weight; else None."""
-        if self.relative_pose != "odometry_position":
-            return None
-        c = -odometry[0].T @ odometry[1]
-        return c * (baseline / max(float(np.linalg.norm(c)), 1e-12)), POSITION_WEIGHT
 
     def _refit_provisional(self) -> list[PairReconstruction]:
         """The keyframes merged while the bias estimate was young, taken out of the map and merged
@@ -405,7 +410,9 @@ class SfMPipeline:
             if merged.merged_points is not None:
                 self.map.remove(merged.merged_points, merged.merged_colors, merged.merged_codes,
                                 merged.merged_information, merged.merged_sigma)
-            refits.append(self._integrate(self._fuse(rec, odometry, baseline, left_pose), left_pose, images, dense))
+            refit = self._fuse(rec, odometry, baseline, left_pose)
+            if refit.ok:  # else out of the map (a held pose the settled bias no longer fits)
+                refits.append(self._integrate(refit, left_pose, images, dense))
         self._provisional.clear()
         return refits
 

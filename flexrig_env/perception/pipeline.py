@@ -129,9 +129,10 @@ class SfMPipeline:
             per metre), for a rig whose positions a motion-capture or RTK system gives to a few
             millimetres (the follower's attitude, and so its bias, does not enter that
             direction). Over the cubes' narrow depth range the images leave the forward part of
-            the translation loose (it trades with every depth of the pair): 0.05-0.2 degrees
-            even with the true rotation, about 1 mm of depth per 0.1 degree at 6 m for a point 200
-            px off centre. Needs ``right_pose`` and ``rotation_window`` > 0. Or
+            the translation loose (it trades with every depth of the pair; the fused adjustment
+            stalls where it starts, in a long flat valley of its cost): the error budget's
+            median direction error falls from 0.22-0.26 degrees to 0.005-0.013
+            (``map_error_budget.json``). Needs ``right_pose`` and ``rotation_window`` > 0. Or
             ``"odometry"``: triangulate with odometry's relative pose as given (rotation and
             translation direction, no adjustment, no bias correction), for odometry as precise as
             motion capture (the paper's laboratory; the env's default exact sensors); no bias is

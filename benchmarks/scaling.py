@@ -5,14 +5,18 @@ and Ray's overhead is under 5% of a cell's time.
 
 - The sweep (``flexrig sweep``'s machinery, :func:`flexrig_env.sweep.run_sweep`): 16 cells of the
   paper's experiment without cameras (``perception = "none"``, seeds 0-15), flown in this process
-  one after another (``--workers 1``, no Ray), then as Ray tasks on 1 worker and on 2.
+  one after another (``--workers 1``, no Ray), as Ray tasks on 1 worker and on 2.
+- ``--repeats`` rounds (3), the three runs in a rotated order each round; each figure is the median
+  over the rounds. A shared VM's speed drifts over minutes (the table's range column shows by how
+  much), so one run of each, in a fixed order, measures the drift as much as the workers.
 - Ray's overhead per cell: the sweep's wall time on 1 Ray worker, less Ray's start (measured on its
-  own, ``ray.init`` to the first task's answer), over 16 cells, against the in-process cell's time
-  (``flexrig fly``'s own work, measured the same way with no Ray).
+  own, started as a sweep starts it, to the answers of a task on each worker), over 16 cells,
+  against the in-process cell's time (``flexrig fly``'s own work, measured the same way with no
+  Ray), per round, then the median.
 - RLlib (only with the ``[rllib]`` extra): the sampled env steps/s of ``rllib_ppo_pair.toml``'s PPO
   with 1 and 2 env runners (the sampling time RLlib reports, median over the iterations after the first).
 
-    python benchmarks/scaling.py [--duration 8] [--cells 16] [--rllib-iterations 4]
+    python benchmarks/scaling.py [--duration 8] [--cells 16] [--repeats 3] [--rllib-iterations 4]
 
 Writes ``benchmarks/results/scaling.json`` and ``scaling.md`` (the README's table; ``python
 benchmarks/readme_tables.py`` copies it in). Run it on an otherwise idle machine: both cores are
@@ -38,6 +42,7 @@ from _common import machine, write_json
 from flexrig_env.runs import atomic_write_text
 from flexrig_env.sweep import SweepRun, run_sweep
 from flexrig_env.sweep_file import read_sweep
+from flexrig_env.workers import start_ray
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -50,12 +55,14 @@ def sweep_text(cells: int, duration: float) -> str:
 
 
 def ray_start_s() -> float:
-    """Ray's start on this machine: ``ray.init`` (2 CPUs) to the answer of one empty task, then shut down."""
+    """Ray's start on this machine as a sweep starts it (:func:`flexrig_env.workers.start_ray`, 2
+    CPUs) to the answers of two empty tasks, one a worker, then shut down."""
     import ray
 
     start = time.perf_counter()
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    ray.get(ray.remote(lambda: None).remote())
+    start_ray(2, None)
+    task = ray.remote(num_cpus=1)(lambda: None)
+    ray.get([task.remote(), task.remote()])
     elapsed = time.perf_counter() - start
     ray.shutdown()
     return elapsed
@@ -110,20 +117,23 @@ def rllib_sampling(runners: int, iterations: int) -> dict:
 def table(d: dict) -> str:
     s = d["sweep"]
     lines = [f"A sweep of {s['cells']} cells (`paper_sinusoid`, {s['duration_s']:g} s flights without cameras, "
-             "seeds 0-15), `python benchmarks/scaling.py`:", "",
-             "| run | cells/min | wall (s) | vs 1 Ray worker |", "|---|---|---|---|"]
+             f"seeds 0-{s['cells'] - 1}), `python benchmarks/scaling.py`; medians over {s['repeats']} rounds, the "
+             "runs in a rotated order each round:", "",
+             "| run | cells/min | wall (s), median | wall (s), range | vs 1 Ray worker |", "|---|---|---|---|---|"]
     one = s["runs"]["ray_1"]["cells_per_min"]
     for key, label in (("in_process", "in process (`--workers 1`, no Ray)"), ("ray_1", "Ray, 1 worker"),
                        ("ray_2", "Ray, 2 workers")):
         r = s["runs"][key]
-        lines.append(f"| {label} | {r['cells_per_min']:.1f} | {r['wall_s']:.1f} | {r['cells_per_min'] / one:.2f}x |")
+        lines.append(f"| {label} | {r['cells_per_min']:.1f} | {r['wall_s']:.1f} | {min(r['walls_s']):.1f}-"
+                     f"{max(r['walls_s']):.1f} | {r['cells_per_min'] / one:.2f}x |")
     o = s["overhead"]
+    rounds = ", ".join(f"{x:.2f}x" for x in s["round_ratios"])
     lines += ["", f"2 workers: {s['ratio']:.2f}x the cells/min of 1 (target >= {TARGET_RATIO}x: "
-              f"{'met' if s['ratio'] >= TARGET_RATIO else 'not met'}). Ray's overhead per cell: "
-              f"{o['per_cell_s']:.3f} s, {100 * o['fraction']:.1f}% of a cell's {o['cell_s']:.2f} s in process "
+              f"{'met' if s['ratio'] >= TARGET_RATIO else 'not met'}; round by round {rounds}). Ray's overhead per "
+              f"cell: {o['per_cell_s']:.3f} s, {100 * o['fraction']:.1f}% of a cell's {o['cell_s']:.2f} s in process "
               f"(target < {100 * TARGET_OVERHEAD:.0f}%: {'met' if o['fraction'] < TARGET_OVERHEAD else 'not met'}), "
               f"after Ray's start of {o['ray_start_s']:.1f} s once per sweep. Trajectories byte-identical across "
-              f"the three runs: {'yes' if s['identical'] else 'NO'}."]
+              f"every run: {'yes' if s['identical'] else 'NO'}."]
     r = d.get("rllib")
     if isinstance(r, dict) and "runs" in r:
         one = r["runs"][0]["sampled_env_steps_per_s"]
@@ -142,29 +152,44 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", type=int, default=16)
     parser.add_argument("--duration", type=float, default=8.0, help="seconds of flight per cell")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds of the three sweeps (medians over them)")
     parser.add_argument("--rllib-iterations", type=int, default=4)
     parser.add_argument("--out", default=str(RESULTS / "scaling.json"))
     args = parser.parse_args()
     if importlib.util.find_spec("ray") is None:
         print("error: the scaling benchmark needs Ray: pip install 'flexrig-env[ray]'", file=sys.stderr)
         return 2
+    if args.repeats < 1:
+        parser.error(f"--repeats {args.repeats}: expected at least 1")
+    modes = {"in_process": (1, False), "ray_1": (1, True), "ray_2": (2, True)}
+    rounds: list[dict] = []
+    trajectories = []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scaling.toml"
         path.write_text(sweep_text(args.cells, args.duration))
-        runs = {"in_process": timed_sweep(path, Path(tmp) / "local", 1, ray=False),
-                "ray_1": timed_sweep(path, Path(tmp) / "ray1", 1, ray=True),
-                "ray_2": timed_sweep(path, Path(tmp) / "ray2", 2, ray=True)}
-        start = ray_start_s()
-    trajectories = [r.pop("trajectories") for r in runs.values()]
-    cell_s = runs["in_process"]["wall_s"] / args.cells
-    per_cell = (runs["ray_1"]["wall_s"] - start) / args.cells - cell_s
+        for i in range(args.repeats):
+            order = list(modes)[i % 3:] + list(modes)[:i % 3]  # each run first, second and third in turn
+            runs = {key: timed_sweep(path, Path(tmp) / f"{key}-{i}", *modes[key]) for key in order}
+            runs["ray_start_s"] = ray_start_s()
+            trajectories += [runs[key].pop("trajectories") for key in modes]
+            rounds.append(runs)
+    median = statistics.median
+    cell_s = [r["in_process"]["wall_s"] / args.cells for r in rounds]
+    per_cell = [(r["ray_1"]["wall_s"] - r["ray_start_s"]) / args.cells - c for r, c in zip(rounds, cell_s)]
+    runs = {}
+    for key, (workers, ray) in modes.items():
+        walls = [r[key]["wall_s"] for r in rounds]
+        runs[key] = {"workers": workers, "ray": ray, "cells": args.cells, "wall_s": median(walls), "walls_s": walls,
+                     "cells_per_min": 60 * args.cells / median(walls)}
     result = {
         "machine": machine(),
-        "sweep": {"cells": args.cells, "duration_s": args.duration, "runs": runs,
+        "sweep": {"cells": args.cells, "duration_s": args.duration, "repeats": args.repeats, "runs": runs,
                   "ratio": runs["ray_2"]["cells_per_min"] / runs["ray_1"]["cells_per_min"],
+                  "round_ratios": [r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds],
                   "identical": all(t == trajectories[0] for t in trajectories),
-                  "overhead": {"ray_start_s": start, "cell_s": cell_s, "per_cell_s": per_cell,
-                               "fraction": per_cell / cell_s}},
+                  "overhead": {"ray_start_s": median(r["ray_start_s"] for r in rounds), "cell_s": median(cell_s),
+                               "per_cell_s": median(per_cell),
+                               "fraction": median(p / c for p, c in zip(per_cell, cell_s))}},
         "targets": {"ratio": TARGET_RATIO, "overhead_fraction": TARGET_OVERHEAD},
     }
     if importlib.util.find_spec("tree") is not None:  # RLlib's own dependency: the [rllib] extra is here

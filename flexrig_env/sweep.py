@@ -134,12 +134,12 @@ class SweepRun:
         """Each cell a Ray task of one CPU (retried by Ray on an exception or a lost worker)."""
         import ray
 
-        from flexrig_env.workers import start_ray
+        from flexrig_env.workers import remote_task, start_ray
 
         start_ray(workers, address)
         try:
-            task = ray.remote(num_cpus=1, max_retries=self.retries, retry_exceptions=True)(fly_cell)
-            refs = {task.remote(*self._job(cell)): cell for cell in cells}
+            submit = remote_task(fly_cell, workers, address, self.retries)
+            refs = {submit(*self._job(cell)): cell for cell in cells}
             while refs:
                 done, _ = ray.wait(list(refs), num_returns=1)
                 cell = refs.pop(done[0])

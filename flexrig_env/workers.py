@@ -8,6 +8,7 @@ over a list of jobs, results in job order), :func:`ray_env_vars` what every Ray 
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
@@ -40,18 +41,52 @@ def ray_env_vars(paths: Sequence[str] = ()) -> dict[str, str]:
     return out
 
 
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``values`` set in this process's environment for the block, then put back as they were."""
+    before = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in before.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def start_ray(workers: int | None, address: str | None, paths: Sequence[str] = ()) -> None:
     """Ray for a sweep or a benchmark: a local one of ``workers`` CPUs, or the cluster at ``address``."""
     import ray
 
-    # "local": a Ray of its own even where `ray start` left a cluster running (Ray would join that one)
-    ray.init(address=address or "local", num_cpus=None if address else workers, include_dashboard=False,
-             log_to_driver=False, configure_logging=False, runtime_env={"env_vars": ray_env_vars(paths)})
+    variables, options = ray_env_vars(paths), dict(include_dashboard=False, log_to_driver=False,
+                                                   configure_logging=False)
+    if address:  # the cluster's workers were started elsewhere, by `ray start`: the variables go with the tasks
+        ray.init(address=address, runtime_env={"env_vars": variables}, **options)
+        return
+    # A local Ray's raylet and the workers it starts at once inherit this process's environment,
+    # so the variables are set there for the start: a runtime_env would leave those workers idle
+    # and start workers of its own for the first tasks (about 2 s more per sweep on 2 cores).
+    # "local": a Ray of its own even where `ray start` left a cluster running (Ray would join that one).
+    with _environment(variables):
+        ray.init(address="local", num_cpus=workers, **options)
 
 
-def _set_up_and_call(fn: Callable[[Any], Any], workers: int, job: Any) -> Any:
+def _set_up_and_call(fn: Callable[..., Any], workers: int, *args: Any) -> Any:
     pool_worker_setup(workers)
-    return fn(job)
+    return fn(*args)
+
+
+def remote_task(fn: Callable[..., Any], workers: int, address: str | None, retries: int) -> Callable[..., Any]:
+    """``fn`` as a Ray task of one CPU (retried ``retries`` times on an exception or a lost worker)
+    whose worker first sets its threads for a core of its own (:func:`pool_worker_setup`): call
+    the result with ``fn``'s arguments to submit it, and ``ray.get`` its answer. Ray must be started."""
+    import ray
+
+    task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(_set_up_and_call)
+    per_core = workers if address is None else 2  # on a cluster too, a task per CPU: one thread each
+    return lambda *args: task.remote(fn, per_core, *args)
 
 
 def map_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1, address: str | None = None,
@@ -76,9 +111,8 @@ def map_tasks(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int = 1, a
                          "(or one worker, to fly the jobs one at a time here)") from None
     start_ray(workers, address, paths)
     try:
-        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(_set_up_and_call)
-        per_core = workers if address is None else 2  # on a cluster too, a task per CPU: one thread each
-        refs = [task.remote(fn, per_core, job) for job in jobs]
+        submit = remote_task(fn, workers, address, retries)
+        refs = [submit(job) for job in jobs]
         for ref in refs:
             yield ray.get(ref)
     finally:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import pytest
@@ -32,11 +33,20 @@ def test_paths_go_in_front_of_the_workers_pythonpath(monkeypatch):
 def test_ray_tasks_give_the_results_in_job_order_and_import_the_scripts_modules(tmp_path, monkeypatch):
     pytest.importorskip("ray", reason="Ray is the optional [ray] extra (CI installs it)")
     (tmp_path / "sibling_module.py").write_text("def cube(x):\n    return x ** 3\n\n"
-                                                "def fail(x):\n    raise RuntimeError(f'job {x} fails')\n")
+                                                "def fail(x):\n    raise RuntimeError(f'job {x} fails')\n\n"
+                                                "def threads(x):\n    import os\n\n"
+                                                "    return os.environ.get('LP_NUM_THREADS')\n")
     monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delenv("LP_NUM_THREADS", raising=False)  # the workers inherit this process's variables
     import sibling_module  # importable here; the workers find it only through paths=
 
+    before = {key: os.environ.get(key) for key in ray_env_vars([tmp_path])}
+    assert "PYTHONPATH" in before
     assert list(map_tasks(sibling_module.cube, range(6), workers=2, paths=[tmp_path])) == [0, 1, 8, 27, 64, 125]
+    # the workers' variables were this process's only while the local Ray started (they inherit them)
+    assert {key: os.environ.get(key) for key in before} == before
+    # a worker per core renders on one thread (pool_worker_setup ran in the worker, not here)
+    assert list(map_tasks(sibling_module.threads, [0, 1], workers=2, paths=[tmp_path])) == ["1", "1"]
     with pytest.raises(RuntimeError, match="job 1 fails"):
         list(map_tasks(sibling_module.fail, [1], workers=2, retries=0, paths=[tmp_path]))
     sys.modules.pop("sibling_module", None)

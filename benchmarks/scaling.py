@@ -6,9 +6,11 @@ and Ray's overhead is under 5% of a cell's time.
 - The sweep (``flexrig sweep``'s machinery, :func:`flexrig_env.sweep.run_sweep`): 16 cells of the
   paper's experiment without cameras (``perception = "none"``, seeds 0-15), flown in this process
   one after another (``--workers 1``, no Ray), as Ray tasks on 1 worker and on 2.
-- ``--repeats`` rounds (3), the three runs in a rotated order each round; each figure is the median
-  over the rounds. A shared VM's speed drifts over minutes (the table's range column shows by how
-  much), so one run of each, in a fixed order, measures the drift as much as the workers.
+- ``--repeats`` rounds (5), each with the three runs back to back, Ray's 1 worker in the middle,
+  beside both runs it is compared with, and the order reversed every other round; the ratio of
+  2 workers to 1 is the median of the rounds' ratios, every other figure the median over the
+  rounds. A shared VM's speed drifts within a minute (the table's range column shows by how
+  much), so runs minutes apart, or one run of each, measure the drift as much as the workers.
 - Ray's overhead per cell: the sweep's wall time on 1 Ray worker, less Ray's start (measured on its
   own, started as a sweep starts it, to the answers of a task on each worker), over 16 cells,
   against the in-process cell's time (``flexrig fly``'s own work, measured the same way with no
@@ -16,7 +18,7 @@ and Ray's overhead is under 5% of a cell's time.
 - RLlib (only with the ``[rllib]`` extra): the sampled env steps/s of ``rllib_ppo_pair.toml``'s PPO
   with 1 and 2 env runners (the sampling time RLlib reports, median over the iterations after the first).
 
-    python benchmarks/scaling.py [--duration 8] [--cells 16] [--repeats 3] [--rllib-iterations 4]
+    python benchmarks/scaling.py [--duration 8] [--cells 16] [--repeats 5] [--rllib-iterations 4]
 
 Writes ``benchmarks/results/scaling.json`` and ``scaling.md`` (the README's table; ``python
 benchmarks/readme_tables.py`` copies it in). Run it on an otherwise idle machine: both cores are
@@ -117,19 +119,19 @@ def rllib_sampling(runners: int, iterations: int) -> dict:
 def table(d: dict) -> str:
     s = d["sweep"]
     lines = [f"A sweep of {s['cells']} cells (`paper_sinusoid`, {s['duration_s']:g} s flights without cameras, "
-             f"seeds 0-{s['cells'] - 1}), `python benchmarks/scaling.py`; medians over {s['repeats']} rounds, the "
-             "runs in a rotated order each round:", "",
-             "| run | cells/min | wall (s), median | wall (s), range | vs 1 Ray worker |", "|---|---|---|---|---|"]
-    one = s["runs"]["ray_1"]["cells_per_min"]
+             f"seeds 0-{s['cells'] - 1}), `python benchmarks/scaling.py`; medians over {s['repeats']} rounds of the "
+             "three runs back to back:", "",
+             "| run | cells/min | wall (s), median | wall (s), range | vs 1 Ray worker (median of rounds) |",
+             "|---|---|---|---|---|"]
     for key, label in (("in_process", "in process (`--workers 1`, no Ray)"), ("ray_1", "Ray, 1 worker"),
                        ("ray_2", "Ray, 2 workers")):
         r = s["runs"][key]
         lines.append(f"| {label} | {r['cells_per_min']:.1f} | {r['wall_s']:.1f} | {min(r['walls_s']):.1f}-"
-                     f"{max(r['walls_s']):.1f} | {r['cells_per_min'] / one:.2f}x |")
+                     f"{max(r['walls_s']):.1f} | {r['vs_ray_1']:.2f}x |")
     o = s["overhead"]
     rounds = ", ".join(f"{x:.2f}x" for x in s["round_ratios"])
-    lines += ["", f"2 workers: {s['ratio']:.2f}x the cells/min of 1 (target >= {TARGET_RATIO}x: "
-              f"{'met' if s['ratio'] >= TARGET_RATIO else 'not met'}; round by round {rounds}). Ray's overhead per "
+    lines += ["", f"2 workers: {s['ratio']:.2f}x the cells/min of 1, the median of the rounds' {rounds} (target >= "
+              f"{TARGET_RATIO}x: {'met' if s['ratio'] >= TARGET_RATIO else 'not met'}). Ray's overhead per "
               f"cell: {o['per_cell_s']:.3f} s, {100 * o['fraction']:.1f}% of a cell's {o['cell_s']:.2f} s in process "
               f"(target < {100 * TARGET_OVERHEAD:.0f}%: {'met' if o['fraction'] < TARGET_OVERHEAD else 'not met'}), "
               f"after Ray's start of {o['ray_start_s']:.1f} s once per sweep. Trajectories byte-identical across "
@@ -152,7 +154,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", type=int, default=16)
     parser.add_argument("--duration", type=float, default=8.0, help="seconds of flight per cell")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds of the three sweeps (medians over them)")
+    parser.add_argument("--repeats", type=int, default=5, help="rounds of the three sweeps (medians over them)")
     parser.add_argument("--rllib-iterations", type=int, default=4)
     parser.add_argument("--out", default=str(RESULTS / "scaling.json"))
     args = parser.parse_args()
@@ -168,7 +170,7 @@ def main() -> int:
         path = Path(tmp) / "scaling.toml"
         path.write_text(sweep_text(args.cells, args.duration))
         for i in range(args.repeats):
-            order = list(modes)[i % 3:] + list(modes)[:i % 3]  # each run first, second and third in turn
+            order = list(modes) if i % 2 == 0 else list(modes)[::-1]  # Ray's 1 worker beside both others
             runs = {key: timed_sweep(path, Path(tmp) / f"{key}-{i}", *modes[key]) for key in order}
             runs["ray_start_s"] = ray_start_s()
             trajectories += [runs[key].pop("trajectories") for key in modes]
@@ -180,11 +182,12 @@ def main() -> int:
     for key, (workers, ray) in modes.items():
         walls = [r[key]["wall_s"] for r in rounds]
         runs[key] = {"workers": workers, "ray": ray, "cells": args.cells, "wall_s": median(walls), "walls_s": walls,
-                     "cells_per_min": 60 * args.cells / median(walls)}
+                     "cells_per_min": 60 * args.cells / median(walls),
+                     "vs_ray_1": median(r["ray_1"]["wall_s"] / r[key]["wall_s"] for r in rounds)}
     result = {
         "machine": machine(),
         "sweep": {"cells": args.cells, "duration_s": args.duration, "repeats": args.repeats, "runs": runs,
-                  "ratio": runs["ray_2"]["cells_per_min"] / runs["ray_1"]["cells_per_min"],
+                  "ratio": median(r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds),
                   "round_ratios": [r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds],
                   "identical": all(t == trajectories[0] for t in trajectories),
                   "overhead": {"ray_start_s": median(r["ray_start_s"] for r in rounds), "cell_s": median(cell_s),

@@ -77,8 +77,8 @@ def test_the_leader_motion_measures_the_bias_better_than_the_images(flight):
     true_bias = rotation_vector(BIAS)  # R_true R_odometry^T, with R_odometry = BIAS^T R_true
     motion, _, errors = run(env, frames)
     images, _, images_errors = run(env, frames, bias_from_motion=False)
-    assert len(motion._motion_bias) >= motion.keyframes - 2  # every keyframe after the first measures it
-    motion_error = np.degrees(np.abs(motion._bias_estimate() - true_bias))
+    assert len(motion.bias.motion) >= motion.keyframes - 2  # every keyframe after the first measures it
+    motion_error = np.degrees(np.abs(motion.bias.estimate() - true_bias))
     assert np.all(motion_error < 0.015), motion_error  # of 0.44 degrees
     # The fused relative rotation: 0.012 against the images' window's 0.021 degrees on this flight.
     assert np.median(errors[:, 0]) < 0.8 * np.median(images_errors[:, 0])
@@ -95,7 +95,7 @@ def test_trimmed_motion_measurements_estimate_the_bias_closer(flight):
     huber, _, errors = run(env, frames)
     trimmed, _, trimmed_errors = run(env, frames, bias_trim=2.5)
     true_bias = rotation_vector(BIAS)
-    assert np.all(np.degrees(np.abs(trimmed._bias_estimate() - true_bias)) < 0.008)
+    assert np.all(np.degrees(np.abs(trimmed.bias.estimate() - true_bias)) < 0.008)
     assert np.median(trimmed_errors[:, 0]) < 0.6 * np.median(errors[:, 0])
     assert (map_accuracy(trimmed.map.points, env.world)["median"]
             < 0.9 * map_accuracy(huber.map.points, env.world)["median"])

@@ -164,7 +164,7 @@ def test_a_centre_prior_holds_the_translation_direction_the_views_leave_loose():
     # camera's centre (a positioning system's relative position, at the pipeline's
     # POSITION_WEIGHT) brings it to the prior's direction, and the residuals down with it.
     from flexrig_env.perception.bundle import bundle_adjust, rotation_matrix
-    from flexrig_env.perception.pipeline import POSITION_WEIGHT
+    from flexrig_env.perception.relative_pose import POSITION_WEIGHT
 
     rng = np.random.default_rng(1)
     n = 300

@@ -16,20 +16,21 @@ from __future__ import annotations
 import math
 import numbers
 import time
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from flexrig_env.perception.bundle import rotation_matrix, rotation_vector
+from flexrig_env.perception.bundle import rotation_vector
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.dense import DenseCloud, DenseConfig, dense_points, retriangulate
 from flexrig_env.perception.features import check_image, track
 from flexrig_env.perception.map import VoxelMap, stereo_information, stereo_sigma
 from flexrig_env.perception.motion_bias import BiasMeasurement, measure_bias
 from flexrig_env.perception.options import RELATIVE_POSES
-from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair, structure
+from flexrig_env.perception.relative_pose import BiasWindow, fuse
+from flexrig_env.perception.stereo import PairReconstruction, reconstruct_pair
 from flexrig_env.perception.timing import StageTimes
 
 
@@ -49,19 +50,6 @@ class FrameResult:
     reconstruction: PairReconstruction | None = None  # this pair's (before any rotation fusion)
     merged: list[PairReconstruction] = field(default_factory=list)  # merged into the map by this call
     bias: BiasMeasurement | None = None  # the leader-motion measurement of odometry's bias made here
-
-
-def robust_mean(vectors: np.ndarray, k: float = 3.0, floor: float = np.radians(0.05)) -> np.ndarray:
-    """Mean of the rows (N, 3) within ``k`` median absolute deviations (at least ``floor``) of their
-    component-wise median: a two-view solution that passed the odometry gate but sits a degree or
-    two off (one of the 5-point problem's near-ambiguous minima) must not drag the estimate."""
-    med = np.median(vectors, axis=0)
-    dist = np.linalg.norm(vectors - med, axis=1)
-    keep = dist <= max(k * 1.4826 * float(np.median(dist)), floor)
-    return vectors[keep].mean(axis=0)
-
-
-POSITION_WEIGHT = 100.0  # per metre, as rotation_weight per radian: odometry's relative position held
 
 
 class SfMPipeline:
@@ -199,8 +187,7 @@ class SfMPipeline:
         if not (isinstance(merge_reach, (int, float)) and 0 <= merge_reach < 10 * voxel_size):
             raise ValueError(f"merge_reach must lie in [0, {10 * voxel_size:g}) m (ten voxels), got {merge_reach!r}")
         self.merge_reach = float(merge_reach)
-        self._bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the images' measurements
-        self._motion_bias: deque[np.ndarray] = deque(maxlen=max(rotation_window, 1))  # the leader motion's
+        self.bias = BiasWindow(rotation_window, rotation_settle)  # odometry's relative-attitude bias
         self._previous: tuple | None = None  # the last keyframe pair, for the next motion measurement
         # (rec, odometry (R, t), baseline, left_pose, merged, images, its dense cloud)
         self._provisional: list[tuple] = []
@@ -281,18 +268,18 @@ class SfMPipeline:
         if not fusing or self.relative_pose == "odometry":
             return self._result(start, tracked, rec, [self._integrate(rec, left_pose, images)], before)
         if not rec.from_odometry:  # an ambiguous two-view solution measures nothing
-            self._bias.append(rotation_vector(rec.R @ odometry[0].T))
+            self.bias.two_view.append(rotation_vector(rec.R @ odometry[0].T))
         bias_measurement = None
         if self.bias_from_motion:
             b_left = left_pose.rotation.T @ (left_pose.position - right_pose.position)
             if self._previous is not None:
                 g0, pose0, (x1, x2), R0, b0 = self._previous
-                start_bias = self._bias_estimate()
+                start_bias = self.bias.estimate()
                 bias_measurement = measure_bias(g0, gray, pose0, left_pose, self.K, self.dist, x1, x2, R0, b0,
                                                 np.zeros(3) if start_bias is None else start_bias,
                                                 trim=self.bias_trim)
                 if bias_measurement.ok:
-                    self._motion_bias.append(bias_measurement.bias)
+                    self.bias.motion.append(bias_measurement.bias)
             self._previous = (gray, left_pose, rec.observations, odometry[0], b_left)
         # Settled once either estimator has enough measurements (a hovering leader measures nothing
         # by its motion, and the provisional keyframes must not wait for it forever).
@@ -329,21 +316,11 @@ class SfMPipeline:
             return f"odometry: baseline {baseline!r} m is not a length in (0, max_depth = {self.max_depth:g}] m"
         return None
 
-    def _bias_estimate(self) -> np.ndarray | None:
-        """The current estimate of odometry's relative-attitude bias (rotation vector), or None."""
-        if self._motion_bias:
-            return robust_mean(np.array(self._motion_bias))
-        return robust_mean(np.array(self._bias)) if self._bias else None
-
-    @property
-    def _settle(self) -> int:
-        return min(self.rotation_settle, self.rotation_window)
-
     @property
     def settled(self) -> bool:
         """Whether odometry's relative attitude is trusted as corrected now: no bias estimation at
         all (``rotation_window`` 0), or enough measurements of the bias for its estimate to settle."""
-        return not self.rotation_window or max(len(self._motion_bias), len(self._bias)) >= self._settle
+        return not self.rotation_window or self.bias.settled
 
     @property
     def provisional_frames(self) -> list[int]:
@@ -354,54 +331,13 @@ class SfMPipeline:
                                                                                                      np.ndarray]:
         """Odometry's relative pose ``(R, t)`` corrected by the current bias estimate (none yet:
         odometry's own), ``t`` scaled to ``baseline``: the pose :meth:`_fuse` holds a keyframe near."""
-        R_odo, t_odo = odometry
-        correction = np.eye(3) if (bias := self._bias_estimate()) is None else rotation_matrix(bias)
-        R, t = correction @ R_odo, correction @ t_odo
-        return R, t * (baseline / max(float(np.linalg.norm(t)), 1e-12))
+        return self.bias.corrected(odometry, baseline)
 
     def _fuse(self, rec: PairReconstruction, odometry: tuple[np.ndarray, np.ndarray], baseline: float,
               left_pose: CameraPose) -> PairReconstruction:
-        """Re-adjust a keyframe with its rotation held near ``bias R_odometry`` (the bias: the robust
-        mean of the window's measurements, as rotation vectors: the angles are small), starting from
-        the images' translation or, when that fails (the images' solution can sit degrees off and
-        then fits no held rotation), from odometry's, corrected by the same bias. ``fused`` False
-        on the result when neither fits and the images' own adjustment is kept; with
-        ``"odometry_position"`` only odometry's translation is tried, and a failed result (``ok``
-        False, its reason) comes back when it does not fit. With
-        ``relative_pose="odometry"`` the points are triangulated with odometry's pose as given (a
-        failed result, ``ok`` False, when too few fit it)."""
-        y1, y2 = rec.observations
-        if self.relative_pose == "odometry":  # odometry's pose as given: nothing estimated, nothing corrected
-            R_odo, t_odo = odometry
-            fused = structure(y1, y2, rec.colors, R_odo, t_odo * (baseline / max(float(np.linalg.norm(t_odo)), 1e-12)),
-                              baseline, self.K, left_pose, adjust=False)
-            if not fused.ok:  # no fallback to the images' pose: the map holds odometry's poses only
-                fused.reason = f"odometry's relative pose: {fused.reason}"
-            fused.two_view_R, fused.fused = rec.R, fused.ok
-        else:
-            R_fused, t_fused = self.corrected_odometry(odometry, baseline)
-            # From the images' translation, else from odometry's; with "odometry_position", from
-            # odometry's and held at its relative position (the correction turns R and t together:
-            # -R_fused^T t_fused is odometry's centre), the images' direction not tried.
-            held = self.relative_pose == "odometry_position"
-            centre = (-R_fused.T @ t_fused, POSITION_WEIGHT) if held else None
-            for t_start in (t_fused,) if held else (rec.t, t_fused):
-                fused = structure(y1, y2, rec.colors, R_fused, t_start, baseline, self.K, left_pose,
-                                  rotation_prior=(R_fused, self.rotation_weight), centre_prior=centre)
-                if fused.ok:
-                    fused.two_view_R, fused.fused = rec.R, True
-                    break
-            else:
-                if held:  # no fallback to the images' direction: the map holds odometry's only
-                    fused.reason = f"odometry's relative position: {fused.reason}"
-                    return fused
-                # keep the images' own adjustment
-                fused = structure(y1, y2, rec.colors, rec.R, rec.t, baseline, self.K, left_pose)
-                if not fused.ok:
-                    return rec
-        fused.matches, fused.inliers, fused.from_odometry, fused.frame = (rec.matches, rec.inliers,
-                                                                          rec.from_odometry, rec.frame)
-        return fused
+        """``rec`` re-adjusted with odometry's pose corrected by the bias estimate (:func:`.relative_pose.fuse`)."""
+        corrected = None if self.relative_pose == "odometry" else self.corrected_odometry(odometry, baseline)
+        return fuse(rec, odometry, baseline, left_pose, self.K, self.relative_pose, corrected, self.rotation_weight)
 
     def _refit_provisional(self) -> list[PairReconstruction]:
         """The keyframes merged while the bias estimate was young, taken out of the map and merged

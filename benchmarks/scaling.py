@@ -11,10 +11,10 @@ and Ray's overhead is under 5% of a cell's time.
   2 workers to 1 is the median of the rounds' ratios, every other figure the median over the
   rounds. A shared VM's speed drifts within a minute (the table's range column shows by how
   much), so runs minutes apart, or one run of each, measure the drift as much as the workers.
-- Ray's overhead per cell: the sweep's wall time on 1 Ray worker, less Ray's start (measured on its
-  own, started as a sweep starts it, to the answers of a task on each worker), over 16 cells,
-  against the in-process cell's time (``flexrig fly``'s own work, measured the same way with no
-  Ray), per round, then the median.
+- Ray's overhead per cell: the sweep's wall time on 1 Ray worker, less what it pays once (measured
+  on its own: Ray started as a sweep starts it, its worker's import of the package, Ray's
+  shutdown), over 16 cells, against the in-process cell's time (``flexrig fly``'s own work,
+  measured the same way with no Ray), per round, then the median.
 - RLlib (only with the ``[rllib]`` extra): the sampled env steps/s of ``rllib_ppo_pair.toml``'s PPO
   with 1 and 2 env runners (the sampling time RLlib reports, median over the iterations after the first).
 
@@ -56,18 +56,21 @@ def sweep_text(cells: int, duration: float) -> str:
             f"[axes]\nseed = {list(range(cells))}\n")
 
 
-def ray_start_s() -> float:
-    """Ray's start on this machine as a sweep starts it (:func:`flexrig_env.workers.start_ray`, 2
-    CPUs) to the answers of two empty tasks, one a worker, then shut down."""
+def _import_fly() -> None:
+    from flexrig_env.cli import fly  # noqa: F401  (what a worker imports for its first cell)
+
+
+def ray_fixed_s() -> float:
+    """What a sweep on 1 Ray worker pays once, not per cell: Ray started as a sweep starts it
+    (:func:`flexrig_env.workers.start_ray`), the worker's import of what a cell flies with (a fresh
+    process; the in-process sweep imported it before its timer), and Ray's shutdown."""
     import ray
 
     start = time.perf_counter()
-    start_ray(2, None)
-    task = ray.remote(num_cpus=1)(lambda: None)
-    ray.get([task.remote(), task.remote()])
-    elapsed = time.perf_counter() - start
+    start_ray(1, None)
+    ray.get(ray.remote(num_cpus=1)(_import_fly).remote())
     ray.shutdown()
-    return elapsed
+    return time.perf_counter() - start
 
 
 def timed_sweep(path: Path, out: Path, workers: int, ray: bool) -> dict:
@@ -134,7 +137,8 @@ def table(d: dict) -> str:
               f"{TARGET_RATIO}x: {'met' if s['ratio'] >= TARGET_RATIO else 'not met'}). Ray's overhead per "
               f"cell: {o['per_cell_s']:.3f} s, {100 * o['fraction']:.1f}% of a cell's {o['cell_s']:.2f} s in process "
               f"(target < {100 * TARGET_OVERHEAD:.0f}%: {'met' if o['fraction'] < TARGET_OVERHEAD else 'not met'}), "
-              f"after Ray's start of {o['ray_start_s']:.1f} s once per sweep. Trajectories byte-identical across "
+              f"beside {o['ray_fixed_s']:.1f} s once per sweep (Ray's start, its worker's import of the package, "
+              "Ray's shutdown). Trajectories byte-identical across "
               f"every run: {'yes' if s['identical'] else 'NO'}."]
     r = d.get("rllib")
     if isinstance(r, dict) and "runs" in r:
@@ -172,12 +176,12 @@ def main() -> int:
         for i in range(args.repeats):
             order = list(modes) if i % 2 == 0 else list(modes)[::-1]  # Ray's 1 worker beside both others
             runs = {key: timed_sweep(path, Path(tmp) / f"{key}-{i}", *modes[key]) for key in order}
-            runs["ray_start_s"] = ray_start_s()
+            runs["ray_fixed_s"] = ray_fixed_s()
             trajectories += [runs[key].pop("trajectories") for key in modes]
             rounds.append(runs)
     median = statistics.median
     cell_s = [r["in_process"]["wall_s"] / args.cells for r in rounds]
-    per_cell = [(r["ray_1"]["wall_s"] - r["ray_start_s"]) / args.cells - c for r, c in zip(rounds, cell_s)]
+    per_cell = [(r["ray_1"]["wall_s"] - r["ray_fixed_s"]) / args.cells - c for r, c in zip(rounds, cell_s)]
     runs = {}
     for key, (workers, ray) in modes.items():
         walls = [r[key]["wall_s"] for r in rounds]
@@ -190,7 +194,7 @@ def main() -> int:
                   "ratio": median(r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds),
                   "round_ratios": [r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds],
                   "identical": all(t == trajectories[0] for t in trajectories),
-                  "overhead": {"ray_start_s": median(r["ray_start_s"] for r in rounds), "cell_s": median(cell_s),
+                  "overhead": {"ray_fixed_s": median(r["ray_fixed_s"] for r in rounds), "cell_s": median(cell_s),
                                "per_cell_s": median(per_cell),
                                "fraction": median(p / c for p, c in zip(per_cell, cell_s))}},
         "targets": {"ratio": TARGET_RATIO, "overhead_fraction": TARGET_OVERHEAD},

@@ -67,7 +67,7 @@ def start_ray(workers: int | None, address: str | None, paths: Sequence[str] = (
         return
     # A local Ray's raylet and the workers it starts at once inherit this process's environment,
     # so the variables are set there for the start: a runtime_env would leave those workers idle
-    # and start workers of its own for the first tasks (about 2 s more per sweep on 2 cores).
+    # and start workers of its own for the first tasks (seconds more per sweep on 2 cores).
     # "local": a Ray of its own even where `ray start` left a cluster running (Ray would join that one).
     with _environment(variables):
         ray.init(address="local", num_cpus=workers, **options)

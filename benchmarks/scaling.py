@@ -42,9 +42,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from _common import machine, write_json
 
 from flexrig_env.runs import atomic_write_text
+import flexrig_env.cli  # noqa: F401  (imported before the first round, as ray_fixed_s's worker imports it)
 from flexrig_env.sweep import SweepRun, run_sweep
 from flexrig_env.sweep_file import read_sweep
-from flexrig_env.workers import start_ray
+from flexrig_env.workers import remote_task, start_ray
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -62,13 +63,13 @@ def _import_fly() -> None:
 
 def ray_fixed_s() -> float:
     """What a sweep on 1 Ray worker pays once, not per cell: Ray started as a sweep starts it
-    (:func:`flexrig_env.workers.start_ray`), the worker's import of what a cell flies with (a fresh
-    process; the in-process sweep imported it before its timer), and Ray's shutdown."""
+    (:func:`flexrig_env.workers.start_ray`), the worker's import of the package's flight (a fresh
+    process; this one imported it before the first round), and Ray's shutdown."""
     import ray
 
     start = time.perf_counter()
     start_ray(1, None)
-    ray.get(ray.remote(num_cpus=1)(_import_fly).remote())
+    ray.get(remote_task(_import_fly, 1, None, 0)())
     ray.shutdown()
     return time.perf_counter() - start
 
@@ -196,7 +197,7 @@ def main() -> int:
                   "identical": all(t == trajectories[0] for t in trajectories),
                   "overhead": {"ray_fixed_s": median(r["ray_fixed_s"] for r in rounds), "cell_s": median(cell_s),
                                "per_cell_s": median(per_cell),
-                               "fraction": median(p / c for p, c in zip(per_cell, cell_s))}},
+                               "fraction": median(per_cell) / median(cell_s)}},
         "targets": {"ratio": TARGET_RATIO, "overhead_fraction": TARGET_OVERHEAD},
     }
     if importlib.util.find_spec("tree") is not None:  # RLlib's own dependency: the [rllib] extra is here

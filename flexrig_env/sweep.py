@@ -112,7 +112,10 @@ class SweepRun:
         self.status[cell.name] = {"status": status, "error": error, "attempts": attempts}
 
     def run_local(self, cells: list[Cell], progress) -> int:
-        """One cell after another in this process."""
+        """One cell after another in this process (its threads set as a Ray worker's are)."""
+        from flexrig_env.workers import pool_worker_setup
+
+        pool_worker_setup(1)
         for cell in cells:
             error, code, attempts = None, None, 0
             while attempts <= self.retries:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
@@ -18,14 +19,16 @@ def pool_worker_setup(workers: int) -> None:
     """A pool worker's threads: torch's inference on one thread (one observation at a time: a second
     thread only contends, and 2 threads in each of 2 workers made the PPO follower's flight 5x
     slower, 18 s against 3.3 s, with the same actions); with a worker per core, llvmpipe renders on
-    one thread too (the same pixels; the cores are the workers'). Call it before the first render."""
+    one thread too (the same pixels; the cores are the workers'). Call it before the first render.
+    torch is not imported for it (a slow import, in every worker, where most flights fly no learned
+    policy): imported later, it takes its thread count from ``OMP_NUM_THREADS``."""
     if workers > 1:
         os.environ["LP_NUM_THREADS"] = "1"
-    try:
-        import torch
-    except ImportError:  # the [rl] extra absent: no learned policy to fly
-        return
-    torch.set_num_threads(1)
+    torch = sys.modules.get("torch")
+    if torch is None:
+        os.environ["OMP_NUM_THREADS"] = "1"
+    else:
+        torch.set_num_threads(1)
 
 
 def ray_env_vars(paths: Sequence[str] = ()) -> dict[str, str]:
@@ -85,7 +88,8 @@ def remote_task(fn: Callable[..., Any], workers: int, address: str | None, retri
     import ray
 
     task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(_set_up_and_call)
-    per_core = workers if address is None else 2  # on a cluster too, a task per CPU: one thread each
+    # on a cluster (or all of a machine's cores) too, a task per CPU: one thread each
+    per_core = workers if address is None and workers else 2
     return lambda *args: task.remote(fn, per_core, *args)
 
 

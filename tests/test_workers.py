@@ -50,3 +50,17 @@ def test_ray_tasks_give_the_results_in_job_order_and_import_the_scripts_modules(
     with pytest.raises(RuntimeError, match="job 1 fails"):
         list(map_tasks(sibling_module.fail, [1], workers=2, retries=0, paths=[tmp_path]))
     sys.modules.pop("sibling_module", None)
+
+
+def test_a_pool_workers_torch_runs_on_one_thread_imported_before_or_after_the_setup():
+    pytest.importorskip("torch", reason="torch is the optional [rl] extra (CI installs it)")
+    import subprocess
+
+    probe = ("import os, sys\nfrom flexrig_env.workers import pool_worker_setup\n{before}pool_worker_setup(2)\n"
+             "imported = 'torch' in sys.modules\nimport torch\n"
+             "print(torch.get_num_threads(), os.environ.get('LP_NUM_THREADS'), imported)")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "LP_NUM_THREADS")}
+    for before, imported in (("", "False"), ("import torch\n", "True")):  # the setup imports no torch
+        out = subprocess.run([sys.executable, "-c", probe.format(before=before)], env=env, capture_output=True,
+                             text=True, check=True).stdout.split()
+        assert out == ["1", "1", imported], (before, out)

@@ -183,6 +183,7 @@ def main() -> int:
     median = statistics.median
     cell_s = [r["in_process"]["wall_s"] / args.cells for r in rounds]
     per_cell = [(r["ray_1"]["wall_s"] - r["ray_fixed_s"]) / args.cells - c for r, c in zip(rounds, cell_s)]
+    round_ratios = [r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds]
     runs = {}
     for key, (workers, ray) in modes.items():
         walls = [r[key]["wall_s"] for r in rounds]
@@ -192,8 +193,7 @@ def main() -> int:
     result = {
         "machine": machine(),
         "sweep": {"cells": args.cells, "duration_s": args.duration, "repeats": args.repeats, "runs": runs,
-                  "ratio": median(r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds),
-                  "round_ratios": [r["ray_1"]["wall_s"] / r["ray_2"]["wall_s"] for r in rounds],
+                  "ratio": median(round_ratios), "round_ratios": round_ratios,
                   "identical": all(t == trajectories[0] for t in trajectories),
                   "overhead": {"ray_fixed_s": median(r["ray_fixed_s"] for r in rounds), "cell_s": median(cell_s),
                                "per_cell_s": median(per_cell),

@@ -21,10 +21,22 @@ reconstruction benchmark does), row by row:
 - ``odometry_pose``: both, and each keyframe pair triangulated with odometry's relative pose as
   given (``relative_pose="odometry"``: with exact odometry, the true pose; what the pose estimate
   costs);
+- ``lone_edge``: the trimmed bias and odometry's translation direction row, and block matching
+  without the pixels whose window holds a lone vertical edge (``DenseConfig(lone_edge=0.95)``:
+  the border bleeding at occluding contours);
+- ``odometry_pose_lone_edge``: the true pose's row with the same filter (what the matching costs
+  once the bleeding is out);
+- ``slanted``: the ``lone_edge`` row with each block match refined where a disparity slope along
+  the columns explains its window better (``DenseConfig(slanted=True)``: the floor);
+- ``near_features``: the ``slanted`` row with the triangulated features mapped to 8 m only, as
+  far as block matching reaches (``max_depth=8``; 12 by default);
+- ``odometry_pose_near_features``: the true pose's row with the three changes above (what the
+  matching costs after them);
 
 each with the map's median, p90 and precision at 5 cm over every voxel and the confirmed ones, the
-completeness of the cells both cameras of a keyframe saw, and the median relative rotation and
-translation-direction errors of the keyframe pairs.
+completeness of the cells both cameras of a keyframe saw, the median relative rotation and
+translation-direction errors of the keyframe pairs, and the median time per keyframe (ms, on the
+pinned core).
 
     python benchmarks/map_error_budget.py [--duration 40] [--worlds 7 8 9]
 
@@ -42,6 +54,10 @@ from _common import machine, pin_to_one_core, write_json
 from reconstruction import follower_odometry, paper_flight, recordings, recordings_parser
 
 from flexrig_env.perception.camera import rendered_intrinsics
+from flexrig_env.perception.dense import DenseConfig
+
+LONE_EDGE = 0.95  # the lone-edge rows' DenseConfig.lone_edge
+NEAR_FEATURES = 8.0  # m: the near_features rows' max_depth (DenseConfig's own max_depth)
 
 KEYS = ("median", "p90", "precision_5cm", "points")
 
@@ -50,12 +66,21 @@ def rows(camera) -> dict[str, dict]:
     """The pipeline options of each row (``intrinsics`` goes to paper_flight, the rest to SfMPipeline)."""
     K = rendered_intrinsics(camera)
     both = {"intrinsics": K, "map_fusion": "inverse_variance"}
+    lone_edge = DenseConfig(lone_edge=LONE_EDGE)
+    slanted = DenseConfig(lone_edge=LONE_EDGE, slanted=True)
     return {"default": {}, "rendered_principal_point": {"intrinsics": K},
             "inverse_variance": {"map_fusion": "inverse_variance"}, "both": both,
             "trimmed_bias": {**both, "bias_trim": 2.5},
             "odometry_position": {**both, "relative_pose": "odometry_position"},
             "trimmed_bias_odometry_position": {**both, "bias_trim": 2.5, "relative_pose": "odometry_position"},
-            "odometry_pose": {**both, "relative_pose": "odometry"}}
+            "odometry_pose": {**both, "relative_pose": "odometry"},
+            "lone_edge": {**both, "bias_trim": 2.5, "relative_pose": "odometry_position", "dense": lone_edge},
+            "odometry_pose_lone_edge": {**both, "relative_pose": "odometry", "dense": lone_edge},
+            "slanted": {**both, "bias_trim": 2.5, "relative_pose": "odometry_position", "dense": slanted},
+            "near_features": {**both, "bias_trim": 2.5, "relative_pose": "odometry_position", "dense": slanted,
+                              "max_depth": NEAR_FEATURES},
+            "odometry_pose_near_features": {**both, "relative_pose": "odometry", "dense": slanted,
+                                            "max_depth": NEAR_FEATURES}}
 
 
 def figures(flight: dict) -> dict:
@@ -63,7 +88,8 @@ def figures(flight: dict) -> dict:
             "confirmed": {k: flight["map_confirmed"][k] for k in KEYS},
             "completeness_stereo_seen": flight["completeness_of_stereo_seen_cells"],
             "relative_rotation_error_deg": flight["relative_rotation_error_deg"]["median"],
-            "translation_direction_error_deg": flight["translation_direction_error_deg"]["median"]}
+            "translation_direction_error_deg": flight["translation_direction_error_deg"]["median"],
+            "ms_per_keyframe": flight["ms_per_keyframe"]["median"]}
 
 
 def main() -> None:

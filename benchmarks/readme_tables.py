@@ -429,7 +429,14 @@ def error_budget_table(d: dict) -> str:
              "odometry_position": "both, with the translation's direction from odometry's relative position "
                                   "(`relative_pose=\"odometry_position\"`)",
              "trimmed_bias_odometry_position": "both, the trimmed bias and odometry's translation direction",
-             "odometry_pose": "both, with odometry's (here the true) relative pose (`relative_pose=\"odometry\"`)"}
+             "odometry_pose": "both, with odometry's (here the true) relative pose (`relative_pose=\"odometry\"`)",
+             "lone_edge": "both, the trimmed bias, odometry's translation direction, and block matching without "
+                          "lone vertical edges (`lone_edge=0.95`)",
+             "slanted": "that, and the block matches refined with a slope along the columns (`slanted=true`)",
+             "near_features": "that, and the features mapped to 8 m only, as far as block matching reaches "
+                              "(`max_depth=8`)",
+             "odometry_pose_lone_edge": "both and the true relative pose, block matching without lone vertical edges",
+             "odometry_pose_near_features": "both and the true relative pose, with the three changes above"}
     worlds = list(d["worlds"])
     lines = [f"| pipeline | median, worlds {' / '.join(worlds)} | precision at 5 cm | completeness |",
              "|---|---|---|---|"]

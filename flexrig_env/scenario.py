@@ -265,7 +265,8 @@ class Scenario:
     from (the paper's external source: exact, or a drifting VIO), lost frames, image noise and
     blur; off by default. ``sfm`` (:class:`~flexrig_env.perception.options.SfMOptions`, the
     ``[sfm]`` table): how the structure-from-motion pipeline maps (the voxels' fusion, where the
-    keyframe pairs' relative pose comes from). ``followers`` (default 1) and ``formation``
+    keyframe pairs' relative pose comes from, the block matcher's filters, the farthest point
+    mapped). ``followers`` (default 1) and ``formation``
     (:class:`~flexrig_env.rig.FormationSpec`, the ``[formation]`` table of slot offsets in the path's
     frame) make a rig of more than two drones, ``baseline`` then being its longest baseline
     (:mod:`flexrig_env.rig`). The old top-level ``odometry_noise`` key is read as

@@ -7,6 +7,7 @@ import pytest
 
 import flexrig_env
 from flexrig_env.assets.world import world_geometry
+from flexrig_env.perception.dense import DenseConfig
 from flexrig_env.scenario import BUILTIN_SCENARIOS, Scenario, WorldSpec, builtin_scenario, resolve_scenario, tomllib
 
 
@@ -35,6 +36,9 @@ def test_toml_round_trip(tmp_path):
         ("[sfm]\nmap_fusion = 'median'\n",
          r"sfm.map_fusion = 'median': expected 'mean' or 'inverse_variance' or 'information'"),
         ("[sfm]\nbias_trim = 0.5\n", r"sfm.bias_trim = 0.5: expected 0 \(off\) or a factor > 1"),
+        ("[sfm]\nlone_edge = 0.2\n", r"sfm.lone_edge = 0.2: expected a fraction in \[0.5, 1\]"),
+        ("[sfm]\nslanted = 1\n", r"sfm.slanted = 1: expected"),
+        ("[sfm]\nmax_depth = 2.0\n", r"sfm.max_depth = 2.0: expected a depth in \(3, 100\] m"),
         ("[sfm]\nrelative_pose = 'truth'\n", r"sfm.relative_pose = 'truth': expected 'estimated' or"),
     ],
 )
@@ -52,18 +56,20 @@ def test_the_sfm_table_reaches_the_pipeline(tmp_path):
     assert Scenario().sfm == SfMOptions()  # the pipeline's own defaults: every README figure's
     path = tmp_path / "sfm.toml"
     path.write_text("duration = 2.0\n[sfm]\nmap_fusion = 'inverse_variance'\nrelative_pose = 'odometry_position'\n"
-                    "bias_trim = 2.5\n")
+                    "bias_trim = 2.5\nlone_edge = 0.95\nslanted = true\nmax_depth = 8.0\n")
     sc = Scenario.from_toml(path)
     assert Scenario.from_toml(path) == Scenario.from_dict(tomllib.loads(sc.to_toml()))  # round trip
     env = flexrig_env.parallel_env(scenario=sc, perception="sfm")
     env.reset(seed=0)
     pipe = env.sfm  # the pipeline
     assert (pipe.map.fusion, pipe.relative_pose, pipe.bias_trim) == ("inverse_variance", "odometry_position", 2.5)
+    assert (pipe.dense.lone_edge, pipe.dense.slanted, pipe.max_depth) == (0.95, True, 8.0)
     env.close()
     default = flexrig_env.parallel_env(scenario=Scenario().replace(duration=2.0), perception="sfm")
     default.reset(seed=0)
     pipe = default.sfm
     assert (pipe.map.fusion, pipe.relative_pose, pipe.bias_trim) == ("mean", "estimated", None)
+    assert pipe.dense == DenseConfig() and pipe.max_depth == 12.0  # every README figure's
     default.close()
 
 

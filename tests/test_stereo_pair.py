@@ -6,7 +6,7 @@ import pytest
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
 from flexrig_env.perception.bundle import rotation_matrix
-from flexrig_env.perception.dense import DenseConfig, dense_points, retriangulate
+from flexrig_env.perception.dense import DenseConfig, dense_points, lone_edges, retriangulate
 from flexrig_env.perception.evaluation import map_accuracy, relative_pose_error
 from flexrig_env.perception.pipeline import SfMPipeline
 from flexrig_env.perception.stereo import reconstruct_pair
@@ -278,6 +278,58 @@ def test_block_matching_searches_beyond_the_depth_it_keeps(pair):
     wider, n_wider = gross(DenseConfig())
     # On this pair: 21% of the points more than 30 cm off when searched to 7 m, 1% when to 10.5 m.
     assert clipped > 0.1 and wider < 0.3 * clipped and n_wider > 500, (clipped, wider)
+
+
+def test_lone_edges_are_windows_of_one_vertical_edge():
+    image = np.full((60, 90), 100, np.uint8)
+    image[:, 45:] = 200  # one vertical step: a box's side against the sky
+    image[40:, :] = 30  # one horizontal step across the bottom rows
+    image[5:25, 5:25] = np.random.default_rng(0).integers(0, 255, (20, 20))  # texture
+    mask = lone_edges(image, 9, 0.95)
+    assert mask[20:32, 41:49].all()  # the vertical step, within half a window of it
+    assert not mask[20:32, 30:38].any() and not mask[20:32, 52:60].any()  # flat: no gradient at all
+    assert not mask[50:, :].any()  # the horizontal step and below: no horizontal energy
+    assert not mask[8:22, 8:22].any()  # texture has gradients every way
+    assert lone_edges(image, 9, 1.0).sum() == 0  # 1: off
+
+
+def test_block_matching_without_lone_edges_drops_the_bleeding(pair):
+    # The pixels beside an occluding contour take the near surface's depth (border bleeding):
+    # left out, they are a few percent of the points and hold many times their share of the
+    # points more than 5 cm off. On this pair: 4% of the points, 11% of them off against 0.8%.
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    every = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
+    kept = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0, DenseConfig(lone_edge=0.95))
+    keys = {p.tobytes() for p in every.points}
+    assert all(p.tobytes() in keys for p in kept.points)  # a subset: nothing re-matched
+    kept_keys = {p.tobytes() for p in kept.points}
+    dropped = np.array([p for p in every.points if p.tobytes() not in kept_keys])
+    assert 0 < len(dropped) < 0.1 * len(every)
+    off_dropped = float(np.mean(env.world.distance_to_surface(dropped) > 0.05))
+    off_kept = float(np.mean(env.world.distance_to_surface(kept.points) > 0.05))
+    assert off_dropped > 5 * off_kept, (off_dropped, off_kept)
+    with pytest.raises(ValueError, match="lone_edge must be a fraction"):
+        DenseConfig(lone_edge=0.3)
+
+
+def test_slanted_windows_bring_the_floor_closer(pair):
+    # The floor's disparity grows along the columns by baseline / height per row, which a square
+    # window does not follow; refined with a slope, the floor's points come closer (on this pair
+    # 1.7 cm at the median to 0.8), the cubes' stay as matched and no gross errors are added.
+    env, left, right, pl, pf = pair
+    R, t = _true_relative_pose(pl, pf)
+    square = DenseConfig(lone_edge=0.95)
+    slanted = DenseConfig(lone_edge=0.95, slanted=True)
+    clouds = [dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0, config)
+              for config in (square, slanted)]
+    (d0, floor0), (d1, floor1) = [(env.world.distance_to_surface(c.points), c.points[:, 2] < 0.06) for c in clouds]
+    assert floor0.sum() > 500 and abs(int(floor1.sum()) - int(floor0.sum())) < 0.05 * floor0.sum()
+    assert np.median(d1[floor1]) < 0.6 * np.median(d0[floor0])
+    assert np.median(d1[~floor1]) < 1.05 * np.median(d0[~floor0])
+    assert np.mean(d1 > 0.05) < 1.3 * np.mean(d0 > 0.05)
+    with pytest.raises(ValueError, match="slanted must be True or False"):
+        DenseConfig(slanted=1)
 
 
 def test_block_matching_reports_pairs_it_cannot_use(pair):

@@ -231,8 +231,9 @@ class FlexRigParallelEnv(RigEnvBase, ParallelEnv):
       the map in ``env.sfm.map``). Odometry for the pipeline is the true camera poses: the scale,
       the map's anchor, and the relative attitude that the pipeline fuses with the images'
       two-view rotation by default, its bias measured by the leader camera's motion between
-      keyframes (``SfMPipeline``; the scenario's ``[sfm]`` table chooses its map fusion and where
-      the relative pose comes from). The first 10 keyframes are merged
+      keyframes (``SfMPipeline``; the scenario's ``[sfm]`` table chooses its map fusion, where
+      the relative pose comes from, the block matcher's filters and the mapped depth). The first
+      10 keyframes are merged
       provisionally and re-merged once that estimate settles, so ``coverage`` can be 0 at the
       keyframe that triggers the re-merge. With ``"sfm"`` the prediction runs beside the pipeline
       (``infos[agent]["map"]["predicted"]``, ``env.predicted``); ``"predicted"`` runs it alone: the

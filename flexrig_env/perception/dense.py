@@ -29,6 +29,7 @@ import numpy as np
 
 from flexrig_env.perception.camera import CameraPose
 from flexrig_env.perception.features import check_image
+from flexrig_env.perception.slant import refine_slanted
 
 MAX_DISPARITIES = 256  # the block matcher's widest search (a multiple of 16)
 MIN_HORIZONTAL = 0.8  # the baseline's x component (left camera frame) over its length
@@ -57,6 +58,17 @@ class DenseConfig:
             cm off (stripes along the far cubes' edges in the first seconds), 1.5 left 0.06%.
             Surfaces beyond the search can still do it; searching to infinity would cost half
             as much matching again.
+        lone_edge: leave out the pixels whose matching window's gradient energy lies across the
+            rows by more than this fraction (1.0: keep every pixel). Such a window holds one
+            vertical edge and little else: where that edge is an occluding contour (a box's side
+            against the sky or a farther surface), the window finds the contour's disparity on both
+            sides of it, and the pixels just beyond the silhouette take the near surface's depth
+            (border bleeding, Okutomi and Kanade 1994; Hirschmueller 2005). On the paper's flight
+            with the true pose, points whose window's fraction exceeds 0.95 were 5.7% of the
+            block-matched points and held 74% of those more than 5 cm off (docs/decisions.md).
+        slanted: refine each match where a disparity slope along the columns explains its window
+            better (:func:`.slant.refine_slanted`: the floor, whose disparity grows by baseline
+            over height per row, which a square window does not follow).
     """
 
     block_size: int = 9
@@ -66,6 +78,8 @@ class DenseConfig:
     max_consistency_px: int = 1
     max_depth: float | None = 8.0
     search_beyond: float = 1.5
+    lone_edge: float = 1.0
+    slanted: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.block_size, int) and self.block_size >= 5 and self.block_size % 2 == 1):
@@ -74,6 +88,11 @@ class DenseConfig:
             raise ValueError(f"step must be an int >= 1, got {self.step!r}")
         if not (isinstance(self.search_beyond, (int, float)) and self.search_beyond >= 1.0):
             raise ValueError(f"search_beyond must be a number >= 1, got {self.search_beyond!r}")
+        if not (isinstance(self.lone_edge, (int, float)) and not isinstance(self.lone_edge, bool)
+                and 0.5 <= self.lone_edge <= 1.0):
+            raise ValueError(f"lone_edge must be a fraction in [0.5, 1] (1: off), got {self.lone_edge!r}")
+        if not isinstance(self.slanted, bool):
+            raise ValueError(f"slanted must be True or False, got {self.slanted!r}")
         for name in ("uniqueness", "texture_threshold", "max_consistency_px"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0):
@@ -151,17 +170,35 @@ def dense_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, dist: np.nd
     disp = disparity[v, u].astype(np.float64) / 16.0  # fixed point, 4 fractional bits
     # Invalid pixels are lo - 1; a disparity at either end of the search is a clipped match.
     ok = (disp > lo + 0.5) & (disp < lo + span - 1.5)
+    if config.lone_edge < 1.0:
+        ok &= ~lone_edges(gray_l, config.block_size, config.lone_edge)[v, u]
     u, v, disp = u[ok], v[ok], disp[ok]
     z = fb / disp
     keep = (z >= min_depth) & (z <= max_depth)
     u, v, z = u[keep], v[keep], z[keep]
     disp = disp[keep]
+    if config.slanted:
+        disp = refine_slanted(gray_l, gray_r, u, v, disp, config.block_size)[0]
+        z = fb / disp
+        keep = (z >= min_depth) & (z <= max_depth)
+        u, v, z, disp = u[keep], v[keep], z[keep], disp[keep]
     rect = np.stack([(u - cx) * z / f, (v - cy) * z / f, z], axis=1)
     cam = rect @ R1  # x_rect = R1 x_cam
     world = cam @ left_pose.rotation.T + left_pose.position
     right_rays = np.stack([(u - disp - cx) / f, (v - cy) / f, np.ones(len(u))], axis=1) @ R2
     rays = (cam / cam[:, 2:3], right_rays / right_rays[:, 2:3])
     return DenseCloud(world, color_l[v, u], None if len(world) else "no disparity found", (lo, span), rays)
+
+
+def lone_edges(gray: np.ndarray, block_size: int, fraction: float) -> np.ndarray:
+    """Mask of the pixels of ``gray`` whose ``block_size`` window holds more than ``fraction`` of
+    its gradient energy (Sobel, summed over the window) in the horizontal gradient: a lone vertical
+    edge (:attr:`DenseConfig.lone_edge`). A window without any gradient is not one."""
+    g = gray.astype(np.float32)
+    window = (block_size, block_size)
+    gxx = cv2.blur(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) ** 2, window)
+    gyy = cv2.blur(cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) ** 2, window)
+    return gxx > fraction * (gxx + gyy) + 1e-6
 
 
 def retriangulate(cloud: DenseCloud, R: np.ndarray, t: np.ndarray, left_pose: CameraPose, min_depth: float,

@@ -34,6 +34,7 @@ import numpy as np
 from _common import machine, pin_to_one_core, write_json
 from map_error_budget import LONE_EDGE
 from reconstruction import recordings, recordings_parser
+from scipy.spatial import cKDTree
 
 from flexrig_env.perception.camera import rendered_intrinsics
 from flexrig_env.perception.dense import DenseConfig, dense_points
@@ -93,8 +94,7 @@ def lone_edges(env, frames, keyframes: list[int]) -> dict:
         R, t = pf.rotation.T @ pl.rotation, pf.rotation.T @ (pl.position - pf.position)
         every = dense_points(left, right, K, env.distortion, R, t, pl, 3.0, 8.0)
         filtered = dense_points(left, right, K, env.distortion, R, t, pl, 3.0, 8.0, DenseConfig(lone_edge=LONE_EDGE))
-        keep = {p.tobytes() for p in filtered.points}
-        out = np.array([p.tobytes() not in keep for p in every.points], dtype=bool)
+        out = cKDTree(filtered.points).query(every.points)[0] > 1e-9  # a subset: the points not in it
         d = world.distance_to_surface(every.points)
         dropped.append(d[out])
         kept.append(d[~out])

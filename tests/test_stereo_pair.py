@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import flexrig_env
 from flexrig_env.controllers import ReferenceController
@@ -288,7 +289,7 @@ def test_lone_edges_are_windows_of_one_vertical_edge():
     mask = lone_edges(image, 9, 0.95)
     assert mask[20:32, 41:49].all()  # the vertical step, within half a window of it
     assert not mask[20:32, 30:38].any() and not mask[20:32, 52:60].any()  # flat: no gradient at all
-    assert not mask[50:, :].any()  # the horizontal step and below: no horizontal energy
+    assert not mask[50:, :].any() and not mask[36:44, 28:38].any()  # the horizontal step: no horizontal energy
     assert not mask[8:22, 8:22].any()  # texture has gradients every way
     assert lone_edges(image, 9, 1.0).sum() == 0  # 1: off
 
@@ -301,10 +302,8 @@ def test_block_matching_without_lone_edges_drops_the_bleeding(pair):
     R, t = _true_relative_pose(pl, pf)
     every = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0)
     kept = dense_points(left, right, env.intrinsics, env.distortion, R, t, pl, 3.0, 8.0, DenseConfig(lone_edge=0.95))
-    keys = {p.tobytes() for p in every.points}
-    assert all(p.tobytes() in keys for p in kept.points)  # a subset: nothing re-matched
-    kept_keys = {p.tobytes() for p in kept.points}
-    dropped = np.array([p for p in every.points if p.tobytes() not in kept_keys])
+    assert np.all(cKDTree(every.points).query(kept.points)[0] < 1e-9)  # a subset: nothing re-matched
+    dropped = every.points[cKDTree(kept.points).query(every.points)[0] > 1e-9]
     assert 0 < len(dropped) < 0.1 * len(every)
     off_dropped = float(np.mean(env.world.distance_to_surface(dropped) > 0.05))
     off_kept = float(np.mean(env.world.distance_to_surface(kept.points) > 0.05))
@@ -330,6 +329,19 @@ def test_slanted_windows_bring_the_floor_closer(pair):
     assert np.mean(d1 > 0.05) < 1.3 * np.mean(d0 > 0.05)
     with pytest.raises(ValueError, match="slanted must be True or False"):
         DenseConfig(slanted=1)
+
+
+def test_max_depth_bounds_the_block_matched_points_too(pair):
+    env, left, right, pl, pf = pair
+    baseline = float(np.linalg.norm(pf.position - pl.position))
+    depths = []
+    for max_depth in (12.0, 5.0):
+        pipe = SfMPipeline(env.intrinsics, env.distortion, rotation_window=0, max_depth=max_depth)
+        res = pipe.process(left, right, pl, baseline)
+        assert res.keyframe and res.merged[0].dense_points > 0
+        depths.append((pipe.map.points - pl.position) @ pl.rotation[:, 2])
+    assert depths[0].max() > 6.0  # the block matcher's own reach, 8 m
+    assert depths[1].max() <= 5.0  # nothing farther than max_depth, block-matched or not
 
 
 def test_block_matching_reports_pairs_it_cannot_use(pair):

@@ -58,14 +58,15 @@ class DenseConfig:
             cm off (stripes along the far cubes' edges in the first seconds), 1.5 left 0.06%.
             Surfaces beyond the search can still do it; searching to infinity would cost half
             as much matching again.
-        lone_edge: leave out the pixels whose matching window's gradient energy lies across the
-            rows by more than this fraction (1.0: keep every pixel). Such a window holds one
+        lone_edge: leave out the pixels whose matching window holds more than this fraction of
+            its gradient energy in the horizontal gradient (1.0: keep every pixel). Such a window holds one
             vertical edge and little else: where that edge is an occluding contour (a box's side
             against the sky or a farther surface), the window finds the contour's disparity on both
             sides of it, and the pixels just beyond the silhouette take the near surface's depth
-            (border bleeding, Okutomi and Kanade 1994; Hirschmueller 2005). On the paper's flight
-            with the true pose, points whose window's fraction exceeds 0.95 were 5.7% of the
-            block-matched points and held 74% of those more than 5 cm off (docs/decisions.md).
+            (border bleeding, Okutomi and Kanade 1994; Hirschmueller 2005). On the error budget's
+            three worlds with the true pose, points whose window's fraction exceeds 0.95 were
+            4.3-5.7% of the block-matched points and held 69-74% of those more than 5 cm off
+            (``benchmarks/map_error_sources.py``, docs/decisions.md).
         slanted: refine each match where a disparity slope along the columns explains its window
             better (:func:`.slant.refine_slanted`: the floor, whose disparity grows by baseline
             over height per row, which a square window does not follow).

@@ -33,14 +33,14 @@ class SfMOptions:
         bias_trim: 0 (off) or a factor > 1: each leader-motion measurement of odometry's attitude
             bias solved again without the points whose error exceeds this many times the median.
         lone_edge: 1 (off) or a fraction in [0.5, 1): block matching leaves out the pixels whose
-            window holds more than this fraction of its gradient energy across the rows, a lone
-            vertical edge (:attr:`.dense.DenseConfig.lone_edge`: the border bleeding at occluding
+            window holds more than this fraction of its gradient energy in the horizontal
+            gradient, a lone vertical edge (:attr:`.dense.DenseConfig.lone_edge`: the border bleeding at occluding
             contours).
         slanted: block-matched disparities refined where a slope along the image's columns
             explains the matching window better (:func:`.slant.refine_slanted`: the floor).
-        max_depth: the farthest point mapped (m, along the left camera's axis): the triangulated
-            features' reach (block matching stops at 8 m of its own); over a 1 m baseline a
-            point's depth error grows as its depth squared.
+        max_depth: the farthest point mapped (m, along the left camera's axis; block matching
+            stops at 8 m of its own, and below that at this): over a 1 m baseline a point's depth
+            error grows as its depth squared.
     """
 
     map_fusion: Literal[FUSIONS] = "mean"

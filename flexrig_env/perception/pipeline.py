@@ -371,7 +371,8 @@ class SfMPipeline:
             # the search reaches the nearest features (a low percentile: one bad point must not
             # widen it to the matcher's limit)
             nearest = float(np.percentile(own_depth, 2)) if len(own_depth) else self.dense_min_depth
-            depths = (max(0.5, min(self.dense_min_depth, 0.9 * nearest)), self.dense.max_depth or self.max_depth)
+            depths = (max(0.5, min(self.dense_min_depth, 0.9 * nearest)),
+                      min(self.dense.max_depth or self.max_depth, self.max_depth))  # max_depth: nothing farther
             with self.times.stage("block_matching"):
                 if matched is not None and matched.rays is not None:
                     cloud = retriangulate(matched, rec.R, rec.t, left_pose, *depths)

@@ -1,9 +1,13 @@
 /* Block-matched disparities refined with a slope along the columns (perception/slant.py).
  *
  * For each pixel (u, v) of the rectified left image and its disparity d, Gauss-Newton on the
- * zero-mean window of the left image against the right image sampled at x = u + du - (d + s dv)
- * on the same rows, over d and the slope s. The same arithmetic as slant.py's NumPy reference
- * (which the tests hold it to), in a loop per pixel instead of arrays of every window. */
+ * zero-mean window of the left image against the zero-mean window of the right image sampled at
+ * x = u + du - (d + s dv) on the same rows, over d and the slope s (the Jacobian of a zero-mean
+ * window is the gradient less its window mean). The same arithmetic as slant.py's NumPy
+ * reference (which the tests hold it to), in a loop per pixel instead of arrays of every window.
+ * A fit that leaves the bounds of a match (MAX_MOVE plus half a window of disparity, a slope of
+ * half a window per row) has failed: it is not followed further, so no sample leaves the image's
+ * reach by more than those bounds. */
 #include <math.h>
 
 /* row[x0 + i], i = 0 .. n - 1, linearly interpolated, the border replicated: the columns of a
@@ -65,22 +69,30 @@ void fr_refine_slanted(const float *left, const float *right, const float *gradi
             }
             if (step == 0) start = cost;
             if (step == iterations) break;
+            double mean_g = 0.0, mean_gv = 0.0;
+            for (int j = 0; j < side; j++)
+                for (int i = 0; i < side; i++) {
+                    mean_g += g[j * side + i];
+                    mean_gv += g[j * side + i] * (j - half);
+                }
+            mean_g /= size;
+            mean_gv /= size;
             double h00 = 0.0, h01 = 0.0, h11 = 0.0, b0 = 0.0, b1 = 0.0;
             for (int j = 0; j < side; j++) {
                 double dv = j - half;
                 for (int i = 0; i < side; i++) {
-                    double gj = g[j * side + i], gg = gj * gj, gr = gj * r[j * side + i];
-                    h00 += gg;
-                    h01 += gg * dv;
-                    h11 += gg * dv * dv;
-                    b0 += gr;
-                    b1 += gr * dv;
+                    double gj = g[j * side + i], a = gj - mean_g, c = gj * dv - mean_gv, rj = r[j * side + i];
+                    h00 += a * a;
+                    h01 += a * c;
+                    h11 += c * c;
+                    b0 += gj * rj; /* the residual sums to zero: the means drop out of these */
+                    b1 += gj * dv * rj;
                 }
             }
             double det = h00 * h11 - h01 * h01;
             d += (h11 * b0 - h01 * b1) / det;
             s += (h00 * b1 - h01 * b0) / det;
-            if (!isfinite(d) || !isfinite(s)) {
+            if (!(fabs(d - disparity[k]) <= max_move + half) || !(fabs(s) <= half)) { /* NaN included */
                 failed = 1;
                 break;
             }

@@ -34,8 +34,8 @@ class SfMOptions:
             bias solved again without the points whose error exceeds this many times the median.
         lone_edge: 1 (off) or a fraction in [0.5, 1): block matching leaves out the pixels whose
             window holds more than this fraction of its gradient energy in the horizontal
-            gradient, a lone vertical edge (:attr:`.dense.DenseConfig.lone_edge`: the border bleeding at occluding
-            contours).
+            gradient, a lone vertical edge (:attr:`.dense.DenseConfig.lone_edge`: the border
+            bleeding at occluding contours).
         slanted: block-matched disparities refined where a slope along the image's columns
             explains the matching window better (:func:`.slant.refine_slanted`: the floor).
         max_depth: the farthest point mapped (m, along the left camera's axis; block matching
